@@ -1,0 +1,1 @@
+"""fleshforge: tetmesh."""

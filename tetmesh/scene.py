@@ -1,0 +1,298 @@
+"""Scenes: a declarative TOML file saying what to simulate, and no more.
+
+A scene names the character, the body region, the mesh resolution, the
+material, which bones pin flesh, where skin may touch skin, and where poses
+and motions come from. Every table maps onto a frozen dataclass below; an
+unknown key or a bad value is a ``SceneError`` that names the key.
+
+>>> s = load("bar")
+>>> s.character.source, s.material.model
+('procedural', 'invertible_neohookean')
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+SCENE_DIR = Path(__file__).resolve().parent.parent / "scenes"
+
+
+class SceneError(ValueError):
+    """A scene file that cannot be used; the message names the key and the fix."""
+
+
+
+@dataclass(frozen=True)
+class CharacterSpec:
+    """Where the surface, rig and skinning weights come from.
+
+    ``source = "procedural"`` builds ``shape`` ("bar": a two-bone cylinder,
+    "blob": a soft mass on one moving bone) from ``length``/``radius``;
+    ``source = "anny"`` reads the MakeHuman body with the named ``rig``.
+    """
+    source: str = "procedural"
+    shape: str = "bar"
+    rig: str = "game_engine"
+    length: float = 0.4
+    radius: float = 0.05
+    resolution: int = 24
+
+    def _validate(self):
+        yield self.source in ("procedural", "anny"), "source must be 'procedural' or 'anny'"
+        yield self.shape in ("bar", "blob"), "shape must be 'bar' or 'blob'"
+        yield self.rig in ("default", "game_engine", "cmu_mb"), "rig must be one of default, game_engine, cmu_mb"
+        yield self.length > 0, "length must be > 0"
+        yield self.radius > 0, "radius must be > 0"
+        yield self.resolution >= 6, "resolution must be >= 6"
+
+
+@dataclass(frozen=True)
+class RegionSpec:
+    """The part of the surface to simulate: vertices whose summed skinning
+    weight on ``bones`` is at least ``threshold``. Empty ``bones`` = everything."""
+    bones: tuple[str, ...] = ()
+    threshold: float = 0.5
+
+    def _validate(self):
+        yield 0.0 < self.threshold <= 1.0, "threshold must be in (0, 1]"
+
+
+@dataclass(frozen=True)
+class MeshSpec:
+    """TetGen controls: ``max_volume`` (-a, m^3; 0 = none), ``radius_edge``
+    and ``min_dihedral`` (-q), and the self-intersection check (-d)."""
+    max_volume: float = 0.0
+    radius_edge: float = 1.5
+    min_dihedral: float = 10.0
+    check_intersections: bool = True
+    target_edge: float = 0.0
+
+    def _validate(self):
+        yield self.max_volume >= 0, "max_volume must be >= 0 (0 disables the bound)"
+        yield self.radius_edge >= 1.0, "radius_edge must be >= 1.0 (tetgen -q needs it)"
+        yield 0 <= self.min_dihedral < 30, "min_dihedral must be in [0, 30) degrees"
+        yield self.target_edge >= 0, "target_edge must be >= 0"
+
+
+@dataclass(frozen=True)
+class MaterialSpec:
+    """Hyperelastic flesh: Young's modulus (Pa), Poisson ratio, density (kg/m^3)
+    and, for the invertible model, the compression threshold J_t."""
+    model: str = "invertible_neohookean"
+    youngs: float = 3.0e4
+    poisson: float = 0.45
+    density: float = 1000.0
+    compression_threshold: float = 0.2
+
+    def _validate(self):
+        yield self.model in ("invertible_neohookean", "neohookean"), \
+            "model must be 'invertible_neohookean' or 'neohookean'"
+        yield self.youngs > 0, "youngs must be > 0 (Pa)"
+        yield -1.0 < self.poisson < 0.5, "poisson must be in (-1, 0.5)"
+        yield self.density > 0, "density must be > 0 (kg/m^3)"
+        yield 0.0 < self.compression_threshold < 1.0, "compression_threshold must be in (0, 1)"
+
+    @property
+    def mu(self) -> float:
+        return self.youngs / (2.0 * (1.0 + self.poisson))
+
+    @property
+    def lam(self) -> float:
+        return self.youngs * self.poisson / ((1.0 + self.poisson) * (1.0 - 2.0 * self.poisson))
+
+
+@dataclass(frozen=True)
+class PinSpec:
+    """Bone proxies: capsules along ``bones`` (empty = every bone of the region)
+    of radius ``radius_scale`` x the local flesh thickness; interior nodes inside
+    follow their skinned positions as Dirichlet nodes or via penalty springs."""
+    mode: str = "dirichlet"
+    bones: tuple[str, ...] = ()
+    radius_scale: float = 0.5
+    stiffness: float = 1.0e6
+
+    def _validate(self):
+        yield self.mode in ("dirichlet", "spring"), "mode must be 'dirichlet' or 'spring'"
+        yield 0.0 < self.radius_scale < 1.0, "radius_scale must be in (0, 1)"
+        yield self.stiffness > 0, "stiffness must be > 0"
+
+
+@dataclass(frozen=True)
+class ContactSpec:
+    """Self-contact between pairs of surface parts, each part named by bones
+    (e.g. ``pairs = [[["upperarm_l"], ["spine_02", "spine_03"]]]``)."""
+    pairs: tuple[tuple[tuple[str, ...], tuple[str, ...]], ...] = ()
+    dhat: float = 0.0
+    stiffness: float = 0.0
+
+    def _validate(self):
+        yield self.dhat >= 0, "dhat must be >= 0 (0 = 1 % of the mean edge length)"
+        yield self.stiffness >= 0, "stiffness must be >= 0 (0 = from the material)"
+
+    @property
+    def enabled(self) -> bool:
+        return len(self.pairs) > 0
+
+
+@dataclass(frozen=True)
+class PoseSpec:
+    """Quasistatic training poses: ``random`` poses sampled within joint limits
+    (seeded) over ``joints``, plus frames of the named ``motions``."""
+    random: int = 64
+    seed: int = 0
+    joints: tuple[str, ...] = ()
+    amplitude: float = 1.0
+    motions: tuple[str, ...] = ()
+
+    def _validate(self):
+        yield self.random >= 0, "random must be >= 0"
+        yield 0.0 < self.amplitude <= 1.0, "amplitude must be in (0, 1] (fraction of the joint range)"
+
+
+@dataclass(frozen=True)
+class DynamicsSpec:
+    """Backward-Euler sequences: frame rate, sub-steps, the motion to fit the
+    springs on and the unseen one to evaluate on, and how many seconds of each."""
+    fps: float = 30.0
+    substeps: int = 1
+    train_motion: str = ""
+    test_motion: str = ""
+    seconds: float = 2.0
+    gravity: float = 0.0
+
+    def _validate(self):
+        yield math.isfinite(self.fps) and self.fps > 0, "fps must be a finite number > 0"
+        yield self.substeps >= 1, "substeps must be >= 1"
+        yield self.seconds > 0, "seconds must be > 0"
+        yield math.isfinite(self.gravity), "gravity must be finite"
+
+
+@dataclass(frozen=True)
+class Scene:
+    name: str
+    description: str = ""
+    character: CharacterSpec = field(default_factory=CharacterSpec)
+    region: RegionSpec = field(default_factory=RegionSpec)
+    mesh: MeshSpec = field(default_factory=MeshSpec)
+    material: MaterialSpec = field(default_factory=MaterialSpec)
+    pins: PinSpec = field(default_factory=PinSpec)
+    contact: ContactSpec = field(default_factory=ContactSpec)
+    poses: PoseSpec = field(default_factory=PoseSpec)
+    dynamics: DynamicsSpec = field(default_factory=DynamicsSpec)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def digest(self, *parts: str) -> str:
+        """Content hash of the named tables (all when none): cache keys."""
+        d = self.to_dict()
+        if parts:
+            d = {k: d[k] for k in parts}
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+
+    def bones_named(self) -> set[str]:
+        """Every bone name the scene mentions (checked against the rig)."""
+        names = set(self.region.bones) | set(self.pins.bones) | set(self.poses.joints)
+        for a, b in self.contact.pairs:
+            names |= set(a) | set(b)
+        return names
+
+
+def _tuplify(v):
+    if isinstance(v, list):
+        return tuple(_tuplify(x) for x in v)
+    return v
+
+
+def _coerce(cls, table: dict, where: str, scene: str):
+    if not isinstance(table, dict):
+        raise SceneError(f"scene '{scene}': [{where}] must be a table, got {type(table).__name__}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(table) - set(fields))
+    if unknown:
+        raise SceneError(f"scene '{scene}': unknown key {where}.{unknown[0]} "
+                         f"(known keys of [{where}]: {', '.join(sorted(fields))})")
+    kw = {}
+    for k, v in table.items():
+        t = hints[k]
+        key = f"{where}.{k}" if where else k
+        if t is float:
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise SceneError(f"scene '{scene}': {key} must be a number, got {v!r}")
+            v = float(v)
+        elif t is int:
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise SceneError(f"scene '{scene}': {key} must be an integer, got {v!r}")
+        elif t is bool:
+            if not isinstance(v, bool):
+                raise SceneError(f"scene '{scene}': {key} must be true or false, got {v!r}")
+        elif t is str:
+            if not isinstance(v, str):
+                raise SceneError(f"scene '{scene}': {key} must be a string, got {v!r}")
+        else:  # tuples of strings (possibly nested)
+            if not isinstance(v, list):
+                raise SceneError(f"scene '{scene}': {key} must be a list, got {v!r}")
+            v = _tuplify(v)
+        kw[k] = v
+    obj = cls(**kw)
+    if hasattr(obj, "_validate"):
+        for ok, msg in obj._validate():
+            if not ok:
+                raise SceneError(f"scene '{scene}': [{where}] {msg}")
+    return obj
+
+
+def parse(data: dict, name: str = "<memory>") -> Scene:
+    """Build a validated ``Scene`` from a parsed TOML dict."""
+    tables = {f.name: f.type for f in dataclasses.fields(Scene)}
+    hints = typing.get_type_hints(Scene)
+    unknown = sorted(set(data) - set(tables))
+    if unknown:
+        raise SceneError(f"scene '{name}': unknown top-level key '{unknown[0]}' "
+                         f"(known: {', '.join(sorted(tables))})")
+    kw = {"name": data.get("name", name)}
+    if not isinstance(kw["name"], str) or not kw["name"]:
+        raise SceneError(f"scene '{name}': name must be a non-empty string")
+    if "description" in data:
+        kw["description"] = str(data["description"])
+    for k, v in data.items():
+        if k in ("name", "description"):
+            continue
+        kw[k] = _coerce(hints[k], v, k, kw["name"])
+    if kw.get("contact") and kw["contact"].pairs:
+        for p in kw["contact"].pairs:
+            if len(p) != 2 or not all(isinstance(g, tuple) and g for g in p):
+                raise SceneError(f"scene '{kw['name']}': contact.pairs entries must be "
+                                 f"[[bones...], [bones...]], got {p!r}")
+    return Scene(**kw)
+
+
+def path_of(name_or_path: str | Path) -> Path:
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        return p
+    return SCENE_DIR / f"{name_or_path}.toml"
+
+
+def load(name_or_path: str | Path) -> Scene:
+    """Load ``scenes/<name>.toml`` (or a path to a TOML file)."""
+    p = path_of(name_or_path)
+    if not p.exists():
+        known = ", ".join(sorted(q.stem for q in SCENE_DIR.glob("*.toml")))
+        raise SceneError(f"no scene file {p} (shipped scenes: {known})")
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise SceneError(f"scene file {p} is not valid TOML: {e}") from None
+    return parse(data, p.stem)
+
+
+def available() -> list[str]:
+    return sorted(q.stem for q in SCENE_DIR.glob("*.toml"))
