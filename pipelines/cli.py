@@ -1,0 +1,90 @@
+"""Command line: ``fleshforge <stage> --scene NAME`` (or ``python -m pipelines``).
+
+Every stage is a Python function; this module only parses arguments, calls
+it, and turns the project's own errors into a one-line message and exit
+code 2 (a traceback is for bugs, not for bad input).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from tetmesh.scene import SceneError
+
+
+def _scene_args(p: argparse.ArgumentParser, workers: bool = False) -> None:
+    p.add_argument("--scene", default="bar", help="scene name in scenes/ or a path to a .toml (default: bar)")
+    p.add_argument("--out", type=Path, default=Path("out"), help="output root; results go to OUT/<scene>/ (default: out)")
+    if workers:
+        p.add_argument("--workers", type=int, default=2, help="local Dask workers (default: 2)")
+        p.add_argument("--scheduler", default=None, help="address of an existing Dask scheduler (overrides --workers)")
+
+
+def _cmd_mesh(a):
+    from tetmesh.build import mesh_stage
+    mesh_stage(a.scene, a.out)
+
+
+def _cmd_weights(a):
+    from tetmesh.build import scene_model
+    scene_model(a.scene, a.out)
+
+
+def _cmd_dataset(a):
+    from pipelines import stages
+    from tetmesh.scene import load
+    print(stages.dataset(load(a.scene), a.out, workers=a.workers, scheduler=a.scheduler).message)
+
+
+def _cmd_dynamics(a):
+    from pipelines import stages
+    from tetmesh.scene import load
+    print(stages.dynamics(load(a.scene), a.out, workers=a.workers, scheduler=a.scheduler).message)
+
+
+def _cmd_validate(a):
+    from pipelines import stages
+    from tetmesh.scene import load
+    rep = stages.validate(load(a.scene), a.out)
+    print(rep.message if hasattr(rep, "message") else rep)
+    return 0 if getattr(rep, "ok", True) else 1
+
+
+def _cmd_demo(a):
+    from pipelines.demo import demo
+    demo(a.scene, a.out, workers=a.workers, scheduler=a.scheduler)
+
+
+COMMANDS = {
+    "mesh": (_cmd_mesh, "surface -> region cut -> tetgen -> OUT/<scene>/mesh.{npz,vtu} + quality report", False),
+    "weights": (_cmd_weights, "Laplace-propagated skinning weights + bone pins -> OUT/<scene>/model.npz, .vtu, picture", False),
+    "dataset": (_cmd_dataset, "quasistatic training pairs -> OUT/<scene>/quasistatic.h5 (only stale samples recomputed)", True),
+    "dynamics": (_cmd_dynamics, "backward-Euler sequences with contact -> OUT/<scene>/dynamics.h5", True),
+    "validate": (_cmd_validate, "check the scene's datasets: schema, shapes, finiteness, convergence flags", False),
+    "demo": (_cmd_demo, "the main job end to end on a scene, reusing what is up to date", True),
+}
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="fleshforge", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True, metavar="STAGE")
+    for name, (fn, help_, workers) in COMMANDS.items():
+        sp = sub.add_parser(name, help=help_, description=help_)
+        _scene_args(sp, workers)
+        sp.set_defaults(fn=fn)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    try:
+        rc = args.fn(args)
+    except (SceneError, ValueError, FileNotFoundError, RuntimeError) as e:
+        print(f"fleshforge {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"fleshforge {args.command}: interrupted; completed samples are kept, run again to resume",
+              file=sys.stderr)
+        return 130
+    return int(rc or 0)

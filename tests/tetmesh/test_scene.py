@@ -1,0 +1,73 @@
+import pytest
+
+from tetmesh import scene
+from tetmesh.scene import SceneError
+
+
+@pytest.mark.parametrize("name", ["bar", "blob", "arm", "torso", "body"])
+def test_shipped_scenes_load(name):
+    s = scene.load(name)
+    assert s.name == name
+    assert s.material.mu > 0 and s.material.lam > s.material.mu  # nu=0.45: lam >> mu
+
+
+def test_lame_parameters_from_youngs_and_poisson():
+    m = scene.MaterialSpec(youngs=1.0, poisson=0.3)
+    assert m.mu == pytest.approx(0.38461538461538464)
+    assert m.lam == pytest.approx(0.5769230769230769)
+
+
+def test_unknown_key_is_named():
+    with pytest.raises(SceneError, match=r"mesh\.maxvolume"):
+        scene.parse({"name": "x", "mesh": {"maxvolume": 1.0}})
+
+
+def test_unknown_table_is_named():
+    with pytest.raises(SceneError, match="meshes"):
+        scene.parse({"name": "x", "meshes": {}})
+
+
+@pytest.mark.parametrize("table,key,value,needle", [
+    ("material", "youngs", -1.0, "youngs must be > 0"),
+    ("material", "poisson", 0.5, "poisson"),
+    ("material", "density", 0.0, "density"),
+    ("material", "youngs", "soft", "must be a number"),
+    ("dynamics", "fps", 0.0, "fps"),
+    ("mesh", "radius_edge", 0.9, "radius_edge"),
+    ("pins", "mode", "glue", "mode must be"),
+    ("character", "rig", "mixamo2", "rig must be"),
+    ("poses", "random", 2.5, "must be an integer"),
+])
+def test_bad_values_name_the_key(table, key, value, needle):
+    with pytest.raises(SceneError, match=needle):
+        scene.parse({"name": "x", table: {key: value}})
+
+
+def test_bad_contact_pair_shape():
+    with pytest.raises(SceneError, match="contact.pairs"):
+        scene.parse({"name": "x", "contact": {"pairs": [[["a"]]]}})
+
+
+def test_missing_scene_lists_shipped_ones():
+    with pytest.raises(SceneError, match="bar"):
+        scene.load("no_such_scene")
+
+
+def test_invalid_toml(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text("name = \n")
+    with pytest.raises(SceneError, match="not valid TOML"):
+        scene.load(p)
+
+
+def test_digest_tracks_material_only_when_asked():
+    a = scene.parse({"name": "x"})
+    b = scene.parse({"name": "x", "material": {"youngs": 4e4}})
+    assert a.digest() != b.digest()
+    assert a.digest("mesh") == b.digest("mesh")
+    assert a.digest("material") != b.digest("material")
+
+
+def test_bones_named_collects_every_table():
+    s = scene.load("arm")
+    assert {"upperarm_l", "spine_02", "lowerarm_l"} <= s.bones_named()
