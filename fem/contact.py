@@ -1,0 +1,495 @@
+"""Surface self-contact between named face groups.
+
+Two potentials share one :class:`ContactSurface` (a closed surface ``F`` plus
+the pairs of face groups that may touch, e.g. arm skin against torso skin):
+
+- :class:`BarrierContact` — IPC's log barrier (Li et al. 2020)
+  ``b(s) = -kappa (s - s_hat)^2 ln(s / s_hat)``, ``s`` the squared unsigned
+  point-triangle distance, ``s_hat = d_hat^2``, summed over every vertex of one
+  group against every triangle of the other (both ways) with ``s < s_hat``.
+  Exact gradient and PSD-projected Hessian; ``max_step`` is a conservative
+  additive CCD (Li et al. 2021) so a line search never crosses a surface. It
+  needs an intersection-free start.
+- :class:`PenetrationPenalty` — resolves a start that interpenetrates (a
+  skinned extreme pose does): a vertex of one group is *inside* the other part
+  when its closest point on the other group lies within ``depth``, the
+  vertex is behind it (angle-weighted pseudo-normal, Baerentzen & Aanaes 2005)
+  and the two surfaces face each other. Each such vertex, and each vertex
+  closer than ``offset`` on the outside, gets ``k/2 (offset - phi)^2`` in its
+  signed distance ``phi``: C1 across the surface, finite everywhere, pushing
+  out along the closest-point direction. Gauss-Newton Hessian
+  ``k grad(phi) grad(phi)^T`` (PSD by construction; the curvature term of
+  ``phi`` is dropped, which only slows Newton in this start-up phase).
+
+Candidates come from a k-d tree over triangle centres (``bench/contact_compare.py``
+measured it against python-fcl BVHs and ipctk's broad phases). Point-triangle
+pairs only: edge-edge crossings are not seen, the stated limitation against
+full IPC.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial import cKDTree
+
+from fem.distance import (PT, PE0, PP2, _EDGES, closest_point_weights, point_triangle_distance,
+                          point_triangle_distance_gradient, point_triangle_distance_hessian,
+                          point_triangle_distance_type, psd_projection)
+
+
+class ContactRegionError(ValueError):
+    """A contact region that cannot be used (empty, out of range)."""
+
+
+@dataclass(frozen=True)
+class ContactStats:
+    """Contact state of one configuration.
+
+    pairs : active barrier pairs (s < d_hat^2) or penalised vertices.
+    min_distance : smallest unsigned vertex-triangle distance between groups (inf if none near).
+    max_penetration : deepest vertex inside the other part (0 if none), metres.
+    penetrating : number of vertices inside the other part.
+    """
+    pairs: int
+    min_distance: float
+    max_penetration: float
+    penetrating: int
+
+
+@dataclass(frozen=True, eq=False)
+class Pairs:
+    """Vertex-triangle candidate pairs with their geometry at one configuration.
+
+    v : (P,) int vertex ids; f : (P,) int face ids into ``F``;
+    nodes : (P, 4) int (vertex, t0, t1, t2); kind : (P,) int region code;
+    s : (P,) float64 squared distances.
+    """
+    v: np.ndarray
+    f: np.ndarray
+    nodes: np.ndarray
+    kind: np.ndarray
+    s: np.ndarray
+
+
+def _face_normals(x, F):
+    n = np.cross(x[F[:, 1]] - x[F[:, 0]], x[F[:, 2]] - x[F[:, 0]])
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+
+
+class ContactSurface:
+    """A closed triangle surface and the face groups that may touch.
+
+    Parameters
+    ----------
+    F : (k, 3) int
+        Outward-oriented closed surface triangles indexing mesh nodes.
+    pairs : sequence of (faces_a, faces_b)
+        Each an array of face indices into ``F``; vertices of ``faces_a`` are
+        tested against triangles of ``faces_b`` and the other way round.
+
+    Raises
+    ------
+    ContactRegionError
+        no pairs, a group with no faces, or face indices outside ``[0, k)``.
+    """
+
+    def __init__(self, F: np.ndarray, pairs: Sequence[tuple[np.ndarray, np.ndarray]]):
+        F = np.ascontiguousarray(F, dtype=np.int64)
+        if F.ndim != 2 or F.shape[1] != 3 or len(F) == 0:
+            raise ContactRegionError(f"F must be a non-empty (k, 3) int array of surface triangles, got {F.shape}")
+        if len(pairs) == 0:
+            raise ContactRegionError("no contact pairs given: pass at least one (faces_a, faces_b) pair of face-index arrays")
+        directed = []
+        for i, (fa, fb) in enumerate(pairs):
+            groups = []
+            for name, g in (("first", fa), ("second", fb)):
+                g = np.unique(np.asarray(g, dtype=np.int64).ravel())
+                if g.size == 0:
+                    raise ContactRegionError(f"contact pair {i}: the {name} region names no surface faces; "
+                                             "check the bones/threshold that select it or drop the pair")
+                if g.min() < 0 or g.max() >= len(F):
+                    raise ContactRegionError(f"contact pair {i}: {name} region has face ids outside [0, {len(F)})")
+                groups.append(g)
+            fa, fb = groups
+            directed.append((np.unique(F[fa]), fb))
+            directed.append((np.unique(F[fb]), fa))
+        self.F = F
+        self.directed = tuple(directed)           # (vertex ids, face ids) tested one way
+        self.vertices = np.unique(np.concatenate([v for v, _ in directed]))
+        e = np.sort(F[:, _EDGES].reshape(-1, 2), axis=1)
+        _, self._edge_of, counts = np.unique(e, axis=0, return_inverse=True, return_counts=True)
+        self._edge_of = self._edge_of.reshape(-1, 3)   # (k, 3) edge id of face edge (t0t1, t1t2, t2t0)
+        self.closed = bool(np.all(counts == 2))
+
+    # ---------------------------------------------------------------- queries
+    def candidates(self, x: np.ndarray, radius: float) -> Pairs:
+        """Vertex-triangle pairs closer than ``radius`` (unsigned distance).
+
+        Parameters
+        ----------
+        x : (n, 3) float64 current node positions.
+        radius : float, metres.
+        """
+        vs, fs = [], []
+        for verts, faces in self.directed:
+            tri = x[self.F[faces]]
+            centre = tri.mean(axis=1)
+            reach = np.sqrt(((tri - centre[:, None]) ** 2).sum(2).max())
+            hits = cKDTree(centre).query_ball_point(x[verts], radius + reach)
+            lens = np.fromiter((len(h) for h in hits), dtype=np.int64, count=len(hits))
+            if lens.sum() == 0:
+                continue
+            vs.append(np.repeat(verts, lens))
+            fs.append(faces[np.concatenate([h for h in hits if h]).astype(np.int64)])
+        return self._pairs(x, vs, fs, radius)
+
+    def _pairs(self, x, vs, fs, radius):
+        if not vs:
+            z = np.zeros(0, dtype=np.int64)
+            return Pairs(z, z, np.zeros((0, 4), dtype=np.int64), z, np.zeros(0))
+        v, f = np.concatenate(vs), np.concatenate(fs)
+        keep = np.all(self.F[f] != v[:, None], axis=1)          # a vertex never contacts its own triangle
+        if len(self.directed) > 2:                              # groups of several pairs may overlap
+            vf = np.unique(np.stack([v[keep], f[keep]], 1), axis=0)
+            v, f = vf[:, 0], vf[:, 1]
+        else:
+            v, f = v[keep], f[keep]
+        p, t = x[v], x[self.F[f]]
+        kind = point_triangle_distance_type(p, t[:, 0], t[:, 1], t[:, 2])
+        s = point_triangle_distance(p, t[:, 0], t[:, 1], t[:, 2], kind)
+        near = np.nonzero(s < radius * radius)[0]
+        near = near[self._distinct_features(v[near], f[near], kind[near])]
+        v, f = v[near], f[near]
+        return Pairs(v, f, np.column_stack([v, self.F[f]]), kind[near], s[near])
+
+    def _distinct_features(self, v, f, kind):
+        """Indices keeping one pair per (vertex, closest feature): a vertex nearest
+        to a shared edge or corner is counted once, as IPC's collision set does."""
+        nv = self.F.max() + 1
+        feature = np.where(kind == PT, f,                                        # face id
+                  np.where(kind >= PE0, len(self.F) + self._edge_of[f, np.clip(kind - PE0, 0, 2)],
+                           len(self.F) + self._edge_of.max() + 1 + self.F[f, np.clip(kind, 0, 2)]))
+        _, first = np.unique(v * (len(self.F) + self._edge_of.max() + 1 + nv) + feature, return_index=True)
+        return np.sort(first)
+
+    def signed_distances(self, x: np.ndarray, depth: float):
+        """Per-vertex closest point on the other group and its signed distance.
+
+        Parameters
+        ----------
+        x : (n, 3) float64.
+        depth : float
+            Search radius: vertices farther than this from the other group are
+            ignored (a back side farther than ``depth`` is not "inside").
+
+        Returns
+        -------
+        pairs : Pairs, one per vertex (its closest triangle of the other group).
+        phi : (P,) float64 signed distance (< 0 inside), metres.
+        normal : (P, 3) float64 unit outward direction of the other part at the closest point.
+        """
+        c = self.candidates(x, depth)
+        if len(c.v) == 0:
+            return c, np.zeros(0), np.zeros((0, 3))
+        order = np.lexsort((c.s, c.v))
+        first = np.ones(len(order), dtype=bool)
+        first[1:] = c.v[order][1:] != c.v[order][:-1]
+        i = order[first]
+        c = Pairs(c.v[i], c.f[i], c.nodes[i], c.kind[i], c.s[i])
+        p, t = x[c.v], x[self.F[c.f]]
+        w = closest_point_weights(p, t[:, 0], t[:, 1], t[:, 2], c.kind)
+        r = p - np.einsum("pj,pjd->pd", w, t)
+        pseudo = self._pseudo_normal(x, c)
+        sign = np.where((r * pseudo).sum(1) < 0, -1.0, 1.0)
+        # surfaces that do not face each other (the same sheet continuing across
+        # the group border) are never "inside" each other.
+        facing = (self._vertex_normals(x)[c.v] * _face_normals(x, self.F[c.f])).sum(1) < 0
+        sign = np.where(facing, sign, 1.0)
+        dist = np.sqrt(c.s)
+        unit = np.where(dist[:, None] > 1e-12 * (1 + np.abs(p).max()), r / np.maximum(dist, 1e-300)[:, None], pseudo)
+        return c, sign * dist, sign[:, None] * unit
+
+    def _vertex_normals(self, x):
+        n = np.cross(x[self.F[:, 1]] - x[self.F[:, 0]], x[self.F[:, 2]] - x[self.F[:, 0]])
+        vn = np.zeros_like(x)
+        for j in range(3):
+            np.add.at(vn, self.F[:, j], n)
+        return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-300)
+
+    def _pseudo_normal(self, x, c: Pairs):
+        """Angle-weighted pseudo-normal of the closest feature (face, edge or vertex)."""
+        fn = _face_normals(x, self.F)
+        out = fn[c.f].copy()
+        pe = (c.kind >= PE0) & (c.kind < PT)
+        if pe.any():
+            eid = self._edge_of[c.f[pe], c.kind[pe] - PE0]
+            en = np.zeros((self._edge_of.max() + 1, 3))
+            np.add.at(en, self._edge_of.ravel(), np.repeat(fn, 3, axis=0))
+            out[pe] = en[eid]
+        pp = c.kind <= PP2
+        if pp.any():
+            t = x[self.F]
+            ang = np.empty((len(self.F), 3))
+            for j in range(3):
+                a, b = t[:, (j + 1) % 3] - t[:, j], t[:, (j + 2) % 3] - t[:, j]
+                cosang = (a * b).sum(1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-300)
+                ang[:, j] = np.arccos(np.clip(cosang, -1, 1))
+            vn = np.zeros_like(x)
+            for j in range(3):
+                np.add.at(vn, self.F[:, j], ang[:, j, None] * fn)
+            out[pp] = vn[self.F[c.f[pp], c.kind[pp]]]
+        return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-300)
+
+    def penetration(self, x: np.ndarray, depth: float) -> tuple[np.ndarray, np.ndarray]:
+        """Vertices inside the other part: ids (q,) and depths (q,) > 0, metres."""
+        c, phi, _ = self.signed_distances(x, depth)
+        inside = phi < 0
+        return c.v[inside], -phi[inside]
+
+    def max_step(self, x: np.ndarray, dx: np.ndarray, eta: float = 0.9, max_iters: int = 200) -> float:
+        """Largest fraction of ``dx`` keeping every vertex-triangle pair apart.
+
+        Additive CCD (Li et al. 2021, conservative rescaling ``eta``): each pair
+        advances by ``eta d / l_p`` (``l_p`` bounds its relative speed) until its
+        distance has shrunk to ``(1 - eta)`` of the start. Assumes ``x`` is
+        intersection-free for these pairs.
+
+        Parameters
+        ----------
+        x, dx : (n, 3) float64 positions and step.
+        """
+        p0, p1 = x, x + dx
+        vs, fs = [], []
+        for verts, faces in self.directed:
+            tri = np.concatenate([p0[self.F[faces]], p1[self.F[faces]]], axis=1)   # (k, 6, 3) swept corners
+            centre = tri.mean(axis=1)
+            reach = np.sqrt(((tri - centre[:, None]) ** 2).sum(2).max())
+            mid = 0.5 * (p0[verts] + p1[verts])
+            rad = 0.5 * np.linalg.norm(dx[verts], axis=1)
+            hits = cKDTree(centre).query_ball_point(mid, rad + reach)
+            lens = np.fromiter((len(h) for h in hits), dtype=np.int64, count=len(hits))
+            if lens.sum():
+                vs.append(np.repeat(verts, lens))
+                fs.append(faces[np.concatenate([h for h in hits if h]).astype(np.int64)])
+        if not vs:
+            return 1.0
+        v, f = np.concatenate(vs), np.concatenate(fs)
+        keep = np.all(self.F[f] != v[:, None], axis=1)
+        nodes = np.column_stack([v[keep], self.F[f[keep]]])
+        return additive_ccd(x[nodes], dx[nodes], eta, max_iters)
+
+
+def additive_ccd(x: np.ndarray, dx: np.ndarray, eta: float = 0.9, max_iters: int = 200) -> float:
+    """Conservative time of impact of point-triangle pairs moving linearly.
+
+    Parameters
+    ----------
+    x, dx : (P, 4, 3) float64 (point, t0, t1, t2) positions and displacements.
+
+    Returns
+    -------
+    float in [0, 1]: every pair stays at distance >= (1 - eta) x its start distance
+    for steps up to it (1 when no pair comes that close).
+    """
+    if len(x) == 0:
+        return 1.0
+    dx = dx - dx.mean(axis=1, keepdims=True)                 # relative motion only
+    lp = np.linalg.norm(dx[:, 0], axis=1) + np.linalg.norm(dx[:, 1:], axis=2).max(1)
+    moving = lp > 0
+    x, dx, lp = x[moving], dx[moving], lp[moving]
+    d = np.sqrt(point_triangle_distance(x[:, 0], x[:, 1], x[:, 2], x[:, 3]))
+    if np.any(d <= 0):
+        return 0.0
+    gap = (1 - eta) * d
+    toi = np.zeros(len(x))
+    result = 1.0
+    active = np.arange(len(x))
+    for _ in range(max_iters):
+        if active.size == 0:
+            return result
+        tl = eta * d[active] / lp[active]
+        x[active] += tl[:, None, None] * dx[active]
+        xa = x[active]
+        d[active] = np.sqrt(point_triangle_distance(xa[:, 0], xa[:, 1], xa[:, 2], xa[:, 3]))
+        hit = (toi[active] > 0) & (d[active] < gap[active])
+        result = min(result, toi[active][hit].min(initial=1.0))
+        toi[active] += np.where(hit, 0.0, tl)
+        done = hit | (toi[active] >= result)
+        active = active[~done]
+    return float(min(result, toi[active].min(initial=1.0)))
+
+
+# ---------------------------------------------------------------- assembly
+def _scatter_gradient(nodes, g, n):
+    dof = (3 * nodes[:, :, None] + np.arange(3)).reshape(len(nodes), 3 * nodes.shape[1])
+    out = np.zeros(3 * n)
+    np.add.at(out, dof.ravel(), g.ravel())
+    return out
+
+
+def _scatter_hessian(nodes, H, n):
+    dof = (3 * nodes[:, :, None] + np.arange(3)).reshape(len(nodes), 3 * nodes.shape[1])
+    k = dof.shape[1]
+    rows = np.repeat(dof, k, axis=1).ravel()
+    cols = np.tile(dof, (1, k)).ravel()
+    return sp.csr_matrix((H.ravel(), (rows, cols)), shape=(3 * n, 3 * n))
+
+
+class _Cached:
+    """Recompute pair data only when x changes (energy, gradient, hessian share it)."""
+
+    def __init__(self):
+        self._key = None
+        self._val = None
+
+    def get(self, x, make):
+        if self._key is None or self._key.shape != x.shape or not np.array_equal(self._key, x):
+            self._key, self._val = x.copy(), make(x)
+        return self._val
+
+
+class BarrierContact:
+    """IPC log-barrier contact potential on a :class:`ContactSurface`.
+
+    Parameters
+    ----------
+    surface : ContactSurface
+    dhat : float
+        Activation distance d_hat, metres (> 0).
+    stiffness : float
+        Barrier stiffness kappa, J / m^4 (the barrier acts on squared distances).
+    project : bool
+        PSD-project each pair's 12x12 Hessian (Newton needs it; False gives the
+        exact Hessian, for derivative checks).
+
+    Notes
+    -----
+    x is (3n,) node-major. ``energy`` is ``inf`` when a pair touches (s <= 0):
+    a line search then backs off.
+    """
+
+    def __init__(self, surface: ContactSurface, dhat: float, stiffness: float, project: bool = True):
+        if not (np.isfinite(dhat) and dhat > 0):
+            raise ValueError(f"dhat must be a finite distance > 0 (e.g. 1 % of the mean edge length), got {dhat}")
+        if not (np.isfinite(stiffness) and stiffness > 0):
+            raise ValueError(f"barrier stiffness must be finite and > 0, got {stiffness}")
+        self.surface, self.dhat, self.kappa, self.project = surface, float(dhat), float(stiffness), project
+        self._cache = _Cached()
+
+    def _pairs(self, x):
+        return self._cache.get(x, lambda x: self.surface.candidates(x.reshape(-1, 3), self.dhat))
+
+    def _b(self, s):
+        sh = self.dhat ** 2
+        return -self.kappa * (s - sh) ** 2 * np.log(s / sh)
+
+    def _db(self, s):
+        sh = self.dhat ** 2
+        return -self.kappa * (s - sh) * (2 * np.log(s / sh) - sh / s + 1)
+
+    def _d2b(self, s):
+        sh = self.dhat ** 2
+        return -self.kappa * (2 * np.log(s / sh) + (s - sh) * (s + sh) / s ** 2 + 2 * (s - sh) / s)
+
+    def energy(self, x) -> float:
+        c = self._pairs(np.asarray(x, dtype=np.float64))
+        if np.any(c.s <= 0):
+            return np.inf
+        return float(self._b(c.s).sum())
+
+    def gradient(self, x) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)
+        c = self._pairs(x)
+        X = x.reshape(-1, 3)
+        p, t = X[c.nodes[:, 0]], X[c.nodes[:, 1:]]
+        g = point_triangle_distance_gradient(p, t[:, 0], t[:, 1], t[:, 2], c.kind)
+        return _scatter_gradient(c.nodes, self._db(c.s)[:, None] * g, len(X))
+
+    def hessian(self, x) -> sp.csr_matrix:
+        x = np.asarray(x, dtype=np.float64)
+        c = self._pairs(x)
+        X = x.reshape(-1, 3)
+        p, t = X[c.nodes[:, 0]], X[c.nodes[:, 1:]]
+        g = point_triangle_distance_gradient(p, t[:, 0], t[:, 1], t[:, 2], c.kind)
+        H = point_triangle_distance_hessian(p, t[:, 0], t[:, 1], t[:, 2], c.kind)
+        H = self._d2b(c.s)[:, None, None] * g[:, :, None] * g[:, None, :] + self._db(c.s)[:, None, None] * H
+        return _scatter_hessian(c.nodes, psd_projection(H) if self.project else H, len(X))
+
+    def max_step(self, x, dx) -> float:
+        return self.surface.max_step(np.asarray(x, float).reshape(-1, 3), np.asarray(dx, float).reshape(-1, 3))
+
+    def forces(self, x) -> np.ndarray:
+        """(n, 3) contact forces -grad E on the nodes, newtons."""
+        return -self.gradient(x).reshape(-1, 3)
+
+    def stats(self, x, depth: float | None = None) -> ContactStats:
+        """Active pairs, closest distance and penetration (searched within ``depth``, default 10 d_hat)."""
+        X = np.asarray(x, dtype=np.float64).reshape(-1, 3)
+        c = self._pairs(np.asarray(x, dtype=np.float64))
+        v, dep = self.surface.penetration(X, 10 * self.dhat if depth is None else depth)
+        return ContactStats(int(len(c.s)), float(np.sqrt(c.s.min())) if len(c.s) else np.inf,
+                            float(dep.max(initial=0.0)), int(len(v)))
+
+
+class PenetrationPenalty:
+    """Signed-distance penalty that pushes interpenetrating vertices out.
+
+    Parameters
+    ----------
+    surface : ContactSurface
+    stiffness : float
+        k, N/m per vertex.
+    depth : float
+        How deep below the other group a vertex still counts as inside, metres.
+    offset : float
+        Target separation: vertices with signed distance below it are pushed
+        (use the barrier's d_hat so the barrier takes over smoothly).
+    """
+
+    def __init__(self, surface: ContactSurface, stiffness: float, depth: float, offset: float = 0.0):
+        for name, val in (("stiffness", stiffness), ("depth", depth)):
+            if not (np.isfinite(val) and val > 0):
+                raise ValueError(f"penalty {name} must be finite and > 0, got {val}")
+        if not (np.isfinite(offset) and 0 <= offset < depth):
+            raise ValueError(f"penalty offset must be in [0, depth), got {offset} (depth {depth})")
+        self.surface, self.k, self.depth, self.offset = surface, float(stiffness), float(depth), float(offset)
+        self._cache = _Cached()
+
+    def _state(self, x):
+        def make(x):
+            X = x.reshape(-1, 3)
+            c, phi, u = self.surface.signed_distances(X, self.depth)
+            act = phi < self.offset
+            w = closest_point_weights(X[c.v[act]], *X[self.surface.F[c.f[act]]].transpose(1, 0, 2), c.kind[act])
+            return c.nodes[act], phi[act], u[act], w
+        return self._cache.get(x, make)
+
+    def _grad_phi(self, u, w):
+        a = np.concatenate([np.ones((len(w), 1)), -w], axis=1)
+        return (a[:, :, None] * u[:, None, :]).reshape(len(w), 12)     # d phi / d(p, t0, t1, t2)
+
+    def energy(self, x) -> float:
+        _, phi, _, _ = self._state(np.asarray(x, dtype=np.float64))
+        return float(0.5 * self.k * ((self.offset - phi) ** 2).sum())
+
+    def gradient(self, x) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)
+        nodes, phi, u, w = self._state(x)
+        g = -self.k * (self.offset - phi)[:, None] * self._grad_phi(u, w)
+        return _scatter_gradient(nodes, g, len(x) // 3)
+
+    def hessian(self, x) -> sp.csr_matrix:
+        x = np.asarray(x, dtype=np.float64)
+        nodes, _, u, w = self._state(x)
+        g = self._grad_phi(u, w)
+        return _scatter_hessian(nodes, self.k * g[:, :, None] * g[:, None, :], len(x) // 3)
+
+    def stats(self, x) -> ContactStats:
+        X = np.asarray(x, dtype=np.float64).reshape(-1, 3)
+        c, phi, _ = self.surface.signed_distances(X, self.depth)
+        inside = phi < 0
+        return ContactStats(int((phi < self.offset).sum()), float(np.abs(phi).min(initial=np.inf)),
+                            float(-phi[inside].min(initial=0.0)) if inside.any() else 0.0, int(inside.sum()))

@@ -1,0 +1,215 @@
+"""Self-contact: barrier derivatives, IPC Toolkit agreement, CCD, penetration detection and resolution."""
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from fem.contact import (BarrierContact, ContactRegionError, ContactSurface, PenetrationPenalty,
+                         additive_ccd)
+
+TRI = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+# (foot point on TRI, direction inside that feature's Voronoi region), per region code
+REGIONS = {0: ([0, 0, 0], [-0.6, -0.4, 0.7]), 1: ([1, 0, 0], [0.7, -0.2, 0.5]), 2: ([0, 1, 0], [-0.2, 0.7, 0.5]),
+           3: ([0.5, 0, 0], [0, -0.6, 0.5]), 4: ([0.5, 0.5, 0], [0.5, 0.5, 0.4]), 5: ([0, 0.5, 0], [-0.6, 0, 0.5]),
+           6: ([0.25, 0.3, 0], [0, 0, 1])}
+DHAT = 0.05
+
+
+def _pair_scene(region, dist, seed=0):
+    """Triangle B = TRI and triangle A whose tip is `dist` from B in `region`; randomly rotated."""
+    foot, d = (np.array(v, float) for v in REGIONS[region])
+    p = foot + dist * d / np.linalg.norm(d)
+    A = np.array([p, p + [0.2, 0.0, 1.0], p + [0.0, 0.2, 1.0]])
+    q, _ = np.linalg.qr(np.random.default_rng(seed + region).normal(size=(3, 3)))
+    X = np.vstack([TRI, A]) @ q.T
+    F = np.array([[0, 1, 2], [3, 4, 5]])
+    return X, ContactSurface(F, [(np.array([1]), np.array([0]))])
+
+
+def _cube(origin, size):
+    V = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float)
+    F = np.array([[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4],
+                  [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]])
+    return V * size + origin, F
+
+
+def _two_cubes(gap):
+    """Unit cube and a 0.5 cube above it with its bottom `gap` over the top (negative = inside)."""
+    V1, F1 = _cube(np.zeros(3), 1.0)
+    V2, F2 = _cube(np.array([0.2, 0.3, 1.0 + gap]), 0.5)
+    F = np.vstack([F1, F2 + 8])
+    return np.vstack([V1, V2]), ContactSurface(F, [(np.arange(12), np.arange(12, 24))])
+
+
+@pytest.mark.parametrize("region", range(7))
+@pytest.mark.parametrize("frac", [0.9, 0.5, 1e-3])
+def test_barrier_derivatives_match_finite_differences(region, frac):
+    X, S = _pair_scene(region, frac * DHAT)
+    B = BarrierContact(S, DHAT, 1e4, project=False)
+    x = X.ravel()
+    g = B.gradient(x)
+    H = B.hessian(x).toarray()
+    assert B.stats(x).pairs >= 1
+    assert np.linalg.norm(g) > 1e-8 and np.linalg.norm(H) > 1e-8
+    eps = 1e-5 * frac * DHAT
+    fd_g = np.array([(B.energy(x + eps * e) - B.energy(x - eps * e)) / (2 * eps) for e in np.eye(len(x))])
+    fd_H = np.array([(B.gradient(x + eps * e) - B.gradient(x - eps * e)) / (2 * eps) for e in np.eye(len(x))])
+    np.testing.assert_allclose(g, fd_g, rtol=1e-5, atol=1e-6 * np.abs(g).max())
+    np.testing.assert_allclose(H, fd_H, rtol=1e-4, atol=1e-5 * np.abs(H).max())
+
+
+@pytest.mark.parametrize("region", range(7))
+def test_projected_hessian_is_psd_and_symmetric(region):
+    X, S = _pair_scene(region, 0.3 * DHAT)
+    H = BarrierContact(S, DHAT, 1e4).hessian(X.ravel()).toarray()
+    np.testing.assert_allclose(H, H.T, atol=1e-9 * np.abs(H).max())
+    assert np.linalg.eigvalsh(H).min() > -1e-9 * np.abs(H).max()
+
+
+@pytest.mark.parametrize("region", range(7))
+def test_barrier_matches_ipc_toolkit(region):
+    """Same barrier per primitive pair as ipctk. ipctk weights a vertex-vertex or
+    edge-vertex collision by the number of point-triangle/edge-edge pairs that
+    reduce to it (``weight``), we count one pair per (vertex, feature) and
+    direction: compare per-pair values."""
+    import ipctk
+    X, S = _pair_scene(region, 0.4 * DHAT)
+    kappa = 1e3
+    mine = BarrierContact(S, DHAT, kappa, project=False)
+    mesh = ipctk.CollisionMesh(X, ipctk.edges(S.F.astype(np.int32)), S.F.astype(np.int32))
+    col = ipctk.NormalCollisions()
+    col.build(mesh, X, DHAT)
+    assert len(col) == 1 and len(col.ee_collisions) == 0     # one point-feature contact, nothing else
+    weight = col[0].weight
+    assert weight == {0: 6, 1: 6, 2: 6, 3: 3, 4: 3, 5: 3, 6: 1}[region]
+    ref = ipctk.BarrierPotential(DHAT, kappa)
+    x = X.ravel()
+    scale = mine.stats(x).pairs / weight
+    assert mine.energy(x) == pytest.approx(scale * ref(col, mesh, X), rel=1e-10)
+    np.testing.assert_allclose(mine.gradient(x), scale * ref.gradient(col, mesh, X), rtol=1e-9, atol=1e-12)
+    H_ref = ref.hessian(col, mesh, X, project_hessian_to_psd=ipctk.PSDProjectionMethod.NONE).toarray()
+    H = mine.hessian(x).toarray()
+    np.testing.assert_allclose(H, scale * H_ref, rtol=1e-8, atol=1e-8 * np.abs(H).max())
+
+
+def test_barrier_is_zero_beyond_dhat_and_infinite_at_contact():
+    X, S = _two_cubes(0.2)
+    B = BarrierContact(S, 0.1, 1e3)
+    assert B.energy(X.ravel()) == 0.0 and not np.any(B.gradient(X.ravel()))
+    X, S = _two_cubes(0.05)
+    B = BarrierContact(S, 0.1, 1e3)
+    assert B.energy(X.ravel()) > 0 and B.stats(X.ravel()).pairs >= 4
+    assert B.energy(_two_cubes(0.0)[0].ravel()) == np.inf
+
+
+def test_ccd_step_is_conservative_and_close_to_the_time_of_impact():
+    X, S = _two_cubes(0.05)
+    dx = np.zeros_like(X)
+    dx[8:, 2] = -0.2                                    # impact at 0.25 of the step
+    alpha = S.max_step(X, dx)
+    assert 0.8 * 0.25 <= alpha < 0.25
+    assert np.sqrt(S.candidates(X + alpha * dx, 0.1).s.min()) > 0
+    dx[8:, 0] = 3.0                                    # slides off sideways: never meets the top face... but
+    assert S.max_step(X, dx) < 1.0                      # ...crosses the big cube's side face region on the way
+    assert S.max_step(X, -dx) == 1.0                   # moving away: full step
+
+
+def test_additive_ccd_on_a_point_through_a_triangle():
+    x = np.array([[[0.2, 0.2, 1.0], [0, 0, 0], [1, 0, 0], [0, 1, 0]]], float)
+    dx = np.zeros_like(x)
+    dx[0, 0, 2] = -4.0                                  # crosses the plane at t = 0.25
+    t = additive_ccd(x.copy(), dx)
+    assert 0.2 <= t < 0.25
+
+
+def test_penetration_depths_and_facing_filter():
+    X, S = _two_cubes(-0.05)
+    v, depth = S.penetration(X, 0.3)
+    assert sorted(v) == [8, 9, 10, 11]
+    np.testing.assert_allclose(depth, 0.05, rtol=1e-12)
+    # a flat sheet split into two groups continues across the border: never "inside"
+    V = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [0, 1, 0], [1, 1, 0], [2, 1, 0]], float)
+    F = np.array([[0, 1, 4], [0, 4, 3], [1, 2, 5], [1, 5, 4]])
+    V[2, 2] = V[5, 2] = -0.05                           # bent slightly: the far edge dips below group A's plane
+    sheet = ContactSurface(F, [(np.array([0, 1]), np.array([2, 3]))])
+    assert len(sheet.penetration(V, 0.5)[0]) == 0
+
+
+@pytest.mark.parametrize("gap", [-0.05, -0.01, 0.004])
+def test_penalty_gradient_matches_finite_differences(gap):
+    X, S = _two_cubes(gap)
+    X = X + np.random.default_rng(1).normal(scale=1e-3, size=X.shape)   # no ties between triangles
+    P = PenetrationPenalty(S, 1e3, depth=0.3, offset=0.01)
+    x = X.ravel()
+    g = P.gradient(x)
+    assert np.linalg.norm(g) > 1e-8
+    eps = 1e-7
+    fd = np.array([(P.energy(x + eps * e) - P.energy(x - eps * e)) / (2 * eps) for e in np.eye(len(x))])
+    np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-6 * np.abs(g).max())
+    H = P.hessian(x).toarray()
+    assert np.linalg.eigvalsh(H).min() > -1e-9 * np.abs(H).max()
+
+
+def test_empty_region_is_an_error_naming_the_fix():
+    F = np.array([[0, 1, 2], [1, 2, 3]])
+    with pytest.raises(ContactRegionError, match="names no surface faces"):
+        ContactSurface(F, [(np.array([0]), np.array([], dtype=int))])
+    with pytest.raises(ContactRegionError, match="at least one"):
+        ContactSurface(F, [])
+    with pytest.raises(ContactRegionError, match="outside"):
+        ContactSurface(F, [(np.array([0]), np.array([5]))])
+    S = ContactSurface(F, [(np.array([0]), np.array([1]))])
+    with pytest.raises(ValueError, match="dhat"):
+        BarrierContact(S, 0.0, 1.0)
+
+
+class _Springs:
+    """Test fixture: k/2 |x - target|^2 on every node (a stand-in for elasticity)."""
+
+    def __init__(self, target, k):
+        self.t, self.k = target.ravel(), k
+
+    def energy(self, x):
+        return 0.5 * self.k * ((x - self.t) ** 2).sum()
+
+    def gradient(self, x):
+        return self.k * (x - self.t)
+
+    def hessian(self, x):
+        return sp.identity(len(x), format="csr") * self.k
+
+
+def _test_newton(pots, x, free, iters=60):
+    """Projected Newton with backtracking and CCD cap (test fixture only; fem.newton is the real one)."""
+    E = lambda y: sum(p.energy(y) for p in pots)
+    for _ in range(iters):
+        g = sum(p.gradient(x) for p in pots)[free]
+        if np.linalg.norm(g) < 1e-10:
+            break
+        H = sum(p.hessian(x) for p in pots)[free][:, free]
+        d = np.zeros_like(x)
+        d[free] = -spla.spsolve(H.tocsc(), g)
+        a = min([1.0] + [p.max_step(x, d) for p in pots if hasattr(p, "max_step")])
+        e0 = E(x)
+        while E(x + a * d) > e0 and a > 1e-12:
+            a *= 0.5
+        x = x + a * d
+    return x
+
+
+def test_interpenetrating_start_is_resolved_then_barrier_keeps_it_apart():
+    X, S = _two_cubes(-0.05)                            # small cube sunk 5 cm into the big one
+    free = np.zeros(X.size, bool)
+    free[24:] = True                                    # big cube fixed
+    springs = _Springs(X, 10.0)                         # pulls the small cube back into the overlap
+    assert S.penetration(X, 0.3)[1].max() == pytest.approx(0.05)
+    pen = PenetrationPenalty(S, 1e4, depth=0.3, offset=0.01)
+    x = _test_newton([springs, pen], X.ravel().copy(), free)
+    assert len(S.penetration(x.reshape(-1, 3), 0.3)[0]) == 0
+    B = BarrierContact(S, 0.01, 1e6)
+    x = _test_newton([springs, B], x, free)
+    st = B.stats(x, depth=0.3)
+    assert st.penetrating == 0 and 0 < st.min_distance < 0.01 and st.pairs >= 4
+    # force balance: the barrier holds the springs' pull (0.05 + gap) * k per vertex
+    f = B.forces(x).reshape(-1, 3)[8:12, 2]
+    np.testing.assert_allclose(f, 10.0 * (x.reshape(-1, 3)[8:12, 2] - X[8:12, 2]), rtol=1e-6)
