@@ -18,7 +18,6 @@ help:  ## list targets
 
 install:  ## Debian tetgen + the Python package and its dependencies
 	command -v tetgen >/dev/null || { $(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq tetgen; }
-	$(PY) -m pip install -q --upgrade pip
 	# torch first, pinned: 2.13.0 is the CPU wheel on disk; anny only for its CC0 data (its torch code is never imported)
 	$(PY) -m pip install -q torch==2.13.0
 	$(PY) -m pip install -q --no-deps anny==0.6.2
