@@ -1,0 +1,177 @@
+"""Linear blend and dual-quaternion skinning, vectorised over vertices and poses.
+
+``W (n, b)`` are skinning weights (dense or scipy sparse, rows summing to 1);
+``G (P, b, 4, 4)`` the bone transforms of ``rig.forward_kinematics``.
+LBS blends the matrices (x_skin = Σ_j w_j G_j x, the paper's skinned
+positions); DQS (Kavan et al. 2007) blends unit dual quaternions instead, which
+keeps a twisted joint from collapsing ("candy wrapper").
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+
+def _checked(W, G, V=None):
+    G = np.asarray(G, dtype=np.float64)
+    if G.ndim != 4 or G.shape[2:] != (4, 4):
+        raise ValueError(f"G must be (P, b, 4, 4) bone transforms, got {G.shape} "
+                         "(a single pose: pass G[None])")
+    b = G.shape[1]
+    if W.ndim != 2 or W.shape[1] != b:
+        raise ValueError(f"W must be (n, {b}) weights matching G's {b} bones, got {W.shape}")
+    if V is not None:
+        V = np.asarray(V, dtype=np.float64)
+        if V.shape != (W.shape[0], 3):
+            raise ValueError(f"V must be (n, 3) = ({W.shape[0]}, 3) to match W, got {V.shape}")
+    return W, G, V
+
+
+def _weights(W):
+    return W.tocsr() if sp.issparse(W) else np.asarray(W, dtype=np.float64)
+
+
+def lbs_transforms(W, G) -> np.ndarray:
+    """Per-vertex blended affine maps.
+
+    Parameters
+    ----------
+    W : (n, b) float64 dense or scipy sparse weights.
+    G : (P, b, 4, 4) float64 bone transforms.
+
+    Returns
+    -------
+    A : (P, n, 3, 4) float64, ``A_i = Σ_j W_ij G_j[:3, :]``; a world
+        displacement maps to the skinning frame by ``A[:3, :3]⁻¹ d``.
+    """
+    W, G, _ = _checked(_weights(W), G)
+    P, b = G.shape[:2]
+    # (b, P*12): one (sparse) matrix product covers every pose at once.
+    Gb = np.ascontiguousarray(G[:, :, :3, :].transpose(1, 0, 2, 3)).reshape(b, P * 12)
+    A = np.asarray(W @ Gb)
+    return A.reshape(-1, P, 3, 4).transpose(1, 0, 2, 3)
+
+
+def lbs(V, W, G) -> np.ndarray:
+    """Linear blend skinning.
+
+    Parameters
+    ----------
+    V : (n, 3) float64 rest positions.
+    W : (n, b) float64 dense or scipy sparse weights.
+    G : (P, b, 4, 4) float64 bone transforms.
+
+    Returns
+    -------
+    (P, n, 3) float64 skinned positions.
+    """
+    W, G, V = _checked(_weights(W), G, V)
+    A = lbs_transforms(W, G)
+    return np.einsum("pnij,nj->pni", A[..., :3], V) + A[..., 3]
+
+
+def _quat_mul(a, b):
+    """Hamilton product of (…, 4) quaternions stored (w, x, y, z)."""
+    aw, av = a[..., :1], a[..., 1:]
+    bw, bv = b[..., :1], b[..., 1:]
+    return np.concatenate([aw * bw - np.sum(av * bv, -1, keepdims=True),
+                           aw * bv + bw * av + np.cross(av, bv)], axis=-1)
+
+
+def rotation_quaternions(R) -> np.ndarray:
+    """(…, 4) unit quaternions (w, x, y, z) of (…, 3, 3) rotations (Shepperd's method)."""
+    R = np.asarray(R, float)
+    tr = np.trace(R, axis1=-2, axis2=-1)
+    d = np.stack([tr, R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]], axis=-1)
+    k = np.argmax(d, axis=-1)
+    # Four candidate formulas; each is well conditioned when its pivot is largest.
+    r = {n: R[..., i, j] for n, (i, j) in
+         {"xx": (0, 0), "yy": (1, 1), "zz": (2, 2), "xy": (0, 1), "yx": (1, 0), "xz": (0, 2),
+          "zx": (2, 0), "yz": (1, 2), "zy": (2, 1)}.items()}
+    c0 = np.stack([1 + tr, r["zy"] - r["yz"], r["xz"] - r["zx"], r["yx"] - r["xy"]], -1)
+    c1 = np.stack([r["zy"] - r["yz"], 1 + r["xx"] - r["yy"] - r["zz"], r["xy"] + r["yx"], r["xz"] + r["zx"]], -1)
+    c2 = np.stack([r["xz"] - r["zx"], r["xy"] + r["yx"], 1 - r["xx"] + r["yy"] - r["zz"], r["yz"] + r["zy"]], -1)
+    c3 = np.stack([r["yx"] - r["xy"], r["xz"] + r["zx"], r["yz"] + r["zy"], 1 - r["xx"] - r["yy"] + r["zz"]], -1)
+    q = np.choose(k[..., None], [c0, c1, c2, c3])
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    return q * np.where(q[..., :1] < 0, -1.0, 1.0)
+
+
+def dual_quaternions(G, atol: float = 1e-6) -> np.ndarray:
+    """(…, 8) unit dual quaternions (real w,x,y,z | dual w,x,y,z) of rigid (…, 4, 4) maps.
+
+    Raises ValueError when a transform is not a rotation plus translation
+    (DQS cannot represent scale or shear).
+    """
+    G = np.asarray(G, float)
+    R, t = G[..., :3, :3], G[..., :3, 3]
+    err = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max(initial=0.0)
+    if err > atol or np.any(np.linalg.det(R) <= 0):
+        raise ValueError(f"dual-quaternion skinning needs rigid transforms (R orthonormal, det +1); "
+                         f"max |RᵀR − I| = {err:.2e}: use lbs for scaled or sheared bones")
+    qr = rotation_quaternions(R)
+    tq = np.concatenate([np.zeros(t.shape[:-1] + (1,)), t], axis=-1)
+    qd = 0.5 * _quat_mul(tq, qr)
+    return np.concatenate([qr, qd], axis=-1)
+
+
+def sparse_influences(W) -> tuple[np.ndarray, np.ndarray]:
+    """Padded per-vertex influences ``(bones (n, K) int64, weights (n, K) float64)``.
+
+    K is the largest number of nonzero weights of any vertex; padding entries
+    have weight 0 and bone 0. Columns are sorted by decreasing weight, so
+    column 0 is each vertex's dominant bone.
+    """
+    Wc = sp.csr_matrix(W)
+    Wc.eliminate_zeros()
+    n = Wc.shape[0]
+    counts = np.diff(Wc.indptr)
+    K = max(int(counts.max(initial=0)), 1)
+    rows = np.repeat(np.arange(n), counts)
+    slot = np.arange(Wc.nnz) - np.repeat(Wc.indptr[:-1], counts)
+    bones = np.zeros((n, K), dtype=np.int64)
+    weights = np.zeros((n, K))
+    bones[rows, slot] = Wc.indices
+    weights[rows, slot] = Wc.data
+    order = np.argsort(-weights, axis=1, kind="stable")
+    return np.take_along_axis(bones, order, 1), np.take_along_axis(weights, order, 1)
+
+
+def dqs(V, W, G, max_block: int = 2 ** 22) -> np.ndarray:
+    """Dual-quaternion skinning (Kavan, Collins, Žára, O'Sullivan 2007).
+
+    Each vertex blends its bones' unit dual quaternions, after flipping those
+    on the opposite hemisphere of its dominant bone's (antipodality: q and −q
+    are the same rotation, but blend differently), normalises by the real
+    part's norm and applies the result (their Algorithm 1).
+
+    Parameters
+    ----------
+    V : (n, 3) float64 rest positions.
+    W : (n, b) float64 dense or scipy sparse weights.
+    G : (P, b, 4, 4) float64 rigid bone transforms.
+    max_block : bound on P·n·K per block (memory), poses are processed in blocks.
+
+    Returns
+    -------
+    (P, n, 3) float64 skinned positions.
+    """
+    W, G, V = _checked(_weights(W), G, V)
+    bones, w = sparse_influences(W)
+    dq = dual_quaternions(G)                       # (P, b, 8)
+    P = G.shape[0]
+    n, K = bones.shape
+    step = max(1, max_block // max(n * K, 1))
+    out = np.empty((P, n, 3))
+    for p0 in range(0, P, step):                   # memory blocks only; each is vectorised
+        q = dq[p0:p0 + step][:, bones]             # (p, n, K, 8)
+        sign = np.where(np.sum(q[..., :4] * q[:, :, :1, :4], -1) < 0, -1.0, 1.0)
+        blend = np.einsum("pnk,pnkc->pnc", sign * w[None], q)
+        norm = np.linalg.norm(blend[..., :4], axis=-1, keepdims=True)
+        blend /= norm
+        w0, r0 = blend[..., :1], blend[..., 1:4]
+        we, re = blend[..., 4:5], blend[..., 5:8]
+        v = V[None]
+        out[p0:p0 + step] = (v + 2.0 * np.cross(r0, np.cross(r0, v) + w0 * v)
+                             + 2.0 * (w0 * re - we * r0 + np.cross(r0, re)))
+    return out
