@@ -1,0 +1,107 @@
+import numpy as np
+import pytest
+import trimesh
+
+from tetmesh.mesh import TetMesh
+from tetmesh.tetgen import TetgenSettings, tetrahedralize
+from tetmesh.weights import harmonic_extension, laplacian, propagate_weights
+
+# the 6 tets of the Kuhn (Freudenthal) split of a unit cube, all positively oriented
+KUHN = np.array([[0, 1, 3, 7], [0, 1, 5, 7], [0, 2, 3, 7], [0, 2, 6, 7], [0, 4, 5, 7], [0, 4, 6, 7]])
+
+
+def cube_mesh(n: int) -> TetMesh:
+    """Structured tet mesh of [0, 1]^3 with n^3 cubes, boundary nodes first."""
+    g = np.linspace(0.0, 1.0, n + 1)
+    X = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    i, j, k = np.meshgrid(np.arange(n), np.arange(n), np.arange(n), indexing="ij")
+    base = (i * (n + 1) + j) * (n + 1) + k
+    corner = np.array([0, 1, n + 1, n + 2, (n + 1) ** 2, (n + 1) ** 2 + 1,
+                       (n + 1) ** 2 + n + 1, (n + 1) ** 2 + n + 2])  # bit order (x, y, z) -> (4, 2, 1)
+    T = (base.reshape(-1, 1, 1) + corner[KUHN][None]).reshape(-1, 4)
+    vol = np.linalg.det(X[T[:, 1:]] - X[T[:, :1]])
+    T[vol < 0] = T[vol < 0][:, [0, 2, 1, 3]]
+    on_b = np.any((X == 0) | (X == 1), axis=1)
+    order = np.r_[np.flatnonzero(on_b), np.flatnonzero(~on_b)]
+    inv = np.empty_like(order)
+    inv[order] = np.arange(len(order))
+    return TetMesh(X[order], inv[T], np.zeros((0, 3), int), int(on_b.sum()))
+
+
+@pytest.fixture(scope="module")
+def ball():
+    s = trimesh.creation.icosphere(subdivisions=2)
+    return tetrahedralize(s.vertices, s.faces, TetgenSettings(max_volume=0.005, check_intersections=False))
+
+
+def test_laplacian_properties(ball):
+    K = laplacian(ball)
+    assert abs(K - K.T).max() < 1e-12
+    np.testing.assert_allclose(K @ np.ones(ball.n_nodes), 0, atol=1e-12)
+    # linear functions are discretely harmonic at interior nodes
+    r = K @ (ball.X @ [1.0, -2.0, 0.5])
+    assert np.abs(r[ball.n_surface:]).max() < 1e-12 and np.abs(r[:ball.n_surface]).max() > 1e-3
+
+
+def test_linear_weights_reproduced_exactly(ball):
+    a = 0.5 + 0.4 * (ball.X[:, 0] - 0.3 * ball.X[:, 2])          # in [0, 1] on the unit ball
+    ns = ball.n_surface
+    W, stats = propagate_weights(ball, np.column_stack([a[:ns], 1 - a[:ns]]))
+    assert ball.n_nodes - ns > 50
+    np.testing.assert_allclose(W[:, 0], a, atol=1e-10)
+    assert stats.min_weight_raw >= 0 and stats.solver == "splu"
+
+
+def test_clamped_renormalised_and_dead_bones(ball):
+    ns = ball.n_surface
+    z = ball.X[:ns, 2]
+    Ws = np.zeros((ns, 4))
+    Ws[:, 0] = z > 0.3                                            # sharp fronts: negative overshoot
+    Ws[:, 1] = (z <= 0.3) & (ball.X[:ns, 0] > 0)
+    Ws[:, 3] = 1 - Ws[:, 0] - Ws[:, 1]
+    W, st = propagate_weights(ball, Ws)
+    assert W.min() >= 0 and st.min_weight == W.min()
+    assert st.max_sum_err <= 1e-9 and np.abs(W.sum(1) - 1).max() <= 1e-9
+    assert np.all(W[:, 2] == 0)                                   # no surface weight, no solve
+    np.testing.assert_array_equal(W[:ns], Ws)
+    assert 0 < W[ns:, 0].max() < 1
+
+
+def test_amg_agrees_with_direct(ball):
+    ns = ball.n_surface
+    u = np.exp(ball.X[:ns, 0]) * np.sin(ball.X[:ns, 1])
+    U1, s1 = harmonic_extension(ball, u, "splu")
+    U2, s2 = harmonic_extension(ball, u, "amg")
+    assert (s1, s2) == ("splu", "amg")
+    np.testing.assert_allclose(U1, U2, atol=1e-7)
+
+
+def test_bad_weights_rejected(ball):
+    ns = ball.n_surface
+    with pytest.raises(ValueError, match=">= 0"):
+        propagate_weights(ball, -np.ones((ns, 2)))
+    with pytest.raises(ValueError, match="no weight"):
+        propagate_weights(ball, np.zeros((ns, 2)))
+    with pytest.raises(ValueError, match="n_surface"):
+        propagate_weights(ball, np.ones((ns + 1, 2)))
+
+
+def l2_error(mesh: TetMesh, uh: np.ndarray, exact) -> float:
+    from skfem import Basis, ElementTetP1, Functional, MeshTet
+    basis = Basis(MeshTet(np.ascontiguousarray(mesh.X.T), np.ascontiguousarray(mesh.T.T)),
+                  ElementTetP1(), intorder=4)
+    err = Functional(lambda w: (w["uh"] - exact(w.x)) ** 2)
+    return float(np.sqrt(err.assemble(basis, uh=basis.interpolate(uh))))
+
+
+def test_laplace_convergence_rate():
+    exact = lambda x: np.exp(x[0]) * np.sin(x[1])                # harmonic  # noqa: E731
+    h, e = [], []
+    for n in (4, 8, 16):
+        m = cube_mesh(n)
+        uh, _ = harmonic_extension(m, exact(m.X[:m.n_surface].T))
+        h.append(m.mean_edge_length())
+        e.append(l2_error(m, uh, exact))
+    slope = np.polyfit(np.log(h), np.log(e), 1)[0]
+    assert e[-1] < e[0] / 10
+    assert abs(slope - 2.0) < 0.15, (h, e, slope)
