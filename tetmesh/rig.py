@@ -273,6 +273,20 @@ def rest_pose(skel: Skeleton) -> np.ndarray:
     return np.zeros((1, skel.n_bones, 3))
 
 
+def pose_from_angles(skel: Skeleton, angles: dict) -> np.ndarray:
+    """(1, b, 3) pose from ``{bone name: (θx, θy, θz)}`` (others at rest).
+
+    Reads e.g. the ``bone_rotations`` of the asset's ``poses/<rig>_fk/*.json``.
+    """
+    theta = rest_pose(skel)
+    for name, value in angles.items():
+        v = np.asarray(value, dtype=np.float64)
+        if v.shape != (3,):
+            raise ValueError(f"angles[{name!r}] must be 3 Euler XYZ radians, got shape {v.shape}")
+        theta[0, skel.index(name)] = v
+    return checked_theta(skel, theta)
+
+
 def posed_joints(skel: Skeleton, G) -> tuple[np.ndarray, np.ndarray]:
     """Posed heads and tails, each (P, b, 3), from transforms ``G (P, b, 4, 4)``."""
     G = np.asarray(G, float)
@@ -301,8 +315,10 @@ def random_poses(skel: Skeleton, n: int, joints=(), amplitude: float = 1.0, seed
     ----------
     skel : Skeleton
     n : number of poses.
-    joints : names of the bones to move; empty = every non-root bone (the
-        roots carry the global motion, which skinning learns nothing from).
+    joints : names of the bones to move; empty = every bone with an
+        anatomical range, i.e. all but those free (±180°) on every axis: the
+        roots and global-orientation bones (game_engine's ``pelvis``), whose
+        rigid motion teaches the flesh nothing.
     amplitude : in (0, 1], fraction of each limit: θ ~ U(a·lo, a·hi), so the
         rest pose (0, inside every default range) stays the centre of scaling.
     seed : seed of a ``numpy.random.Generator`` (PCG64).
@@ -315,7 +331,11 @@ def random_poses(skel: Skeleton, n: int, joints=(), amplitude: float = 1.0, seed
         raise ValueError(f"n must be a non-negative integer, got {n!r}")
     if not (0.0 < amplitude <= 1.0):
         raise ValueError(f"amplitude must be in (0, 1] (fraction of the joint range), got {amplitude}")
-    idx = skel.indices(joints) if len(joints) else np.flatnonzero(skel.parents >= 0)
+    if len(joints):
+        idx = skel.indices(joints)
+    else:
+        free = np.all(skel.limits[..., 1] - skel.limits[..., 0] >= 2 * np.pi - 1e-9, axis=1)
+        idx = np.flatnonzero(~free)
     rng = np.random.default_rng(seed)
     lim = amplitude * skel.limits[idx]
     theta = np.zeros((int(n), skel.n_bones, 3))

@@ -112,7 +112,7 @@ def test_load_is_fast_and_cached():
     assert obj.groups["body"][0].shape == (13378, 4)
     assert parse_s < 1.0                                 # measured 0.08-0.13 s
     a = load_anny("cmu_mb")
-    assert load_anny("cmu_mb") is a
+    assert load_anny("cmu_mb") is a and load_anny(rig="cmu_mb") is a
     with pytest.raises(ValueError):
         a.V[0, 0] = 1.0                                  # shared cached arrays are read-only
 

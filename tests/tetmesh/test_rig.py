@@ -111,9 +111,7 @@ def test_t_pose_file_raises_the_arms_to_horizontal(rig_name, arm, forearm):
     """The asset's own T-pose (Blender Euler XYZ in bone frames) checks the FK convention."""
     skel = load_anny(rig_name).skeleton
     rot = json.loads((anny_data_dir() / "poses" / f"{rig_name}_fk" / "t-pose.json").read_text())
-    th = rig.rest_pose(skel)
-    for name, angles in rot["bone_rotations"].items():
-        th[0, skel.index(name)] = angles
+    th = rig.pose_from_angles(skel, rot["bone_rotations"])
     heads, tails = rig.posed_joints(skel, rig.forward_kinematics(skel, th))
     for name in (arm, forearm):
         j = skel.index(name)
@@ -150,9 +148,8 @@ def test_hinge_limits_bend_the_anatomical_way(rig_name, forearm, shin):
 def test_t_pose_is_within_the_default_limits():
     skel = load_anny("game_engine").skeleton
     rot = json.loads((anny_data_dir() / "poses" / "game_engine_fk" / "t-pose.json").read_text())
-    th = rig.rest_pose(skel)
-    for name, angles in rot["bone_rotations"].items():
-        th[0, skel.index(name)] = angles
+    th = rig.pose_from_angles(skel, rot["bone_rotations"])
+    assert np.count_nonzero(th) == 14                   # 10 bones, 14 nonzero angles
     assert rig.within_limits(skel, th).all()
 
 
@@ -184,10 +181,14 @@ def test_random_poses_seeded_within_scaled_limits(ge):
     assert not np.array_equal(th, rig.random_poses(ge, 4000, joints, amplitude=0.5, seed=8))
 
 
-def test_random_poses_default_moves_every_non_root_bone():
+def test_random_poses_default_moves_every_bone_with_a_range(ge):
     skel = bar().skeleton
     th = rig.random_poses(skel, 50, seed=0)
     assert np.all(th[:, skel.index("upper")] == 0) and np.all(th[:, skel.index("lower")] != 0)
+    th = rig.random_poses(ge, 10, seed=0)
+    still = [ge.names[j] for j in range(ge.n_bones) if np.all(th[:, j] == 0)]
+    assert still == ["Root", "pelvis"]                  # the global orientation stays put
+    assert rig.within_limits(ge, th).all()
 
 
 def test_unknown_bone_lists_close_names(ge):
@@ -211,6 +212,10 @@ def test_bad_theta_errors(ge):
         rig.forward_kinematics(ge, np.zeros((2, b, 3)), np.zeros((3, 3)))
     with pytest.raises(ValueError, match="amplitude"):
         rig.random_poses(ge, 2, amplitude=1.5)
+    with pytest.raises(ValueError, match="3 Euler"):
+        rig.pose_from_angles(ge, {"hand_l": [0.1, 0.2]})
+    with pytest.raises(ValueError, match="hand_l"):
+        rig.pose_from_angles(ge, {"hand_L": [0.1, 0.2, 0.3]})
 
 
 def test_skeleton_validates_order_and_shapes():
