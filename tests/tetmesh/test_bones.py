@@ -1,0 +1,60 @@
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import trimesh
+
+from tetmesh.bones import capsules, pinned_nodes, segment_distances
+from tetmesh.tetgen import TetgenSettings, tetrahedralize
+
+R = 0.1
+
+
+@pytest.fixture(scope="module")
+def limb():
+    """A capsule of radius 0.1 along z with two bones on its axis and one outside it."""
+    s = trimesh.creation.capsule(height=0.6, radius=R, count=[24, 24])
+    s.apply_translation(-s.bounds.mean(axis=0))
+    mesh = tetrahedralize(s.vertices, s.faces, TetgenSettings(max_volume=2e-5, check_intersections=False))
+    sk = SimpleNamespace(names=("lower", "upper", "outside"),
+                         heads=np.array([[0, 0, -0.3], [0, 0, 0.0], [1.0, 0, 0]]),
+                         tails=np.array([[0, 0, 0.0], [0, 0, 0.3], [1.2, 0, 0]]))
+    return s, mesh, sk
+
+
+def test_segment_distances():
+    a, b = np.array([[0.0, 0, 0]]), np.array([[1.0, 0, 0]])
+    P = np.array([[0.5, 2, 0], [-3, 4, 0], [1, 0, 0], [2, 0, 0]])
+    np.testing.assert_allclose(segment_distances(P, a, b)[:, 0], [2, 5, 0, 1])
+    np.testing.assert_allclose(segment_distances(P, a, a)[:, 0], np.linalg.norm(P, axis=1))
+
+
+def test_capsule_radius_from_thickness(limb):
+    s, mesh, sk = limb
+    caps = capsules(sk, s.vertices, s.faces, ("lower", "upper", "outside"), radius_scale=0.4)
+    assert set(caps.bone) == {0, 1}                               # the outside bone gets none
+    assert len(caps.bone) == 8                                    # 4 pieces per bone
+    # the flesh is 0.1 thick all along the axis (a little less between the facets)
+    np.testing.assert_allclose(caps.radius, 0.4 * R, rtol=0.03)
+
+
+def test_pinned_nodes_inside_capsules_not_on_surface(limb):
+    s, mesh, sk = limb
+    caps = capsules(sk, s.vertices, s.faces, ["lower", "upper"], radius_scale=0.5)
+    nodes, bone = pinned_nodes(mesh, caps)
+    assert len(nodes) > 10
+    assert nodes.min() >= mesh.n_surface
+    d = segment_distances(mesh.X, caps.a, caps.b) / caps.radius
+    inside = d.min(axis=1) < 1
+    inside[:mesh.n_surface] = False
+    np.testing.assert_array_equal(nodes, np.flatnonzero(inside))  # exactly the interior nodes inside
+    z = mesh.X[nodes, 2]
+    assert np.all(bone[z < -0.01] == 0) and np.all(bone[z > 0.01] == 1)
+
+
+def test_bad_inputs(limb):
+    s, mesh, sk = limb
+    with pytest.raises(ValueError, match="not in the rig"):
+        capsules(sk, s.vertices, s.faces, ["femur"], 0.4)
+    with pytest.raises(ValueError, match="radius_scale"):
+        capsules(sk, s.vertices, s.faces, ["lower"], 1.5)
