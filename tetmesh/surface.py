@@ -1,0 +1,313 @@
+"""Region of interest: the part of the skin a scene simulates, cut out and capped.
+
+The region is the set of vertices whose summed skinning weight on the region
+bones is at least ``threshold``. It is cut from the body by planes the rig
+gives: where a region bone's child is outside the region, a plane across the
+child bone near its head; where a region bone's parent is outside, a plane
+across the bone near its head. Each cut is *local*: the surface is split
+along the plane and only the far-side pieces that belong to the outside bones
+are removed (an infinite plane through the elbow also crosses the waist, and
+must not cut it there). Each hole is capped flat; cap vertices are where the
+region meets the rest of the body, and later stages skin them (kinematic).
+
+Where along the outside bone the plane sits is chosen from a few candidates
+(head, quarter points, tail) by the skinning weights: the plane that loses
+the fewest region vertices plus keeps the fewest outside-bone vertices. Through
+the right clavicle's head, for example, a plane splits the chest at the
+midline; one at the shoulder end does not.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+#: plane positions tried along a bone, as fractions of its length from the joint
+OFFSETS = (0.0, 0.25, 0.5, 0.75, 1.0)
+#: vertices closer to a plane than this fraction of the mean edge length are snapped onto it
+SNAP = 0.1
+
+
+@dataclass(frozen=True, eq=False)
+class RegionSurface:
+    """A closed region surface.
+
+    V : (n, 3) float64 vertices; F : (k, 3) int64 outward triangles.
+    W : (n, b) float64 skinning weights (rows sum to 1; new vertices interpolated
+        along the cut edge).
+    source : (n,) int64 index of the character vertex each vertex is, or -1 for
+        vertices made by a cut.
+    cap : (n,) bool, vertices on a cap (the cut rings included).
+    """
+    V: np.ndarray
+    F: np.ndarray
+    W: np.ndarray
+    source: np.ndarray
+    cap: np.ndarray
+
+
+@dataclass(frozen=True)
+class CutPlane:
+    """Keep the side ``(x - origin) . normal >= 0``; ``outside`` (b,) bool marks
+    the bones whose flesh the far side holds; ``bone``, ``joint``: for messages."""
+    origin: np.ndarray
+    normal: np.ndarray
+    outside: np.ndarray
+    bone: str
+    joint: str
+
+
+@dataclass
+class _Surface:
+    """Mutable working copy during cutting."""
+    V: np.ndarray
+    F: np.ndarray
+    W: np.ndarray
+    source: np.ndarray
+    cap: np.ndarray
+
+
+def subtree(parents: np.ndarray, root: int) -> np.ndarray:
+    """(b,) bool: ``root`` and all its descendants."""
+    parents = np.asarray(parents)
+    inside = np.zeros(len(parents), bool)
+    inside[root] = True
+    changed = True  # grow down the tree; no parent-before-child order is assumed
+    while changed:
+        grow = (parents >= 0) & ~inside & inside[np.maximum(parents, 0)]
+        changed = bool(grow.any())
+        inside |= grow
+    return inside
+
+
+def cut_planes(skeleton, region: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, str, str]]:
+    """Candidate cut axes where the region bones meet outside bones.
+
+    Returns a list of ``(joint, axis_end, normal, outside, bone, other)``: the
+    plane moves from ``joint`` toward ``axis_end`` (the outside child's tail, or
+    the region bone's tail for a cut below it); ``normal`` points into the region.
+    """
+    parents = np.asarray(skeleton.parents)
+    heads = np.asarray(skeleton.heads, np.float64)
+    tails = np.asarray(skeleton.tails, np.float64)
+    names = list(skeleton.names)
+    out = []
+    for b in np.flatnonzero(region):
+        for c in np.flatnonzero(parents == b):
+            if region[c]:
+                continue
+            d = tails[c] - heads[c]
+            if np.linalg.norm(d) == 0:
+                d = heads[c] - heads[b]
+            outside = subtree(parents, c) & ~region
+            out.append((heads[c], tails[c], -d / np.linalg.norm(d), outside, names[b], names[c]))
+        p = parents[b]
+        if p >= 0 and not region[p]:
+            d = tails[b] - heads[b]
+            outside = ~subtree(parents, b) & ~region
+            # move toward the parent: the region bone's own flesh starts at its head
+            out.append((heads[b], heads[b] - 0.5 * d, d / np.linalg.norm(d), outside, names[b], names[p]))
+    return out
+
+
+def _edge_lookup(E: np.ndarray, n: int) -> sp.csr_matrix:
+    """Sparse (n, n) map from a sorted vertex pair to 1 + its row in ``E``."""
+    return sp.csr_matrix((np.arange(1, len(E) + 1), (E[:, 0], E[:, 1])), shape=(n, n))
+
+
+def split(s: _Surface, origin, normal, h: float) -> tuple[_Surface, np.ndarray]:
+    """Split every triangle crossing the plane; returns the new surface and the
+    signed distances of its vertices (exactly 0 on the plane)."""
+    V = s.V.copy()
+    d = (V - origin) @ normal
+    near = np.abs(d) < SNAP * h
+    V[near] -= d[near, None] * normal        # snap: no sliver triangles at the cut
+    d[near] = 0.0
+    sg = np.sign(d).astype(np.int64)
+    F = s.F
+    E = np.sort(F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    E = np.unique(E, axis=0)
+    E = E[sg[E[:, 0]] * sg[E[:, 1]] < 0]
+    n = len(V)
+    t = (d[E[:, 0]] / (d[E[:, 0]] - d[E[:, 1]]))[:, None]
+    Vn = np.vstack([V, (1 - t) * V[E[:, 0]] + t * V[E[:, 1]]])
+    Vn[n:] -= ((Vn[n:] - origin) @ normal)[:, None] * normal
+    W = np.vstack([s.W, (1 - t) * s.W[E[:, 0]] + t * s.W[E[:, 1]]])
+    lookup = _edge_lookup(E, n)
+
+    def mid(a, b):
+        lo, hi = np.minimum(a, b), np.maximum(a, b)
+        return n + np.asarray(lookup[lo, hi]).ravel() - 1
+
+    S = sg[F]
+    cross = S[:, [0, 1, 2]] * S[:, [1, 2, 0]] < 0          # edge (k, k+1) crosses
+    nc = cross.sum(axis=1)
+    faces = [F[nc == 0]]
+    # one crossing edge: the opposite vertex is on the plane -> two triangles
+    one = np.flatnonzero(nc == 1)
+    if len(one):
+        k = np.argmax(cross[one], axis=1)                    # crossing edge (k, k+1)
+        r = (k[:, None] + np.array([2, 0, 1])) % 3           # rotate: plane vertex first
+        T = F[one[:, None], r]
+        m = mid(T[:, 1], T[:, 2])
+        faces += [np.column_stack([T[:, 0], T[:, 1], m]), np.column_stack([T[:, 0], m, T[:, 2]])]
+    # two crossing edges: the vertex shared by them is alone on its side -> three triangles
+    two = np.flatnonzero(nc == 2)
+    if len(two):
+        c2 = cross[two]
+        # vertex k is alone iff edges (k-1, k) and (k, k+1) both cross
+        alone = c2[:, [2, 0, 1]] & c2
+        lone = np.argmax(alone, axis=1)
+        r = (lone[:, None] + np.arange(3)) % 3
+        T = F[two[:, None], r]
+        mab, mac = mid(T[:, 0], T[:, 1]), mid(T[:, 0], T[:, 2])
+        faces += [np.column_stack([T[:, 0], mab, mac]), np.column_stack([mab, T[:, 1], T[:, 2]]),
+                  np.column_stack([mab, T[:, 2], mac])]
+    ne = len(E)
+    out = _Surface(Vn, np.vstack(faces), W, np.r_[s.source, np.full(ne, -1)], np.r_[s.cap, np.zeros(ne, bool)])
+    return out, np.r_[d, np.zeros(ne)]
+
+
+def face_components(F: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(k,) component label of each face in ``mask`` (edge-connected through
+    masked faces only), -1 elsewhere."""
+    idx = np.flatnonzero(mask)
+    lab = np.full(len(F), -1)
+    if len(idx) == 0:
+        return lab
+    Fm = F[idx]
+    E = np.sort(Fm[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    fid = np.repeat(np.arange(len(idx)), 3)
+    _, inv = np.unique(E, axis=0, return_inverse=True)
+    inc = sp.csr_matrix((np.ones(len(fid)), (fid, inv.ravel())))
+    adj = inc @ inc.T
+    _, labels = connected_components(adj, directed=False)
+    lab[idx] = labels
+    return lab
+
+
+def _cut(s: _Surface, plane: CutPlane, in_region: np.ndarray, h: float) -> tuple[_Surface, np.ndarray]:
+    """Split at ``plane``, drop the far pieces that hold more outside-bone than
+    region weight, cap the holes. Returns the surface and which of its vertices
+    are region vertices (carried along)."""
+    t, d = split(s, plane.origin, plane.normal, h)
+    region = np.r_[in_region, np.zeros(len(t.V) - len(in_region), bool)]
+    centroid_d = d[t.F].sum(axis=1)
+    lab = face_components(t.F, centroid_d < 0)
+    drop = np.zeros(len(t.F), bool)
+    w_out = t.W[:, plane.outside].sum(axis=1)
+    w_in = 1.0 - w_out   # weight on every other bone: region bones and bones beyond other cuts
+    for c in range(lab.max() + 1):
+        f = lab == c
+        v = np.unique(t.F[f])
+        if w_out[v].sum() > w_in[v].sum():
+            drop |= f
+    if not drop.any():
+        return s, in_region
+    t.F = t.F[~drop]
+    return _capped(t, plane), region
+
+
+def _capped(s: _Surface, plane: CutPlane) -> _Surface:
+    """Close the open loops on ``plane`` with flat triangulated caps (outward = -normal)."""
+    from trimesh import geometry
+    from trimesh import transformations as tf
+    from trimesh.creation import triangulate_polygon
+    from trimesh.path.polygons import edges_to_polygons
+    E = np.sort(s.F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    u, counts = np.unique(E, axis=0, return_counts=True)
+    open_e = u[counts == 1]
+    if len(open_e) == 0:
+        return s
+    to_2d = geometry.plane_transform(origin=plane.origin, normal=-plane.normal)
+    P2 = tf.transform_points(s.V, to_2d)[:, :2]
+    ring = np.unique(open_e)
+    from scipy.spatial import cKDTree
+    tree = cKDTree(P2[ring])
+    new = []
+    for poly in edges_to_polygons(open_e, P2):
+        vn, fn = triangulate_polygon(poly, engine="earcut", force_vertices=True)
+        dist, j = tree.query(np.asarray(vn)[:, :2])
+        if dist.max() > 1e-9 * max(1.0, np.abs(P2).max()):
+            raise ValueError(f"capping the cut at {plane.joint} inserted vertices; "
+                             "try another region threshold")
+        f = ring[j][fn]
+        f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
+        nrm = np.cross(s.V[f[:, 1]] - s.V[f[:, 0]], s.V[f[:, 2]] - s.V[f[:, 0]]) @ plane.normal
+        f[nrm > 0] = f[nrm > 0][:, [0, 2, 1]]              # cap faces point away from the region
+        new.append(f)
+    s.F = np.vstack([s.F] + new)
+    s.cap = s.cap.copy()
+    s.cap[ring] = True
+    return s
+
+
+def _compact(s: _Surface) -> _Surface:
+    used = np.unique(s.F)
+    remap = np.full(len(s.V), -1)
+    remap[used] = np.arange(len(used))
+    return _Surface(s.V[used], remap[s.F], s.W[used], s.source[used], s.cap[used])
+
+
+def _largest_region_component(s: _Surface, region: np.ndarray) -> _Surface:
+    lab = face_components(s.F, np.ones(len(s.F), bool))
+    score = np.bincount(lab, weights=region[s.F].sum(axis=1), minlength=lab.max() + 1)
+    s.F = s.F[lab == np.argmax(score)]
+    return s
+
+
+def region_surface(character, bones: tuple[str, ...] = (), threshold: float = 0.5) -> RegionSurface:
+    """Cut the region of ``bones`` out of the character's surface and cap it.
+
+    Parameters
+    ----------
+    character : has ``V (n, 3)``, ``F (k, 3)``, ``W (n, b)`` and a ``skeleton``
+        (``names``, ``parents``, ``heads``, ``tails``).
+    bones : region bone names; empty = the whole surface, uncut.
+    threshold : a vertex is in the region if its summed weight on ``bones`` is >= this.
+
+    Returns
+    -------
+    RegionSurface, closed (watertight) and outward oriented.
+    """
+    import trimesh
+    from tetmesh.bones import bone_indices
+    sk = character.skeleton
+    V = np.asarray(character.V, np.float64)
+    F = np.asarray(character.F, np.int64)
+    W = np.asarray(character.W, np.float64)
+    if len(bones) == 0:
+        return RegionSurface(V.copy(), F.copy(), W.copy(), np.arange(len(V)), np.zeros(len(V), bool))
+    if not 0.0 < threshold <= 1.0:
+        raise ValueError(f"threshold={threshold} must be in (0, 1]")
+    region = np.zeros(len(sk.names), bool)
+    region[bone_indices(sk.names, bones)] = True
+    in_region = W[:, region].sum(axis=1) >= threshold
+    if not in_region.any():
+        raise ValueError(f"no vertex has weight >= {threshold} on bones {list(bones)}; "
+                         "lower [region] threshold or name other bones")
+    h = float(np.linalg.norm(V[F[:, 0]] - V[F[:, 1]], axis=1).mean())
+    s = _Surface(V, F, W, np.arange(len(V)), np.zeros(len(V), bool))
+    for joint, end, normal, outside, bone, other in cut_planes(sk, region):
+        best = None
+        for a in OFFSETS:
+            plane = CutPlane(joint + a * (end - joint), normal, outside, bone, other)
+            t, reg = _cut(_Surface(s.V, s.F, s.W, s.source, s.cap), plane, in_region, h)
+            kept = np.zeros(len(t.V), bool)
+            kept[np.unique(t.F)] = True
+            lost = int((in_region & ~kept[:len(in_region)]).sum())
+            stray = int((kept & (t.W[:, outside].sum(axis=1) >= threshold)).sum())
+            if best is None or lost + stray < best[0]:
+                best = (lost + stray, t, reg)
+        _, s, in_region = best
+    s = _compact(_largest_region_component(s, in_region))
+    m = trimesh.Trimesh(s.V, s.F, process=False)
+    if not m.is_watertight or not m.is_winding_consistent:
+        raise ValueError(f"the region cut for bones {list(bones)} is not closed; "
+                         "the planes cross each other inside the region: change [region] bones")
+    if m.volume < 0:
+        s.F = s.F[:, [0, 2, 1]]
+    W = s.W / s.W.sum(axis=1, keepdims=True)
+    return RegionSurface(s.V, s.F, W, s.source.astype(np.int64), s.cap)
