@@ -1,0 +1,63 @@
+import numpy as np
+
+from springs.closed_form import simulate
+from springs.cubic import cubic_target
+from springs.runtime import FrameStepper, run, step_coefficients, window_to_cubic
+
+
+def _case(N=12, n=50, seed=0):
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=(n, 3)) + np.cumsum(0.02 * rng.normal(size=(N, n, 3)), axis=0)
+    ks = np.exp(rng.uniform(np.log(10), np.log(5000), n))
+    kd = np.exp(rng.uniform(np.log(0.1), np.log(150), n))
+    kd[:5] = np.sqrt(4 * ks[:5])        # some exactly critical
+    return x, ks, kd
+
+
+def test_window_matrix_is_hermite_with_central_slopes():
+    M = window_to_cubic()
+    np.testing.assert_allclose(M, [[-0.5, 1.5, -1.5, 0.5],
+                                   [1.0, -2.5, 2.0, -0.5],
+                                   [-0.5, 0.0, 0.5, 0.0],
+                                   [0.0, 1.0, 0.0, 0.0]], atol=1e-15)
+
+
+def test_stepper_reproduces_reference_including_end_intervals():
+    x, ks, kd = _case()
+    dt = 1 / 30
+    ref = simulate(ks, kd, cubic_target(x, dt))
+    st = FrameStepper(ks, kd, dt)
+    xs, vs = run(st, x)
+    scale = np.abs(ref.x).max()
+    assert np.abs(xs - ref.x).max() <= 1e-12 * scale
+    assert np.abs(vs - ref.v).max() <= 1e-10 * np.abs(ref.v).max()
+    st32 = FrameStepper(ks, kd, dt, np.float32)
+    x32, _ = run(st32, x)
+    err32 = np.abs(x32 - ref.x).max() / scale
+    assert 1e-9 < err32 < 1e-5           # float32 is float32: visible but small
+
+
+def test_numba_and_numpy_paths_agree_in_place():
+    x, ks, kd = _case(N=4)
+    st = FrameStepper(ks, kd, 0.02)
+    w = [np.ascontiguousarray(x[i]) for i in range(4)]
+    xa, va = x[1].copy(), np.zeros_like(x[1])
+    xb, vb = xa.copy(), va.copy()
+    ida = id(xa)
+    st.advance(xa, va, *w)
+    st.advance_numpy(xb, vb, *w)
+    assert id(xa) == ida and np.abs(xa - x[1]).max() > 1e-6
+    np.testing.assert_allclose(xa, xb, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(va, vb, rtol=0, atol=1e-11)
+
+
+def test_constant_target_is_a_fixed_point_and_coefficients_shape():
+    K = step_coefficients(np.array([5.0, 500.0]), np.array([0.0, 80.0]), 0.1)
+    assert K.shape == (2, 10)
+    st = FrameStepper([5.0, 500.0], [0.0, 80.0], 0.1)
+    p = np.array([[1.0, 2.0, 3.0], [-4.0, 5.0, 6.0]])
+    x, v = p.copy(), np.zeros_like(p)
+    st.advance(x, v, p, p, p, p)
+    np.testing.assert_allclose(x, p, atol=1e-15)
+    np.testing.assert_allclose(v, 0.0, atol=1e-15)
+    assert st.bytes_per_frame() == 2 * 8 * 34
