@@ -1,0 +1,85 @@
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from qnn import uvmap
+from qnn.config import CNNConfig, PCAMLPConfig
+from qnn.models import PixelDecoder, UVReadback, build_model, pca_basis
+from qnn.synthetic import bar_surface
+
+
+def _bar_model(cfg, n_in=18):
+    s = bar_surface(12)
+    uvv = uvmap.uv_vertex_map(s.F, s.face_uv, len(s.uv))
+    return s, build_model("cnn", n_in, cfg, uv=s.uv, uv_vertex=uvv, n=len(s.V))
+
+
+def test_default_decoder_is_jin_2020():
+    s, m = _bar_model(CNNConfig(), n_in=90)
+    dec = m.decoder
+    convt = [l for l in dec.up if isinstance(l, nn.ConvTranspose2d)]
+    assert [(c.in_channels, c.out_channels, c.kernel_size, c.stride, c.padding) for c in convt] == \
+        [(64, 32, (4, 4), (2, 2), (1, 1)), (32, 16, (4, 4), (2, 2), (1, 1)), (16, 8, (4, 4), (2, 2), (1, 1))]
+    assert dec.fc[0].out_features == 128 and dec.fc[3].out_features == 64 * 16 * 16
+    m.eval()
+    with torch.no_grad():
+        img = dec.image(torch.zeros(2, 90))
+        out = m(torch.zeros(2, 90))
+    assert img.shape == (2, 3, 128, 128)
+    assert out.shape == (2, len(s.V), 3)
+
+
+def test_cnn_output_is_the_readback_of_its_image():
+    cfg = CNNConfig(hidden=16, base_channels=8, base_resolution=8, blocks=3)
+    s, m = _bar_model(cfg)
+    m.eval()
+    x = torch.randn(3, 18)
+    with torch.no_grad():
+        img = m.decoder.image(x)[1].permute(1, 2, 0).double().numpy()
+        out = m.normalised(x)[1].double().numpy()
+    ref = uvmap.readback(img, s.uv, uvmap.uv_vertex_map(s.F, s.face_uv, len(s.uv)), len(s.V))
+    assert np.abs(ref).max() > 1e-3
+    assert np.allclose(out, ref, atol=1e-5)
+
+
+def test_normalisation_is_applied():
+    cfg = CNNConfig(hidden=16, base_channels=8, base_resolution=4, blocks=2)
+    s = bar_surface(8)
+    uvv = uvmap.uv_vertex_map(s.F, s.face_uv, len(s.uv))
+    m = build_model("cnn", 9, cfg, uv=s.uv, uv_vertex=uvv, n=len(s.V), mean=[1, 2, 3], std=[10, 20, 30]).eval()
+    x = torch.randn(2, 9)
+    with torch.no_grad():
+        assert torch.allclose(m(x), m.normalised(x) * torch.tensor([10., 20, 30]) + torch.tensor([1., 2, 3]))
+
+
+def test_pca_basis_captures_low_rank_data_exactly():
+    rng = np.random.default_rng(0)
+    y = (rng.normal(size=(50, 3)) @ rng.normal(size=(3, 20 * 3))).reshape(50, 20, 3) + 0.5
+    p = pca_basis(y, 5)
+    B = p["basis"].double().numpy()
+    assert B.shape == (5, 60) and np.allclose(B @ B.T, np.eye(5), atol=1e-5)
+    assert p["explained"] > 1 - 1e-9
+    Y = y.reshape(50, -1) - p["mean"].double().numpy()
+    assert np.allclose((Y @ B[:3].T) @ B[:3], Y, atol=1e-4)
+
+
+def test_pca_decoder_maps_zero_coefficients_to_the_mean():
+    rng = np.random.default_rng(0)
+    p = pca_basis(rng.normal(size=(30, 10, 3)), 4)
+    m = build_model("pca", 9, PCAMLPConfig(components=4, hidden=(8,)), pca=p).eval()
+    with torch.no_grad():
+        for l in m.decoder.mlp:
+            if isinstance(l, nn.Linear):
+                l.weight.zero_()
+                l.bias.zero_()
+        out = m(torch.randn(2, 9))
+    assert out.shape == (2, 10, 3)
+    assert torch.allclose(out[0], p["mean"].reshape(10, 3))
+
+
+def test_readback_refuses_vertices_without_uv():
+    with pytest.raises(ValueError, match="no UV entry"):
+        UVReadback(np.zeros((2, 2)), np.array([0, 0]), 2)
+    with pytest.raises(ValueError, match="'cnn' or 'pca'"):
+        build_model("gnn", 9, CNNConfig())
