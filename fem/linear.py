@@ -1,0 +1,82 @@
+"""Linear solves for Newton steps: sparse direct (SuperLU) or pyamg SA-CG.
+
+Elasticity needs the six rigid-body modes as the near-nullspace ``B`` of
+smoothed aggregation (NOTES §8). ``auto`` picks the direct solver up to
+``direct_max_dofs`` unknowns (fast and exact on small systems) and AMG above.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pyamg
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+
+class LinearSolveError(RuntimeError):
+    """A linear solve that failed (singular matrix, non-finite result)."""
+
+
+@dataclass(frozen=True)
+class LinearSolution:
+    """dx : (k,) solution; iterations : CG iterations (0 for direct); method : 'direct' | 'amg';
+    relative_residual : |A dx - b| / |b|."""
+    dx: np.ndarray
+    iterations: int
+    method: str
+    relative_residual: float
+
+
+def rigid_modes(x: np.ndarray) -> np.ndarray:
+    """(3n, 6) translations and infinitesimal rotations about the centroid of positions x (3n,) or (n, 3)."""
+    p = np.asarray(x, dtype=np.float64).reshape(-1, 3)
+    p = p - p.mean(axis=0)
+    n = len(p)
+    B = np.zeros((n, 3, 6))
+    B[:, [0, 1, 2], [0, 1, 2]] = 1.0
+    # columns 3..5: e_k x p
+    B[:, 1, 3], B[:, 2, 3] = -p[:, 2], p[:, 1]
+    B[:, 0, 4], B[:, 2, 4] = p[:, 2], -p[:, 0]
+    B[:, 0, 5], B[:, 1, 5] = -p[:, 1], p[:, 0]
+    return B.reshape(3 * n, 6)
+
+
+def method_for(n_dofs: int, requested: str, direct_max_dofs: int) -> str:
+    """'direct' or 'amg' for a system of ``n_dofs`` unknowns."""
+    if requested not in ("auto", "direct", "amg"):
+        raise ValueError(f"linear solver must be 'auto', 'direct' or 'amg', got {requested!r}")
+    if requested == "auto":
+        return "direct" if n_dofs <= direct_max_dofs else "amg"
+    return requested
+
+
+def direct_solve(A: sp.csr_matrix, b: np.ndarray) -> LinearSolution:
+    """Solve the SPD system A dx = b by SuperLU (symmetric ordering, no pivoting needed)."""
+    try:
+        lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                       options=dict(SymmetricMode=True))
+    except RuntimeError as e:
+        raise LinearSolveError(
+            f"direct factorisation failed ({e}): the stiffness matrix is singular; a rigid mode "
+            f"is probably free — fix more nodes (Dirichlet) or add pin springs") from None
+    dx = lu.solve(b)
+    if not np.isfinite(dx).all():
+        raise LinearSolveError("direct solve returned NaN/inf: the stiffness matrix is singular or "
+                               "ill-conditioned; check the Dirichlet set and the material")
+    return LinearSolution(dx, 0, "direct", _relres(A, dx, b))
+
+
+def amg_solve(A: sp.csr_matrix, b: np.ndarray, B: np.ndarray, rtol: float, maxiter: int = 500) -> LinearSolution:
+    """Solve A dx = b by smoothed-aggregation AMG-preconditioned CG with near-nullspace B (k, 6)."""
+    ml = pyamg.smoothed_aggregation_solver(A, B=B, symmetry="hermitian", max_coarse=500)
+    res: list[float] = []
+    dx = ml.solve(b, tol=rtol, accel="cg", maxiter=maxiter, residuals=res)
+    if not np.isfinite(dx).all():
+        raise LinearSolveError("AMG-CG returned NaN/inf: the stiffness matrix is singular or indefinite")
+    return LinearSolution(dx, max(len(res) - 1, 0), "amg", _relres(A, dx, b))
+
+
+def _relres(A, dx, b) -> float:
+    nb = np.linalg.norm(b)
+    return float(np.linalg.norm(A @ dx - b) / nb) if nb > 0 else 0.0

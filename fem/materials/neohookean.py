@@ -1,0 +1,173 @@
+"""Neo-Hookean flesh, plain and invertible (NOTES §4).
+
+    Psi(F) = mu/2 (tr F^T F - 3) + h(J),   h(J) = -mu ln J + lam/2 (ln J)^2
+    P(F)   = mu F + h'(J) cof F            (cof F = dJ/dF = J F^{-T})
+
+Energy and stress need no SVD. The plain model has no value for J <= 0: its
+energy is +inf there (so a line search backs away) and its stress/stiffness
+raise ``InvertedElementError``. The invertible model replaces h below the
+compression threshold J_t by its second-order Taylor expansion about J_t
+(first-order stress, frozen stiffness), so energy, stress and stiffness are
+finite and C^2 through J = 0 and for inverted elements. The stiffness of both
+is the diagonal-space form of Irving 2004 / Teran 2005 with the 3x3 and 2x2
+blocks projected to PSD (``fem.materials.stiffness``).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import stiffness
+
+
+class InvertedElementError(ValueError):
+    """The plain neo-Hookean model evaluated on elements with det F <= 0."""
+
+
+def _check_lame(mu: float, lam: float) -> None:
+    if not (math.isfinite(mu) and mu > 0):
+        raise ValueError(f"mu must be a finite number > 0 (Pa), got {mu}; "
+                         f"use from_youngs(E, nu) with E > 0 and -1 < nu < 0.5")
+    if not (math.isfinite(lam) and lam > 0):
+        raise ValueError(f"lam must be a finite number > 0 (Pa), got {lam}; "
+                         f"use a Poisson ratio 0 < nu < 0.5")
+
+
+def _lame_from_youngs(E: float, nu: float) -> dict:
+    if not (math.isfinite(E) and E > 0):
+        raise ValueError(f"Young's modulus E must be > 0, got {E}")
+    if not -1.0 < nu < 0.5:
+        raise ValueError(f"Poisson ratio nu must be in (-1, 0.5), got {nu}")
+    return dict(mu=E / (2.0 * (1.0 + nu)), lam=E * nu / ((1.0 + nu) * (1.0 - 2.0 * nu)))
+
+
+def determinants(F: np.ndarray) -> np.ndarray:
+    """(m,) det F for F (m, 3, 3), as the triple product of the columns."""
+    return np.einsum("mi,mi->m", F[:, :, 0], np.cross(F[:, :, 1], F[:, :, 2]))
+
+
+def cofactors(F: np.ndarray) -> np.ndarray:
+    """(m, 3, 3) cof F = dJ/dF: column j is f_{j+1} x f_{j+2} (f_j the columns of F)."""
+    C = np.empty_like(F)
+    C[:, :, 0] = np.cross(F[:, :, 1], F[:, :, 2])
+    C[:, :, 1] = np.cross(F[:, :, 2], F[:, :, 0])
+    C[:, :, 2] = np.cross(F[:, :, 0], F[:, :, 1])
+    return C
+
+
+class _NeoHookeanFamily:
+    """Shared triad for Psi = mu/2 (|F|^2 - 3) + h(J); subclasses give h and its derivatives."""
+
+    mu: float
+    lam: float
+
+    def volumetric(self, J: np.ndarray, order: int) -> tuple[np.ndarray, ...]:  # pragma: no cover
+        raise NotImplementedError
+
+    def energy(self, F: np.ndarray) -> np.ndarray:
+        """(m,) energy density Psi(F) for F (m, 3, 3)."""
+        J = determinants(F)
+        (h,) = self.volumetric(J, 0)
+        return 0.5 * self.mu * (np.einsum("mij,mij->m", F, F) - 3.0) + h
+
+    def gradient(self, F: np.ndarray) -> np.ndarray:
+        """(m, 3, 3) first Piola-Kirchhoff stress P = dPsi/dF."""
+        J = determinants(F)
+        (h1,) = self.volumetric(J, 1)
+        return self.mu * F + h1[:, None, None] * cofactors(F)
+
+    def hessian(self, F: np.ndarray, project: bool = True) -> np.ndarray:
+        """(m, 3, 3, 3, 3) stiffness dP_ij/dF_kl, PSD-projected in diagonal space when ``project``."""
+        J = determinants(F)
+        h1, h2 = self.volumetric(J, 2)
+        return stiffness.stiffness_tensors(np.ascontiguousarray(F), float(self.mu), h1, h2, project)
+
+    def element_hessians(self, F: np.ndarray, G: np.ndarray, volumes: np.ndarray,
+                         project: bool = True) -> np.ndarray:
+        """(m, 12, 12) element blocks vol B^T (dP/dF) B for P1 gradients G (m, 4, 3)."""
+        J = determinants(F)
+        h1, h2 = self.volumetric(J, 2)
+        return stiffness.element_hessians(np.ascontiguousarray(F), G, volumes, float(self.mu), h1, h2, project)
+
+    @property
+    def stiffness_scale(self) -> float:
+        """A modulus (Pa) setting the scale of forces: mu + lam."""
+        return self.mu + self.lam
+
+
+@dataclass(frozen=True)
+class NeoHookean(_NeoHookeanFamily):
+    """Plain neo-Hookean (ln J); undefined for inverted elements (kept to show where it fails).
+
+    Parameters
+    ----------
+    mu, lam : float, Lame parameters (Pa), both > 0.
+    """
+    mu: float
+    lam: float
+
+    def __post_init__(self):
+        _check_lame(self.mu, self.lam)
+
+    @classmethod
+    def from_youngs(cls, E: float, nu: float) -> "NeoHookean":
+        return cls(**_lame_from_youngs(E, nu))
+
+    def volumetric(self, J, order):
+        bad = ~(J > 0)
+        if order == 0:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                lnJ = np.log(np.where(bad, 1.0, J))
+            h = -self.mu * lnJ + 0.5 * self.lam * lnJ**2
+            return (np.where(bad, np.inf, h),)
+        if bad.any():
+            idx = np.flatnonzero(bad)
+            raise InvertedElementError(
+                f"plain neo-Hookean is undefined for {idx.size} inverted/collapsed element(s) "
+                f"(det F <= 0, first: {idx[:5].tolist()}); use InvertibleNeoHookean for starts "
+                f"or poses that invert elements")
+        lnJ = np.log(J)
+        h1 = (self.lam * lnJ - self.mu) / J
+        if order == 1:
+            return (h1,)
+        return h1, (self.mu + self.lam - self.lam * lnJ) / J**2
+
+
+@dataclass(frozen=True)
+class InvertibleNeoHookean(_NeoHookeanFamily):
+    """Neo-Hookean extrapolated below J = ``compression_threshold`` (finite for inverted elements).
+
+    Parameters
+    ----------
+    mu, lam : float, Lame parameters (Pa), both > 0.
+    compression_threshold : float in (0, 1), J_t below which h(J) is its Taylor expansion.
+    """
+    mu: float
+    lam: float
+    compression_threshold: float = 0.2
+
+    def __post_init__(self):
+        _check_lame(self.mu, self.lam)
+        if not 0.0 < self.compression_threshold < 1.0:
+            raise ValueError(f"compression_threshold must be in (0, 1), got {self.compression_threshold}")
+
+    @classmethod
+    def from_youngs(cls, E: float, nu: float, compression_threshold: float = 0.2) -> "InvertibleNeoHookean":
+        return cls(**_lame_from_youngs(E, nu), compression_threshold=compression_threshold)
+
+    def volumetric(self, J, order):
+        mu, lam, Jt = self.mu, self.lam, self.compression_threshold
+        lnt = math.log(Jt)
+        ht, h1t, h2t = -mu * lnt + 0.5 * lam * lnt**2, (lam * lnt - mu) / Jt, (mu + lam - lam * lnt) / Jt**2
+        below = J < Jt
+        lnJ = np.log(np.where(below, Jt, J))
+        d = J - Jt
+        if order == 0:
+            return (np.where(below, ht + h1t * d + 0.5 * h2t * d**2, -mu * lnJ + 0.5 * lam * lnJ**2),)
+        Jc = np.where(below, Jt, J)
+        h1 = np.where(below, h1t + h2t * d, (lam * lnJ - mu) / Jc)
+        if order == 1:
+            return (h1,)
+        return h1, np.where(below, h2t, (mu + lam - lam * lnJ) / Jc**2)

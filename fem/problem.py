@@ -1,0 +1,140 @@
+"""Procedural meshes and reference problems for verification, CI and benchmarks.
+
+``box_mesh`` is a structured box, each hex cell split into six positively
+oriented tets sharing the cell diagonal (conforming, exact for affine fields).
+The reference problems are small quasistatic solves with known behaviour:
+used by the tests, ``python3 -m fem.convergence`` and the benchmarks.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from tetmesh.mesh import TetMesh
+
+from .materials import InvertibleNeoHookean
+from .potentials import Elastic, Sum, Traction
+
+# six tets of the unit cube sharing the diagonal 0-6 (corner numbering: x fastest ring, then z)
+_CUBE_TETS = np.array([[0, 1, 2, 6], [0, 2, 3, 6], [0, 3, 7, 6], [0, 7, 4, 6], [0, 4, 5, 6], [0, 5, 1, 6]])
+
+
+def boundary_faces(T: np.ndarray) -> np.ndarray:
+    """(k, 3) outward boundary triangles of positively oriented tets T (m, 4)."""
+    faces = T[:, [[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]]].reshape(-1, 3)
+    key = np.sort(faces, axis=1)
+    _, inv, count = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    return faces[count[inv.ravel()] == 1]
+
+
+def box_mesh(cells=(4, 4, 4), size=(1.0, 1.0, 1.0), origin=(0.0, 0.0, 0.0)) -> TetMesh:
+    """Structured tet mesh of the box [origin, origin + size] with ``cells`` (nx, ny, nz) hex cells.
+
+    Returns a TetMesh whose first ``n_surface`` nodes are the boundary nodes.
+    """
+    nx, ny, nz = (int(c) for c in cells)
+    if min(nx, ny, nz) < 1:
+        raise ValueError(f"cells must be >= 1 in every direction, got {cells}")
+    axes = [np.linspace(o, o + s, n + 1) for o, s, n in zip(origin, size, (nx, ny, nz))]
+    X = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    idx = np.arange(len(X)).reshape(nx + 1, ny + 1, nz + 1)
+    corners = np.stack([idx[:-1, :-1, :-1], idx[1:, :-1, :-1], idx[1:, 1:, :-1], idx[:-1, 1:, :-1],
+                        idx[:-1, :-1, 1:], idx[1:, :-1, 1:], idx[1:, 1:, 1:], idx[:-1, 1:, 1:]], axis=-1)
+    T = corners.reshape(-1, 8)[:, _CUBE_TETS].reshape(-1, 4)
+    e = X[T[:, 1:]] - X[T[:, :1]]
+    neg = np.linalg.det(e) < 0
+    T[neg] = T[neg][:, [0, 2, 1, 3]]
+    F = boundary_faces(T)
+    on_surface = np.zeros(len(X), dtype=bool)
+    on_surface[F.ravel()] = True
+    order = np.concatenate([np.flatnonzero(on_surface), np.flatnonzero(~on_surface)])
+    new = np.empty(len(X), dtype=np.int64)
+    new[order] = np.arange(len(X))
+    return TetMesh(X[order], new[T], new[F], int(on_surface.sum()))
+
+
+@dataclass(frozen=True, eq=False)
+class ReferenceProblem:
+    """A quasistatic solve: minimise ``potential`` from ``x0`` with ``fixed`` dofs held.
+
+    mesh : TetMesh; potential : Sum; x0 : (3n,) start (fixed dofs at their targets);
+    fixed : (3n,) bool; rest : (3n,) rest positions.
+    """
+    name: str
+    mesh: TetMesh
+    potential: Sum
+    x0: np.ndarray
+    fixed: np.ndarray
+    rest: np.ndarray
+
+
+def _fixed_nodes(n_nodes, nodes) -> np.ndarray:
+    fixed = np.zeros((n_nodes, 3), dtype=bool)
+    fixed[nodes] = True
+    return fixed.ravel()
+
+
+def default_material() -> InvertibleNeoHookean:
+    """E = 1, nu = 0.3 (NOTES §6 units) invertible neo-Hookean."""
+    return InvertibleNeoHookean.from_youngs(1.0, 0.3)
+
+
+def compressed_block(cells=(8, 4, 4), strain=0.3, material=None) -> ReferenceProblem:
+    """2x1x1 block clamped at x = 0 and x = 2, the right face pushed in by ``strain`` x length.
+
+    The interior starts at rest, so the elements next to the moved face start crushed."""
+    mesh = box_mesh(cells, (2.0, 1.0, 1.0))
+    X = mesh.X
+    left, right = np.flatnonzero(X[:, 0] < 1e-9), np.flatnonzero(X[:, 0] > 2.0 - 1e-9)
+    x0 = X.copy()
+    x0[right, 0] -= 2.0 * strain
+    pot = Sum([Elastic(X, mesh.T, material or default_material())])
+    return ReferenceProblem("compressed_block", mesh, pot, x0.ravel(),
+                            _fixed_nodes(len(X), np.concatenate([left, right])), X.ravel().copy())
+
+
+def twisted_bar(cells=(12, 3, 3), angle=np.pi / 2, material=None) -> ReferenceProblem:
+    """4x1x1 bar clamped at x = 0, the face at x = 4 rotated by ``angle`` about the bar axis."""
+    mesh = box_mesh(cells, (4.0, 1.0, 1.0), origin=(0.0, -0.5, -0.5))
+    X = mesh.X
+    left, right = np.flatnonzero(X[:, 0] < 1e-9), np.flatnonzero(X[:, 0] > 4.0 - 1e-9)
+    c, s = np.cos(angle), np.sin(angle)
+    x0 = X.copy()
+    y, z = X[right, 1], X[right, 2]
+    x0[right, 1], x0[right, 2] = c * y - s * z, s * y + c * z
+    pot = Sum([Elastic(X, mesh.T, material or default_material())])
+    return ReferenceProblem("twisted_bar", mesh, pot, x0.ravel(),
+                            _fixed_nodes(len(X), np.concatenate([left, right])), X.ravel().copy())
+
+
+def inverted_start(cells=(4, 4, 4), mode="reflect", material=None) -> ReferenceProblem:
+    """Unit cube with its bottom face z = 0 held at rest and every other node reflected
+    through z = 0 (``mode='reflect'``: all elements inverted) or flattened onto it
+    (``'collapse'``: all elements of zero volume). No load: the solution is the rest state."""
+    mesh = box_mesh(cells)
+    X = mesh.X
+    bottom = np.flatnonzero(X[:, 2] < 1e-9)
+    x0 = X.copy()
+    if mode == "reflect":
+        x0[:, 2] = -X[:, 2]
+    elif mode == "collapse":
+        x0[:, 2] = 0.0
+    else:
+        raise ValueError(f"mode must be 'reflect' or 'collapse', got {mode!r}")
+    pot = Sum([Elastic(X, mesh.T, material or default_material())])
+    return ReferenceProblem(f"inverted_start_{mode}", mesh, pot, x0.ravel(),
+                            _fixed_nodes(len(X), bottom), X.ravel().copy())
+
+
+def bending_bar(cells=(16, 4, 4), load=0.02, material=None) -> ReferenceProblem:
+    """4x1x1 cantilever clamped at x = 0 with a downward dead traction ``load`` (x E) on its
+    free end face x = 4: large-deflection bending."""
+    mesh = box_mesh(cells, (4.0, 1.0, 1.0), origin=(0.0, -0.5, -0.5))
+    X = mesh.X
+    left = np.flatnonzero(X[:, 0] < 1e-9)
+    end = mesh.F[(X[mesh.F][:, :, 0] > 4.0 - 1e-9).all(axis=1)]
+    material = material or default_material()
+    pot = Sum([Elastic(X, mesh.T, material), Traction(X, end, (0.0, 0.0, -load))])
+    return ReferenceProblem("bending_bar", mesh, pot, X.ravel().copy(),
+                            _fixed_nodes(len(X), left), X.ravel().copy())
