@@ -45,7 +45,7 @@ def test_qnn_beats_skinning_on_held_out_poses(trained, bar_data):
 
 
 def test_training_is_reproducible_and_stops_early(bar_data):
-    from conftest import SMALL_PCA
+    from qnn_helpers import SMALL_PCA
     cfg = TrainConfig(max_epochs=400, patience=2, progress=False, batch_size=32, lr=3e-2, seed=5)
     a, b = train(bar_data, "pca", SMALL_PCA, cfg), train(bar_data, "pca", SMALL_PCA, cfg)
     assert a.history["val"] == b.history["val"]

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import flat_grid
+from qnn_helpers import flat_grid
 from qnn import uvmap
 from qnn.models import UVReadback
 from qnn.synthetic import bar_surface
