@@ -1,0 +1,124 @@
+"""Content keys: a sample is recomputed exactly when something it depends on changed.
+
+A quasistatic sample's key hashes the scene tables that enter its physics
+(``material``, ``pins``, ``contact``), the mesh key (itself a hash of the
+character, region, mesh, pins and contact tables and the build code), the
+bytes of its pose θ and the stage's code version (a hash of the source of the
+modules that compute a sample). A dynamics segment adds the ``dynamics`` table
+and every frame of the motion up to the segment's end, because its state
+depends on the whole history.
+
+Each stage also keeps a small manifest of the inputs of its last run, so a
+rerun can say *what* changed ("material.youngs: 30000.0 -> 40000.0").
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+
+# Bump when a stage's output changes meaning without its source changing.
+STAGE_VERSION = {"quasistatic": "1", "dynamics": "1"}
+
+# Source trees whose text decides what a sample is (the mesh key covers tetmesh/).
+_CODE = {
+    "quasistatic": ("pipelines/samples.py", "fem"),
+    "dynamics": ("pipelines/samples.py", "fem"),
+}
+
+PHYSICS_TABLES = {
+    "quasistatic": ("material", "pins", "contact"),
+    "dynamics": ("material", "pins", "contact", "dynamics"),
+}
+
+
+def code_version(stage: str, root: Path = ROOT) -> str:
+    """Hash of the stage version and the source files that compute its samples.
+
+    Parameters
+    ----------
+    stage : "quasistatic" or "dynamics".
+    root : repository root holding the listed sources.
+    """
+    if stage not in _CODE:
+        raise ValueError(f"unknown stage {stage!r}; use one of {sorted(_CODE)}")
+    h = hashlib.sha256(f"{stage}:{STAGE_VERSION[stage]}".encode())
+    for rel in _CODE[stage]:
+        p = root / rel
+        files = sorted(p.rglob("*.py")) if p.is_dir() else [p] if p.exists() else []
+        for f in files:
+            h.update(str(f.relative_to(root)).encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def physics_inputs(scene, stage: str) -> dict:
+    """The scene tables (as plain dicts) that enter one stage's physics."""
+    d = scene.to_dict()
+    return {t: d[t] for t in PHYSICS_TABLES[stage]}
+
+
+def inputs_digest(inputs: dict) -> str:
+    """Stable hash of a JSON-able dict."""
+    return hashlib.sha256(json.dumps(inputs, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def sample_key(inputs_hash: str, mesh_key: str, theta: np.ndarray, code: str, extra: str = "") -> str:
+    """Content key of one sample.
+
+    Parameters
+    ----------
+    inputs_hash : ``inputs_digest(physics_inputs(scene, stage))``.
+    mesh_key : the scene model's key.
+    theta : (b, 3) or (F, b, 3) float64 pose(s) the sample depends on.
+    code : ``code_version(stage)``.
+    extra : anything else that decides the result (e.g. solver settings).
+    """
+    t = np.ascontiguousarray(theta, dtype=np.float64)
+    h = hashlib.sha256()
+    for part in (inputs_hash, mesh_key, code, extra, str(t.shape)):
+        h.update(part.encode())
+        h.update(b"\0")
+    h.update(t.tobytes())
+    return h.hexdigest()[:24]
+
+
+def sample_keys(inputs_hash: str, mesh_key: str, thetas: np.ndarray, code: str, extra: str = "") -> list[str]:
+    """``sample_key`` of every pose of ``thetas (P, b, 3)``."""
+    return [sample_key(inputs_hash, mesh_key, t, code, extra) for t in np.asarray(thetas, np.float64)]
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flat(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def changes(old: dict | None, new: dict) -> list[str]:
+    """Human-readable differences between two input manifests.
+
+    >>> changes({"material": {"youngs": 1.0}}, {"material": {"youngs": 2.0}})
+    ['material.youngs: 1.0 -> 2.0']
+    """
+    if old is None:
+        return []
+    norm = lambda d: json.loads(json.dumps(d, sort_keys=True, default=str))  # tuples == lists
+    a, b = _flat(norm(old)), _flat(norm(new))
+    out = []
+    for k in sorted(set(a) | set(b)):
+        if a.get(k, "<unset>") != b.get(k, "<unset>"):
+            va, vb = a.get(k, "<unset>"), b.get(k, "<unset>")
+            if isinstance(va, list) or isinstance(vb, list):
+                out.append(f"{k} changed")
+            else:
+                out.append(f"{k}: {va} -> {vb}")
+    return out

@@ -1,0 +1,244 @@
+"""What runs on a worker: a chunk of poses, or one segment of a motion.
+
+A task loads the scene model once per worker process (memoised by key),
+solves its samples in order — each pose warm-started from the previous solved
+pose of its chunk — and stores every finished sample atomically before the
+next one starts, so a killed worker loses at most the sample in flight.
+
+The physics is named by ``Physics`` (importable "module:function" strings, so
+tasks pickle by reference and a test can swap in a fake solver, also in a
+subprocess, via ``FLESHFORGE_PHYSICS=module:attribute``).
+"""
+from __future__ import annotations
+
+import importlib
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipelines.store import SampleStore
+
+
+@dataclass(frozen=True)
+class Physics:
+    """Where the model loader, the pose solver and the segment simulator live.
+
+    model : "module:function" ``(scene, out) -> model`` (``tetmesh.build.SceneModel``-like).
+    solve : ``(model, theta (b, 3), x0 (N, 3) | None) -> (x (N, 3), stats dict)``.
+    simulate : ``(model, thetas (F, b, 3), fps, state | None, root_translation (F, 3) | None)
+        -> (X (F, N, 3), stats dict of (F,) lists, state)``.
+    """
+    model: str = "pipelines.samples:load_model"
+    solve: str = "pipelines.samples:solve_pose"
+    simulate: str = "pipelines.samples:simulate_segment"
+
+
+def resolve(name: str):
+    """The object named "package.module:attribute"."""
+    mod, _, attr = name.partition(":")
+    if not attr:
+        raise ValueError(f"expected 'module:attribute', got {name!r}")
+    return getattr(importlib.import_module(mod), attr)
+
+
+def default_physics() -> Physics:
+    """``Physics()``, or the instance named by ``$FLESHFORGE_PHYSICS`` (tests, fakes)."""
+    name = os.environ.get("FLESHFORGE_PHYSICS")
+    return resolve(name) if name else Physics()
+
+
+_MODELS: dict = {}
+
+
+def model_of(physics: Physics, scene, out) -> object:
+    """The scene model in this process, loaded once per (loader, scene, out)."""
+    k = (physics.model, scene.digest(), str(out))
+    if k not in _MODELS:
+        _MODELS.clear()        # one scene per worker at a time: bound the memory
+        _MODELS[k] = resolve(physics.model)(scene, Path(out))
+    return _MODELS[k]
+
+
+# --- frames and warm starts ------------------------------------------------
+
+def polar_rotations(A: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation factor R of the polar decomposition A = R S (det R = +1)."""
+    U, _, Vt = np.linalg.svd(A)
+    R = U @ Vt
+    flip = np.linalg.det(R) < 0
+    if np.any(flip):
+        U = U.copy()
+        U[flip, :, -1] *= -1
+        R = U @ Vt
+    return R
+
+
+def skin_frames(model, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Skinned positions (N, 3) and local frames R (N, 3, 3) of every node at pose ``theta (b, 3)``."""
+    T = model.skin_transforms(np.asarray(theta, np.float64)[None])[0]
+    x_skin = np.einsum("nij,nj->ni", T[:, :, :3], model.mesh.X) + T[:, :, 3]
+    return x_skin, polar_rotations(T[:, :, :3])
+
+
+def warm_start(model, theta: np.ndarray, prev_theta: np.ndarray, prev_x: np.ndarray) -> np.ndarray:
+    """Initial guess for ``theta`` from a solved nearby pose.
+
+    The previous displacement, expressed in the previous local skinning frames,
+    is carried into the new frames: x0 = x_skin(θ) + R(θ) R(θ')ᵀ (x' − x_skin(θ')).
+    Kinematic nodes land exactly on their targets (their displacement is zero).
+    """
+    xs_p, R_p = skin_frames(model, prev_theta)
+    xs, R = skin_frames(model, theta)
+    d_local = np.einsum("nji,nj->ni", R_p, prev_x - xs_p)
+    return xs + np.einsum("nij,nj->ni", R, d_local)
+
+
+def warm_start_order(thetas: np.ndarray) -> np.ndarray:
+    """(P,) permutation: a greedy nearest-neighbour path through the poses.
+
+    Starts at the pose nearest the rest pose; each next pose is the closest
+    unvisited one (Euclidean in θ), so consecutive solves start close.
+    """
+    t = np.asarray(thetas, np.float64).reshape(len(thetas), -1)
+    P = len(t)
+    if P == 0:
+        return np.zeros(0, np.int64)
+    D = np.linalg.norm(t[:, None, :] - t[None, :, :], axis=2)
+    order = np.empty(P, np.int64)
+    visited = np.zeros(P, bool)
+    cur = int(np.argmin(np.linalg.norm(t, axis=1)))
+    for i in range(P):  # inherently sequential; each step is one vectorised argmin
+        order[i] = cur
+        visited[cur] = True
+        if i + 1 < P:
+            d = np.where(visited, np.inf, D[cur])
+            cur = int(np.argmin(d))
+    return order
+
+
+# --- quasistatic chunks ----------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class PoseChunk:
+    """Poses solved in sequence by one task (already in warm-start order).
+
+    keys : (c,) content keys; ids : (c,) sample ids; thetas : (c, b, 3).
+    """
+    physics: Physics
+    scene: object
+    out: str
+    root: str
+    keys: tuple
+    ids: tuple
+    thetas: np.ndarray
+
+
+def sample_arrays(model, theta: np.ndarray, x: np.ndarray) -> dict:
+    """What one stored quasistatic sample holds (see ``pipelines.store``)."""
+    n = model.mesh.n_surface
+    xs, R = skin_frames(model, theta)
+    d_local = np.einsum("nji,nj->ni", R[:n], x[:n] - xs[:n])
+    return {"theta": np.asarray(theta, np.float64), "x": np.asarray(x, np.float64),
+            "x_skin": xs[:n].astype(np.float32), "d_local": d_local.astype(np.float32),
+            "A_rot": R[:n].astype(np.float32)}
+
+
+def solve_chunk(task: PoseChunk) -> list[dict]:
+    """Solve the missing samples of a chunk; return one summary dict per sample."""
+    model = model_of(task.physics, task.scene, task.out)
+    solve = resolve(task.physics.solve)
+    store = SampleStore(Path(task.root))
+    prev = None
+    out = []
+    for key, sid, theta in zip(task.keys, task.ids, task.thetas):
+        state = store.has(key)
+        if state == "done":
+            s = store.load(key)
+            if s is not None:
+                prev = (theta, s["x"])
+                out.append({"key": key, "id": sid, "status": "reused"})
+                continue
+        elif state == "failed":
+            out.append({"key": key, "id": sid, "status": "failed-reused"})
+            continue
+        x0 = None if prev is None else warm_start(model, theta, *prev)
+        t0 = time.perf_counter()
+        x, stats = solve(model, theta, x0)
+        stats = dict(stats, seconds=float(stats.get("seconds", time.perf_counter() - t0)),
+                     warm=x0 is not None, sample_id=int(sid))
+        ok = bool(stats.get("converged")) and bool(np.all(np.isfinite(x)))
+        if not ok:
+            stats["converged"] = False
+            store.save(key, {"theta": np.asarray(theta, np.float64)}, stats, failed=True)
+        else:
+            store.save(key, sample_arrays(model, theta, x), stats)
+            prev = (theta, x)
+        out.append({"key": key, "id": sid, "status": "computed" if ok else "failed",
+                    "iterations": int(stats.get("iterations", 0)), "warm": x0 is not None,
+                    "seconds": stats["seconds"]})
+    return out
+
+
+# --- dynamics segments -----------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class Segment:
+    """Frames ``start:stop`` of one motion; its state comes from the segment before."""
+    physics: Physics
+    scene: object
+    out: str
+    root: str
+    key: str
+    motion: str
+    start: int
+    thetas: np.ndarray            # (f, b, 3) this segment's frames
+    root_translation: np.ndarray  # (f, 3)
+    fps: float
+
+
+def simulate(task: Segment, previous: dict | None) -> dict:
+    """Simulate one segment (or reuse it); returns {"key", "state", "status", ...}.
+
+    ``previous`` is the result of the segment before (None for the first); its
+    ``state`` (positions, velocities) starts this one. A stored segment is
+    reused without touching the solver.
+    """
+    store = SampleStore(Path(task.root))
+    s = store.load(task.key)
+    if s is not None:
+        return {"key": task.key, "status": "reused", "state": {"x": s["state_x"], "v": s["state_v"]}}
+    if previous is not None and previous.get("status") == "failed":
+        return {"key": task.key, "status": "skipped", "state": None}
+    model = model_of(task.physics, task.scene, task.out)
+    sim = resolve(task.physics.simulate)
+    state = None if previous is None else previous["state"]
+    t0 = time.perf_counter()
+    X, stats, new_state = sim(model, task.thetas, task.fps, state, task.root_translation)
+    n = model.mesh.n_surface
+    conv = np.asarray(stats.get("converged", [True] * len(X)), bool)
+    ok = bool(conv.all()) and bool(np.all(np.isfinite(X)))
+    xs = np.stack([skin_frames_translated(model, th, tr) for th, tr in zip(task.thetas, task.root_translation)])
+    meta = {"motion": task.motion, "start": task.start, "frames": len(X),
+            "seconds": time.perf_counter() - t0}
+    arrays = {"theta": task.thetas, "root_translation": task.root_translation,
+              "x_D": X[:, :n].astype(np.float32), "x_skin": xs[:, :n].astype(np.float32),
+              "iterations": np.asarray(stats.get("iterations", np.zeros(len(X))), np.int64),
+              "residual": np.asarray(stats.get("residual", np.zeros(len(X))), np.float64),
+              "frame_seconds": np.asarray(stats.get("seconds", np.zeros(len(X))), np.float64),
+              "converged": conv, "state_x": new_state["x"], "state_v": new_state["v"]}
+    if not ok:
+        store.save(task.key, {k: arrays[k] for k in ("theta", "iterations", "residual", "converged")},
+                   dict(meta, converged=False), failed=True)
+        return {"key": task.key, "status": "failed", "state": None}
+    store.save(task.key, arrays, dict(meta, converged=True))
+    return {"key": task.key, "status": "computed", "state": new_state,
+            "iterations": int(arrays["iterations"].sum())}
+
+
+def skin_frames_translated(model, theta: np.ndarray, root_translation: np.ndarray) -> np.ndarray:
+    """(N, 3) skinned node positions at one frame including the root translation."""
+    xs, _ = skin_frames(model, theta)
+    return xs + np.asarray(root_translation, np.float64)[None]

@@ -1,0 +1,196 @@
+"""A fake scene model and solver for the pipeline's infrastructure tests.
+
+The model is a real little tet bar (45 nodes) on a real two-bone skeleton with
+LBS (``tetmesh.rig``/``tetmesh.skinning``); the "solver" is a Newton iteration
+on a per-node cubic residual whose root depends on the pose and on the
+material's Young's modulus, so warm starts save iterations, material changes
+change results, and everything runs in milliseconds.
+
+Behaviour switches live in ``OUT/fake.json`` (read by every worker):
+``sleep`` seconds per solve, ``fail_above`` (poses with θ[1, 2] above it do not
+converge), ``crash_dir`` (kill the worker process the first time each sample is
+solved), ``raise_dir`` (raise the first time).
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from tetmesh.mesh import TetMesh
+from tetmesh.rig import Skeleton, bone_frames
+from pipelines.tasks import Physics
+
+PHYSICS = Physics(model="fakes:model", solve="fakes:solve", simulate="fakes:simulate")
+
+
+def _grid_mesh(nx=5, ny=3, nz=3, length=0.4, width=0.1) -> TetMesh:
+    g = np.stack(np.meshgrid(np.linspace(0, length, nx), np.linspace(-width / 2, width / 2, ny),
+                             np.linspace(-width / 2, width / 2, nz), indexing="ij"), -1).reshape(-1, 3)
+    idx = np.arange(len(g)).reshape(nx, ny, nz)
+    tets = []
+    kuhn = [(0, 1, 3, 7), (0, 1, 5, 7), (0, 2, 3, 7), (0, 2, 6, 7), (0, 4, 5, 7), (0, 4, 6, 7)]
+    for i in range(nx - 1):
+        for j in range(ny - 1):
+            for k in range(nz - 1):
+                c = [idx[i + a, j + b, k + d] for a in (0, 1) for b in (0, 1) for d in (0, 1)]
+                tets += [[c[q] for q in t] for t in kuhn]
+    T = np.array(tets)
+    e = g[T[:, 1:]] - g[T[:, :1]]
+    neg = np.linalg.det(e) < 0
+    T[neg] = T[neg][:, [0, 2, 1, 3]]
+    faces = np.sort(T[:, [[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]]].reshape(-1, 3), axis=1)
+    u, cnt = np.unique(faces, axis=0, return_counts=True)
+    F = u[cnt == 1]
+    surf = np.unique(F)
+    inner = np.setdiff1d(np.arange(len(g)), surf)
+    perm = np.r_[surf, inner]
+    inv = np.empty_like(perm)
+    inv[perm] = np.arange(len(perm))
+    return TetMesh(g[perm], inv[T], inv[F], len(surf))
+
+
+@dataclass(frozen=True, eq=False)
+class FakeCharacter:
+    V: np.ndarray
+    F: np.ndarray
+    uv: np.ndarray
+    face_uv: np.ndarray
+    skeleton: Skeleton
+
+
+@dataclass(frozen=True, eq=False)
+class FakeModel:
+    scene: object
+    character: FakeCharacter
+    mesh: TetMesh
+    W: np.ndarray
+    kinematic: np.ndarray
+    surface_source: np.ndarray
+    key: str
+    config: dict
+
+    @property
+    def skeleton(self):
+        return self.character.skeleton
+
+    def skin_transforms(self, theta):
+        from tetmesh.rig import forward_kinematics
+        from tetmesh.skinning import lbs_transforms
+        return lbs_transforms(self.W, forward_kinematics(self.skeleton, theta))
+
+
+def skeleton() -> Skeleton:
+    heads = np.array([[0.0, 0, 0], [0.2, 0, 0]])
+    tails = np.array([[0.2, 0, 0], [0.4, 0, 0]])
+    frames = bone_frames(heads, tails, np.zeros(2))
+    lim = np.radians(np.array([[[-10, 10]] * 3, [[-60, 60], [-20, 20], [-60, 60]]], float))
+    return Skeleton(("upper", "lower"), np.array([-1, 0]), heads, tails, frames, lim)
+
+
+def model(scene, out) -> FakeModel:
+    cfg_path = Path(out) / "fake.json"
+    cfg = json.loads(cfg_path.read_text()) if cfg_path.exists() else {}
+    if cfg.get("unmeshable"):
+        raise ValueError(f"scene '{scene.name}': tetgen failed (exit 134: fake); fix [mesh] settings")
+    mesh = _grid_mesh()
+    s = np.clip((mesh.X[:, 0] - 0.15) / 0.1, 0, 1)
+    W = np.stack([1 - s, s], 1)
+    kin = mesh.X[:, 0] < 1e-9
+    n = mesh.n_surface
+    uv = mesh.X[:n, :2] * 2
+    ch = FakeCharacter(mesh.X[:n], mesh.F, uv, mesh.F.copy(), skeleton())
+    return FakeModel(scene, ch, mesh, W, kin, np.arange(n), "fakemesh-" + cfg.get("mesh", "1"), cfg)
+
+
+ALPHA = 1e9       # cubic stiffness: far from the root Newton crawls, near it it flies
+
+
+def _target(m: FakeModel, theta) -> np.ndarray:
+    T = m.skin_transforms(np.asarray(theta)[None])[0]
+    xs = np.einsum("nij,nj->ni", T[:, :, :3], m.mesh.X) + T[:, :, 3]
+    sag = (3e2 / m.scene.material.youngs) * m.mesh.X[:, 0] ** 2 * (1.5 + np.sin(3 * theta[1, 2]))
+    return xs, xs + np.c_[0 * sag, 0 * sag, -sag]
+
+
+def _marker(d: str | None, theta) -> Path | None:
+    if not d:
+        return None
+    return Path(d) / (np.asarray(theta, np.float64).tobytes().hex()[:40] + ".marker")
+
+
+def solve(m: FakeModel, theta, x0=None):
+    cfg = m.config
+    t0 = time.perf_counter()
+    if cfg.get("sleep"):
+        time.sleep(cfg["sleep"])
+    for kind in ("crash_dir", "raise_dir"):
+        mk = _marker(cfg.get(kind), theta)
+        if mk is not None and not mk.exists():
+            mk.parent.mkdir(parents=True, exist_ok=True)
+            mk.write_text("x")
+            if kind == "crash_dir":
+                os._exit(13)
+            raise RuntimeError("injected task failure")
+    xs, xt = _target(m, theta)
+    x = xs.copy() if x0 is None else np.array(x0, float)
+    x[m.kinematic] = xs[m.kinematic]
+    free = ~m.kinematic
+    res = []
+    for it in range(200):
+        e = x[free] - xt[free]
+        r = e + ALPHA * e**3
+        res.append(float(np.abs(r).max()))
+        if res[-1] < 1e-12:
+            break
+        x[free] -= r / (1 + 3 * ALPHA * e**2)
+    conv = res[-1] < 1e-12 and not (cfg.get("fail_above") is not None and theta[1, 2] > cfg["fail_above"])
+    return x, {"iterations": it, "residual": res[-1], "converged": bool(conv),
+               "seconds": time.perf_counter() - t0, "message": "" if conv else "fake: no convergence"}
+
+
+def simulate(m: FakeModel, thetas, fps, state=None, root_translation=None):
+    """Backward Euler of unit masses on springs to their skinned targets (closed form)."""
+    h, k, c = 1.0 / fps, 400.0, 4.0
+    T = m.skin_transforms(np.asarray(thetas))
+    xs = np.einsum("fnij,nj->fni", T[..., :3], m.mesh.X) + T[..., 3]
+    if root_translation is not None:
+        xs = xs + np.asarray(root_translation)[:, None]
+    if m.config.get("sleep"):
+        time.sleep(m.config["sleep"])
+    x = xs[0].copy() if state is None else state["x"].copy()
+    v = np.zeros_like(x) if state is None else state["v"].copy()
+    X = np.empty_like(xs)
+    for f in range(len(xs)):
+        v = (v + h * k * (xs[f] - x)) / (1 + h * c + h * h * k)
+        x = x + h * v
+        x[m.kinematic] = xs[f][m.kinematic]
+        X[f] = x
+    n = len(xs)
+    return X, {"iterations": [1] * n, "residual": [0.0] * n, "seconds": [0.0] * n,
+               "converged": [True] * n}, {"x": x, "v": v}
+
+
+def crash_once(marker: str) -> int:
+    """Kill this worker process the first time (marker absent); return 42 after."""
+    p = Path(marker)
+    if not p.exists():
+        p.write_text("crashed")
+        os._exit(13)
+    return 42
+
+
+def raise_once(marker: str) -> int:
+    p = Path(marker)
+    if not p.exists():
+        p.write_text("raised")
+        raise RuntimeError("injected failure")
+    return 7
+
+
+def thread_env(_=None) -> str:
+    return os.environ.get("OMP_NUM_THREADS", "")

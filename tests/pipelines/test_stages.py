@@ -1,0 +1,171 @@
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+import fakes
+from pipelines import cluster, stages
+from pipelines.store import SampleStore
+from pipelines.tasks import warm_start_order
+from tetmesh.scene import parse
+
+
+def scene(youngs=3.0e4, n=16, name="fakebar"):
+    return parse({"name": name, "material": {"youngs": youngs},
+                  "poses": {"random": n, "joints": ["lower"], "seed": 3}})
+
+
+def run(sc, out, **kw):
+    kw.setdefault("workers", 0)
+    return stages.dataset(sc, out, physics=fakes.PHYSICS, progress=False, **kw)
+
+
+@pytest.fixture(scope="module")
+def client():
+    with cluster.client(workers=2) as c:
+        yield c
+
+
+def test_dataset_schema_and_content(tmp_path):
+    r = run(scene(), tmp_path)
+    assert (r.computed, r.reused, r.failed) == (16, 0, 0)
+    with h5py.File(r.path, "r") as f:
+        a = dict(f.attrs)
+        assert a["scene"] == "fakebar" and json.loads(a["bones"]) == ["upper", "lower"]
+        assert a["surface_vertices"] == 42 and a["material.youngs"] == 3.0e4
+        assert json.loads(a["settings"])["poses"]["random"] == 16
+        P = len(f["theta"])
+        assert f["theta"].shape == (P, 2, 3) and f["theta"].dtype == np.float64
+        for k in ("x_skin", "x_qs", "d_local"):
+            assert f[k].shape == (P, 42, 3) and f[k].dtype == np.float32 and f[k].chunks == (1, 42, 3)
+        assert f["x_qs_volume"].shape == (P, 45, 3)
+        assert f["sample_id"][()].tolist() == list(range(16)) and f["converged"][()].all()
+        # d_local really is the displacement in the skinning frame: A_rot d_local = x_qs - x_skin
+        d_world = np.einsum("pnij,pnj->pni", f["A_rot"][()], f["d_local"][()])
+        np.testing.assert_allclose(d_world, f["x_qs"][()] - f["x_skin"][()], atol=2e-6)
+        assert np.abs(f["d_local"][()]).max() > 1e-3            # the fake does displace the flesh
+        assert f["surface/F"].shape[1] == 3 and f["surface/face_uv"].shape == f["surface/F"].shape
+    assert stages.validate(scene(), tmp_path).ok
+
+
+def test_second_run_touches_no_sample(tmp_path, monkeypatch):
+    run(scene(), tmp_path)
+    calls = {"load": 0, "solve": 0}
+    orig = SampleStore.load
+    monkeypatch.setattr(SampleStore, "load", lambda *a, **k: (calls.__setitem__("load", calls["load"] + 1), orig(*a, **k))[1])
+    monkeypatch.setattr(fakes, "solve", lambda *a, **k: calls.__setitem__("solve", calls["solve"] + 1))
+    r = run(scene(), tmp_path)
+    assert (r.computed, r.reused) == (0, 16) and calls == {"load": 0, "solve": 0}
+    assert "nothing to do" in r.message
+
+
+def test_material_change_recomputes_all_and_says_so(tmp_path):
+    a = run(scene(), tmp_path)
+    x_a = h5py.File(a.path, "r")["x_qs"][()]
+    b = run(scene(youngs=4.0e4), tmp_path)
+    assert b.computed == 16 and "material.youngs: 30000.0 -> 40000.0" in b.message
+    x_b = h5py.File(b.path, "r")["x_qs"][()]
+    assert np.abs(x_a - x_b).max() > 1e-4
+    c = run(scene(), tmp_path)                   # back to the old value: reused from the store
+    assert c.computed == 0 and c.reused == 16
+
+
+def test_only_new_poses_are_computed(tmp_path):
+    run(scene(n=12), tmp_path)
+    r = run(scene(n=16), tmp_path)
+    assert (r.computed, r.reused) == (4, 12)
+
+
+def test_corrupted_sample_is_recomputed(tmp_path):
+    r = run(scene(), tmp_path)
+    files = sorted((tmp_path / "fakebar" / "quasistatic" / "samples").glob("*.npz"))
+    victim = files[3]
+    victim.write_bytes(victim.read_bytes()[:100])
+    r.path.unlink()
+    r2 = run(scene(), tmp_path)
+    assert (r2.computed, r2.corrupted) == (1, 1) and "corrupted" in r2.message
+    assert (tmp_path / "fakebar" / "quasistatic" / "corrupt" / victim.name).exists()
+    assert stages.validate(scene(), tmp_path).ok
+
+
+def test_corrupted_h5_reported_then_rebuilt_without_solves(tmp_path):
+    r = run(scene(), tmp_path)
+    stages.dynamics(scene(), tmp_path, workers=0, physics=fakes.PHYSICS, progress=False)
+    r.path.write_bytes(b"\x89HDF\r\n\x1a\n" + b"\0" * 64)
+    v = stages.validate(scene(), tmp_path)
+    assert not v.ok and "corrupted" in v.problems[0] and "quasistatic.h5" in v.problems[0]
+    assert any("dynamics.h5" in c for c in v.checked)       # the rest is still checked (and fine)
+    r2 = run(scene(), tmp_path)
+    assert (r2.computed, r2.reused) == (0, 16)
+    assert stages.validate(scene(), tmp_path).ok
+
+
+def test_unconverged_samples_are_not_ground_truth(tmp_path):
+    (tmp_path / "fake.json").write_text(json.dumps({"fail_above": 0.3}))
+    th = stages.poses.training_poses(scene(), fakes.skeleton())
+    n_bad = int((th[:, 1, 2] > 0.3).sum())
+    assert 0 < n_bad < 16
+    r = run(scene(), tmp_path)
+    assert r.failed == n_bad and "failed" in r.message
+    with h5py.File(r.path, "r") as f:
+        assert len(f["theta"]) == 16 - n_bad and f["converged"][()].all()
+        assert sorted(f["failed/sample_id"][()].tolist()) == np.flatnonzero(th[:, 1, 2] > 0.3).tolist()
+        assert (f["failed/stats/iterations"][()] > 0).all()
+    assert len(list((tmp_path / "fakebar" / "quasistatic" / "failed").glob("*.npz"))) == n_bad
+    assert stages.validate(scene(), tmp_path).ok
+    assert run(scene(), tmp_path).computed == 0                 # failures are remembered, not retried
+
+
+def test_unmeshable_scene_is_a_clear_error(tmp_path):
+    (tmp_path / "fake.json").write_text(json.dumps({"unmeshable": True}))
+    with pytest.raises(ValueError, match="tetgen failed"):
+        run(scene(), tmp_path)
+
+
+def test_warm_start_order_is_a_nearest_neighbour_path():
+    th = np.random.default_rng(0).normal(size=(40, 2, 3))
+    o = warm_start_order(th)
+    assert sorted(o.tolist()) == list(range(40))
+    step = np.linalg.norm(np.diff(th[o].reshape(40, -1), axis=0), axis=1).mean()
+    rand = np.linalg.norm(np.diff(th.reshape(40, -1), axis=0), axis=1).mean()
+    assert step < 0.7 * rand
+
+
+def test_warm_starts_save_iterations(tmp_path):
+    r = run(scene(n=32), tmp_path, chunk=8)
+    with h5py.File(r.path, "r") as f:
+        it, warm = f["stats/iterations"][()], f["stats/warm"][()]
+    assert warm.sum() == 32 - 4                                 # one cold start per chunk
+    assert it[warm].mean() < 0.9 * it[~warm].mean()
+
+
+def test_dask_run_equals_serial_run(tmp_path, client):
+    a = run(scene(), tmp_path / "serial", chunk=4)
+    b = run(scene(), tmp_path / "dask", chunk=4, scheduler=client.scheduler.address)
+    assert b.computed == 16
+    fa, fb = h5py.File(a.path, "r"), h5py.File(b.path, "r")
+    np.testing.assert_array_equal(fa["x_qs_volume"][()], fb["x_qs_volume"][()])
+
+
+def test_dynamics_segments_resume_and_reuse(tmp_path, client):
+    sc = scene()
+    r = stages.dynamics(sc, tmp_path, workers=0, physics=fakes.PHYSICS, progress=False, segment_frames=10)
+    assert r.computed == 6 and r.failed == 0                   # 2 s at 30 fps = 60 frames
+    with h5py.File(r.path, "r") as f:
+        g = f["sweep"]
+        assert g["x_D"].shape == (60, 42, 3) and g["theta"].shape == (60, 2, 3)
+        np.testing.assert_allclose(g["t"][()], np.arange(60) / 30)
+        full = g["x_D"][()]
+        assert np.abs(full - g["x_skin"][()]).max() > 1e-4   # dynamics lag the skin
+    seg = sorted((tmp_path / "fakebar" / "dynamics" / "samples").glob("*.npz"), key=lambda p: p.stat().st_mtime)
+    for p in seg[3:]:                              # lose the last three segments
+        p.unlink()
+    r.path.unlink()
+    r2 = stages.dynamics(sc, tmp_path, scheduler=client.scheduler.address, physics=fakes.PHYSICS,
+                         progress=False, segment_frames=10)
+    assert (r2.computed, r2.reused) == (3, 3)
+    with h5py.File(r2.path, "r") as f:
+        np.testing.assert_allclose(f["sweep/x_D"][()], full, atol=1e-6)
+    assert stages.dynamics(sc, tmp_path, workers=0, physics=fakes.PHYSICS, progress=False,
+                           segment_frames=10).computed == 0
