@@ -35,7 +35,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from fem.distance import (PT, PE0, PP2, _EDGES, closest_point_weights, point_triangle_distance,
+from fem.distance import (PT, PE0, PP2, _EDGES, _face_params, closest_point_weights, point_triangle_distance,
                           point_triangle_distance_gradient, point_triangle_distance_hessian,
                           point_triangle_distance_type, psd_projection)
 
@@ -437,6 +437,15 @@ class BarrierContact:
 class PenetrationPenalty:
     """Signed-distance penalty that pushes interpenetrating vertices out.
 
+    The pairing is frozen at ``x_ref`` (the start of a solve): each vertex that
+    is inside there keeps its closest triangle of the other group, and its
+    energy is ``k/2 (offset - phi)^2`` while ``phi < offset``, ``phi`` the
+    signed distance to that triangle's plane (outward positive). Frozen pairs
+    and the plane distance make the energy C1 and free of kinks for the whole
+    solve (a closest-triangle switch is a convex kink that stalls a line search).
+    ``grad phi = [n, -w0 n, -w1 n, -w2 n]`` exactly (w: barycentrics of the
+    projection, n: unit normal); the Hessian is Gauss-Newton ``k grad phi grad phi^T``.
+
     Parameters
     ----------
     surface : ContactSurface
@@ -445,51 +454,162 @@ class PenetrationPenalty:
     depth : float
         How deep below the other group a vertex still counts as inside, metres.
     offset : float
-        Target separation: vertices with signed distance below it are pushed
-        (use the barrier's d_hat so the barrier takes over smoothly).
+        Target separation (use the barrier's d_hat so the barrier takes over smoothly).
+    x_ref : (3n,) or (n, 3) float64
+        Configuration that fixes the pairs.
     """
 
-    def __init__(self, surface: ContactSurface, stiffness: float, depth: float, offset: float = 0.0):
+    def __init__(self, surface: ContactSurface, stiffness: float, depth: float, offset: float, x_ref):
         for name, val in (("stiffness", stiffness), ("depth", depth)):
             if not (np.isfinite(val) and val > 0):
                 raise ValueError(f"penalty {name} must be finite and > 0, got {val}")
         if not (np.isfinite(offset) and 0 <= offset < depth):
             raise ValueError(f"penalty offset must be in [0, depth), got {offset} (depth {depth})")
         self.surface, self.k, self.depth, self.offset = surface, float(stiffness), float(depth), float(offset)
+        c, phi, _ = surface.signed_distances(np.asarray(x_ref, dtype=np.float64).reshape(-1, 3), depth)
+        self.nodes = c.nodes[phi < 0]                  # (q, 4) vertex, t0, t1, t2
         self._cache = _Cached()
 
     def _state(self, x):
         def make(x):
             X = x.reshape(-1, 3)
-            c, phi, u = self.surface.signed_distances(X, self.depth)
+            p, t = X[self.nodes[:, 0]], X[self.nodes[:, 1:]]
+            n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+            n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+            phi = ((p - t[:, 0]) * n).sum(1)
             act = phi < self.offset
-            w = closest_point_weights(X[c.v[act]], *X[self.surface.F[c.f[act]]].transpose(1, 0, 2), c.kind[act])
-            return c.nodes[act], phi[act], u[act], w
+            uv = _face_params(p[act], t[act])
+            w = np.column_stack([1.0 - uv.sum(1), uv])
+            a = np.concatenate([np.ones((len(w), 1)), -w], axis=1)
+            grad = (a[:, :, None] * n[act, None, :]).reshape(len(w), 12)
+            return self.nodes[act], phi[act], grad
         return self._cache.get(x, make)
 
-    def _grad_phi(self, u, w):
-        a = np.concatenate([np.ones((len(w), 1)), -w], axis=1)
-        return (a[:, :, None] * u[:, None, :]).reshape(len(w), 12)     # d phi / d(p, t0, t1, t2)
-
     def energy(self, x) -> float:
-        _, phi, _, _ = self._state(np.asarray(x, dtype=np.float64))
+        _, phi, _ = self._state(np.asarray(x, dtype=np.float64))
         return float(0.5 * self.k * ((self.offset - phi) ** 2).sum())
 
     def gradient(self, x) -> np.ndarray:
         x = np.asarray(x, dtype=np.float64)
-        nodes, phi, u, w = self._state(x)
-        g = -self.k * (self.offset - phi)[:, None] * self._grad_phi(u, w)
-        return _scatter_gradient(nodes, g, len(x) // 3)
+        nodes, phi, g = self._state(x)
+        return _scatter_gradient(nodes, -self.k * (self.offset - phi)[:, None] * g, len(x) // 3)
 
     def hessian(self, x) -> sp.csr_matrix:
         x = np.asarray(x, dtype=np.float64)
-        nodes, _, u, w = self._state(x)
-        g = self._grad_phi(u, w)
+        nodes, _, g = self._state(x)
         return _scatter_hessian(nodes, self.k * g[:, :, None] * g[:, None, :], len(x) // 3)
 
+
+def barrier_stiffness(force: float, dhat: float) -> float:
+    """Barrier stiffness kappa (J/m^4) whose repulsion at d = d_hat / 2 equals ``force`` (N).
+
+    At s = s_hat / 4 the barrier force magnitude is ``|b'(s)| 2 d = (3/4)(3 + 2 ln 4) kappa d_hat^3``.
+    """
+    return float(force / (0.75 * (3.0 + 2.0 * np.log(4.0)) * dhat ** 3))
+
+
+@dataclass(frozen=True)
+class ContactSettings:
+    """Self-contact controls.
+
+    dhat : barrier activation distance (m), e.g. 1 % of the mean edge length.
+    stiffness : barrier kappa (J/m^4); see :func:`barrier_stiffness`.
+    penalty_stiffness : k (N/m) of the interpenetration penalty.
+    depth : how deep below the other part a vertex still counts as inside (m).
+    max_rounds : penalty stiffening rounds (x4 each) before giving up.
+    """
+    dhat: float
+    stiffness: float
+    penalty_stiffness: float
+    depth: float
+    max_rounds: int = 6
+
+    def __post_init__(self):
+        for name in ("dhat", "stiffness", "penalty_stiffness", "depth"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"contact {name} must be finite and > 0, got {v}")
+        if self.depth <= self.dhat:
+            raise ValueError(f"contact depth ({self.depth}) must exceed dhat ({self.dhat}): "
+                             "use a few mean edge lengths")
+
+
+class SelfContact:
+    """The contact policy: barrier when apart, penalty while interpenetrating.
+
+    Parameters
+    ----------
+    surface : ContactSurface
+    settings : ContactSettings
+    """
+
+    def __init__(self, surface: ContactSurface, settings: ContactSettings):
+        self.surface, self.settings = surface, settings
+        self.barrier = BarrierContact(surface, settings.dhat, settings.stiffness)
+
+    def penalty_at(self, x, stiffness: float | None = None) -> PenetrationPenalty:
+        """The penetration penalty with pairs frozen at x (3n,)."""
+        s = self.settings
+        return PenetrationPenalty(self.surface, stiffness or s.penalty_stiffness, s.depth, s.dhat, x)
+
+    def penetrating(self, x) -> bool:
+        """True when some vertex of a group is inside the other part."""
+        return len(self.surface.penetration(np.asarray(x, float).reshape(-1, 3), self.settings.depth)[0]) > 0
+
     def stats(self, x) -> ContactStats:
-        X = np.asarray(x, dtype=np.float64).reshape(-1, 3)
-        c, phi, _ = self.surface.signed_distances(X, self.depth)
-        inside = phi < 0
-        return ContactStats(int((phi < self.offset).sum()), float(np.abs(phi).min(initial=np.inf)),
-                            float(-phi[inside].min(initial=0.0)) if inside.any() else 0.0, int(inside.sum()))
+        return self.barrier.stats(x, self.settings.depth)
+
+
+
+def solve_with_contact(potential, x0, contact: SelfContact, fixed=None, settings=None, wrap=None):
+    """Minimise ``potential`` + contact from a start that may interpenetrate (quasistatic or one
+    backward-Euler step).
+
+    While ``x`` interpenetrates, Newton runs on ``potential + penalty`` (pairs frozen at the
+    round's start, stiffness x4 per round, up to ``max_rounds``); once apart, on
+    ``potential + barrier`` with the CCD-capped line search.
+
+    Parameters
+    ----------
+    potential : Potential (elastic + pins + loads, or the incremental potential).
+    x0 : (3n,) float64 start; fixed dofs hold their targets.
+    contact : SelfContact
+    fixed : (3n,) bool or None.
+    settings : fem.newton.NewtonSettings or None.
+    wrap : optional callable applied to each contact term before it enters the sum (timing).
+
+    Returns
+    -------
+    result : fem.newton.SolveResult of the barrier phase (iterations include the penalty phase).
+    stats : ContactStats at the solution.
+
+    Raises
+    ------
+    fem.newton.NewtonError when a phase does not converge, PenetrationError when the penalty
+    cannot separate the parts.
+    """
+    from fem.newton import NewtonSettings, newton
+    from fem.potentials import Sum
+    settings = settings or NewtonSettings()
+    wrap = wrap or (lambda p: p)
+    x = np.array(x0, dtype=np.float64).ravel()
+    iters = 0
+    for k in range(contact.settings.max_rounds):
+        if not contact.penetrating(x):
+            break
+        pen = contact.penalty_at(x, contact.settings.penalty_stiffness * 4.0 ** k)
+        r = newton(Sum([potential, wrap(pen)]), x, fixed, settings)
+        x, iters = r.x, iters + r.stats.iterations
+    else:
+        if contact.penetrating(x):
+            st = contact.stats(x)
+            raise PenetrationError(f"{st.penetrating} vertices still interpenetrate (deepest "
+                                   f"{st.max_penetration:.3g} m) after {contact.settings.max_rounds} penalty "
+                                   "rounds: raise penalty_stiffness or depth, or start from a less extreme pose")
+    r = newton(Sum([potential, wrap(contact.barrier)]), x, fixed, settings)
+    r.stats.iterations += iters
+    return r, contact.stats(r.x)
+
+
+class PenetrationError(RuntimeError):
+    """Contact groups that stay interpenetrated after the penalty rounds."""

@@ -135,11 +135,11 @@ def test_penetration_depths_and_facing_filter():
     assert len(sheet.penetration(V, 0.5)[0]) == 0
 
 
-@pytest.mark.parametrize("gap", [-0.05, -0.01, 0.004])
+@pytest.mark.parametrize("gap", [-0.05, -0.01, -0.004])
 def test_penalty_gradient_matches_finite_differences(gap):
     X, S = _two_cubes(gap)
     X = X + np.random.default_rng(1).normal(scale=1e-3, size=X.shape)   # no ties between triangles
-    P = PenetrationPenalty(S, 1e3, depth=0.3, offset=0.01)
+    P = PenetrationPenalty(S, 1e3, depth=0.3, offset=0.01, x_ref=X)
     x = X.ravel()
     g = P.gradient(x)
     assert np.linalg.norm(g) > 1e-8
@@ -203,7 +203,8 @@ def test_interpenetrating_start_is_resolved_then_barrier_keeps_it_apart():
     free[24:] = True                                    # big cube fixed
     springs = _Springs(X, 10.0)                         # pulls the small cube back into the overlap
     assert S.penetration(X, 0.3)[1].max() == pytest.approx(0.05)
-    pen = PenetrationPenalty(S, 1e4, depth=0.3, offset=0.01)
+    pen = PenetrationPenalty(S, 1e4, depth=0.3, offset=0.01, x_ref=X)
+    assert len(pen.nodes) == 4
     x = _test_newton([springs, pen], X.ravel().copy(), free)
     assert len(S.penetration(x.reshape(-1, 3), 0.3)[0]) == 0
     B = BarrierContact(S, 0.01, 1e6)

@@ -1,0 +1,226 @@
+"""Backward Euler: convergence order, exact oscillator damping, stability, contact at rest, bad input."""
+import itertools
+
+import numpy as np
+import pytest
+import scipy.linalg as sla
+from scipy.integrate import solve_ivp
+
+from fem.contact import ContactSettings, ContactSurface, SelfContact, barrier_stiffness
+from fem.dynamics import (DynamicsSettings, Inertia, MotionError, backward_euler, lumped_mass, simulate,
+                          symplectic_euler)
+from fem.materials import InvertibleNeoHookean, NeoHookean
+from fem.newton import NewtonSettings
+from fem.potentials import Elastic, PinSprings
+
+G = (0.0, 0.0, -9.81)
+
+
+def _block(origin, size, nx=1):
+    """Box of nx x 1 x 1 cubes, 6 tets each; returns X, T, outward boundary faces F."""
+    size = np.broadcast_to(np.asarray(size, float), (3,))
+    grid = np.array([[i, j, k] for k in range(2) for j in range(2) for i in range(nx + 1)], float)
+    X = origin + grid * size / [nx, 1, 1]
+    idx = {tuple(p.astype(int)): n for n, p in enumerate(grid)}
+    T = []
+    for c in range(nx):
+        for perm in itertools.permutations(range(3)):
+            p = np.array([c, 0, 0])
+            tet = [idx[tuple(p)]]
+            for a in perm:
+                p = p.copy()
+                p[a] += 1
+                tet.append(idx[tuple(p)])
+            T.append(tet)
+    T = np.array(T)
+    vol = np.linalg.det(X[T[:, 1:]] - X[T[:, :1]])
+    T[vol < 0] = T[vol < 0][:, [0, 2, 1, 3]]
+    faces = np.sort(T[:, [[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]]].reshape(-1, 3), axis=1)
+    uniq, counts = np.unique(faces, axis=0, return_counts=True)
+    F = uniq[counts == 1]
+    n = np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]])
+    out = ((X[F].mean(1) - X.mean(0)) * n).sum(1) > 0
+    F[~out] = F[~out][:, [0, 2, 1]]
+    return X, T, F
+
+
+def test_single_tet_converges_first_order_in_h():
+    X, T, _ = _block(np.zeros(3), 0.1)
+    X, T = X[[0, 1, 2, 4]], np.array([[0, 1, 2, 3]])
+    mat = NeoHookean.from_youngs(200.0, 0.3)
+    psi = Elastic(X, T, mat)
+    m = lumped_mass(X, T, 1000.0)
+    v0 = np.zeros((4, 3))
+    v0[3] = [0.15, -0.1, 0.2]                           # ~20 % strain swing: nonlinear regime
+
+    def rhs(t, y):
+        x = X.copy()
+        x[3] = y[:3]
+        return np.r_[y[3:], -psi.gradient(x.ravel())[9:] / m[3] + G]
+
+    t_end = 0.1
+    ref = solve_ivp(rhs, (0, t_end), np.r_[X[3], v0[3]], method="DOP853", rtol=1e-12, atol=1e-14).y[:3, -1]
+    hs, errs = [], []
+    for N in (16, 32, 64):
+        Xs, _ = backward_euler(psi, m, X, v0, t_end / N, N, gravity=G, fixed_nodes=[0, 1, 2],
+                               settings=NewtonSettings(tol=1e-9, max_iters=30))
+        hs.append(t_end / N)
+        errs.append(np.linalg.norm(Xs[-1, 3] - ref))
+    assert np.linalg.norm(ref - X[3]) > 0.01           # it really moved
+    slope = np.polyfit(np.log(hs), np.log(errs), 1)[0]
+    print("backward Euler vs DOP853: h", hs, "error", errs, "slope", slope)
+    assert abs(slope - 1.0) < 0.15, (slope, errs)
+
+
+@pytest.mark.parametrize("wh", [0.1, 1.0, 2.5, 10.0])
+def test_linear_oscillator_energy_decays_by_one_over_one_plus_w2h2(wh):
+    m, k = 2.0, 50.0
+    w = np.sqrt(k / m)
+    h = wh / w
+    spring = PinSprings([0], np.zeros((1, 3)), k)
+    X, V = backward_euler(spring, np.array([m]), np.array([[0.1, 0.2, -0.3]]), np.array([[0.5, 0.0, 0.1]]), h, 8)
+    E = 0.5 * m * (V ** 2).sum((1, 2)) + 0.5 * k * (X ** 2).sum((1, 2))
+    np.testing.assert_allclose(E[1:] / E[:-1], 1.0 / (1.0 + wh ** 2), rtol=1e-9)
+
+
+def _stability_scene():
+    X, T, _ = _block(np.zeros(3), [0.3, 0.1, 0.1], nx=3)
+    mat = InvertibleNeoHookean.from_youngs(1e4, 0.3)
+    psi = Elastic(X, T, mat)
+    m = lumped_mass(X, T, 1000.0)
+    fixed = np.flatnonzero(X[:, 0] == 0)
+    free = np.setdiff1d(np.arange(len(X)), fixed)
+    dof = (3 * free[:, None] + np.arange(3)).ravel()
+    K = psi.hessian(X.ravel()).toarray()[np.ix_(dof, dof)]
+    w_max = np.sqrt(sla.eigh(K, np.diag(np.repeat(m[free], 3)), eigvals_only=True).max())
+    return X, psi, m, fixed, w_max
+
+
+def test_symplectic_euler_blows_up_above_its_step_limit_where_backward_euler_stays_bounded():
+    X, psi, m, fixed, w_max = _stability_scene()
+    v0 = np.zeros_like(X)
+    v0[X[:, 0] > 0.25, 2] = 0.01                       # small kick: the linear regime
+    amp = lambda traj: np.max(np.abs(np.nan_to_num(traj - X, nan=np.inf)), axis=(1, 2))
+    stable = symplectic_euler(psi, m, X, v0, 0.9 * 2 / w_max, 400, fixed_nodes=fixed)
+    unstable = symplectic_euler(psi, m, X, v0, 1.1 * 2 / w_max, 400, fixed_nodes=fixed)
+    assert np.isfinite(stable).all() and amp(stable).max() < 0.01
+    a = amp(unstable)
+    assert not np.isfinite(unstable).all() or a[-1] > 1e3 * a[1]
+    for wh in (2.2, 20.0):
+        Xb, _ = backward_euler(psi, m, X, v0, wh / w_max, 100, fixed_nodes=fixed,
+                               settings=NewtonSettings(tol=1e-7))
+        assert np.isfinite(Xb).all() and amp(Xb).max() < 0.01
+
+
+def test_block_dropped_on_a_plane_rests_with_contact_force_equal_to_weight():
+    Xb, T, Fb = _block(np.array([-0.05, -0.05, 0.01]), 0.1)
+    ground = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], float)
+    X = np.vstack([Xb, ground])
+    F = np.vstack([Fb, [[8, 9, 10], [8, 10, 11]]])
+    S = ContactSurface(F, [(np.arange(len(Fb)), np.array([len(Fb), len(Fb) + 1]))])
+    m = lumped_mass(X, T, 1000.0)
+    weight = m.sum() * 9.81
+    dhat = 1e-3
+    contact = SelfContact(S, ContactSettings(dhat, barrier_stiffness(weight / 4, dhat), 1e5, 0.02))
+    psi = Elastic(X, T, InvertibleNeoHookean.from_youngs(5e4, 0.3))
+    kin = np.arange(8, 12)
+    frames = np.repeat(ground[None], 61, axis=0)
+    tr = simulate(psi, m, X, kin, frames, DynamicsSettings(dt=0.02, gravity=G), contact)
+    x = tr.positions[-1]
+    f_contact = contact.barrier.forces(x.ravel())[:8, 2].sum()
+    assert f_contact == pytest.approx(weight, rel=0.02)
+    # at rest vertically; frictionless, so an in-plane drift/spin picked up at impact may remain
+    assert np.abs(tr.velocities[-1, :8, 2]).max() < 1e-3
+    assert x[:8, 2].min() > 0 and tr.stat("max_penetration").max() == 0.0
+    assert tr.stat("contact_pairs")[-1] >= 4
+    assert x[:8, 2].min() < dhat                       # it did come down onto the plane
+
+
+def _two_blocks(overlap):
+    """Left block (0.06 cube) with its right face `overlap` inside a right block (0.1 cube)."""
+    Xa, Ta, Fa = _block(np.array([-0.06 + overlap, 0.02, 0.02]), 0.06)
+    Xb, Tb, Fb = _block(np.zeros(3), 0.1)
+    X = np.vstack([Xa, Xb])
+    T = np.vstack([Ta, Tb + 8])
+    F = np.vstack([Fa, Fb + 8])
+    S = ContactSurface(F, [(np.arange(len(Fa)), np.arange(len(Fa), len(F)))])
+    return X, T, S
+
+
+def test_two_parts_pushed_together_do_not_interpenetrate():
+    X, T, S = _two_blocks(-0.004)                      # 4 mm apart
+    dhat = 5e-4
+    contact = SelfContact(S, ContactSettings(dhat, barrier_stiffness(5.0, dhat), 1e5, 0.02))
+    psi = Elastic(X, T, InvertibleNeoHookean.from_youngs(5e4, 0.3))
+    m = lumped_mass(X, T, 1000.0)
+    left = np.flatnonzero(X[:8, 0] < -0.05)            # left face of the left block: pushed +x
+    right = 8 + np.flatnonzero(X[8:, 0] > 0.09)        # right face of the right block: fixed
+    kin = np.r_[left, right]
+    push = np.linspace(0, 0.02, 16)                    # 2 cm: 4 mm gap then 16 mm of squeeze
+    frames = np.repeat(X[kin][None], len(push), axis=0)
+    frames[:, : len(left), 0] += push[:, None]
+    tr = simulate(psi, m, X, kin, frames, DynamicsSettings(dt=1 / 30), contact, mean_edge=0.06)
+    assert tr.stat("contact_pairs")[-1] >= 4           # really pressed together
+    assert tr.stat("max_penetration").max() <= 1e-6    # stated tolerance: 1 um (1.7e-5 edge lengths)
+    for x in tr.positions:
+        assert np.sqrt(S.candidates(x, dhat).s.min(initial=np.inf)) > 0
+
+
+def test_interpenetrating_start_is_resolved_and_stays_resolved():
+    X, T, S = _two_blocks(0.01)                        # 1 cm deep overlap
+    dhat = 5e-4
+    contact = SelfContact(S, ContactSettings(dhat, barrier_stiffness(5.0, dhat), 1e5, 0.03))
+    psi = Elastic(X, T, InvertibleNeoHookean.from_youngs(5e4, 0.3))
+    m = lumped_mass(X, T, 1000.0)
+    kin = np.r_[np.flatnonzero(X[:8, 0] < -0.04), 8 + np.flatnonzero(X[8:, 0] > 0.09)]
+    frames = np.repeat(X[kin][None], 20, axis=0)
+    tr = simulate(psi, m, X, kin, frames, DynamicsSettings(dt=1 / 30), contact)
+    depth = tr.stat("max_penetration")
+    assert depth[0] == pytest.approx(0.01, rel=1e-6)
+    resolved = np.flatnonzero(depth == 0)
+    assert resolved.size and np.all(depth[resolved[0]:] == 0)
+    assert resolved[0] <= 10
+
+
+def test_inertia_triad_and_lumped_mass():
+    X, T, _ = _block(np.zeros(3), 0.1)
+    m = lumped_mass(X, T, 1000.0)
+    assert m.sum() == pytest.approx(1.0)
+    xt = np.random.default_rng(0).normal(size=24)
+    I = Inertia(m, xt, 0.01)
+    x = xt + 0.01
+    g = I.gradient(x)
+    assert np.linalg.norm(g) > 1e-8
+    d = np.random.default_rng(1).normal(size=24)
+    assert (I.energy(x + 1e-6 * d) - I.energy(x - 1e-6 * d)) / 2e-6 == pytest.approx(g @ d, rel=1e-6)
+    np.testing.assert_allclose(I.hessian(x) @ d, np.repeat(m, 3) * d / 1e-4)
+
+
+@pytest.mark.parametrize("dt", [0.0, -0.01, float("nan"), float("inf")])
+def test_bad_time_step_is_an_error(dt):
+    with pytest.raises(ValueError, match="time step|dt"):
+        DynamicsSettings(dt=dt)
+    with pytest.raises(ValueError, match="time step"):
+        Inertia(np.ones(1), np.zeros(3), dt)
+
+
+@pytest.mark.parametrize("rho", [0.0, -1000.0, float("nan")])
+def test_bad_density_is_an_error(rho):
+    X, T, _ = _block(np.zeros(3), 0.1)
+    with pytest.raises(ValueError, match="density"):
+        lumped_mass(X, T, rho)
+
+
+def test_motion_that_jumps_too_far_is_reported_with_its_frame():
+    X, T, _ = _block(np.zeros(3), 0.1)
+    psi = Elastic(X, T, NeoHookean.from_youngs(5e4, 0.3))   # plain NH: an inverted start has no energy
+    m = lumped_mass(X, T, 1000.0)
+    kin = np.arange(8)[X[:, 2] > 0.05]                 # top face is kinematic
+    frames = np.repeat(X[kin][None], 5, axis=0)
+    frames[3:, :, 2] -= 1.0                            # frame 3 jumps 1 m down through the fixed...
+    kin = np.r_[kin, np.arange(8)[X[:, 2] < 0.05]]     # ...bottom face
+    frames = np.concatenate([frames, np.repeat(X[X[:, 2] < 0.05][None], 5, axis=0)], axis=1)
+    settings = DynamicsSettings(dt=0.01, max_substeps=4, newton=NewtonSettings(max_iters=8))
+    with pytest.raises(MotionError, match="frame 3") as e:
+        simulate(psi, m, X, kin, frames, settings)
+    assert e.value.frame == 3
