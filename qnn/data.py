@@ -12,7 +12,8 @@ Layout (one file per scene)::
     d_local   (P, n, 3) float32  x_qs - x_skin in the local skinning frame
     converged (P,) bool
     sample_id (P,) int64
-    optional: A_rot (P, n, 3, 3) float32  blended skinning 3x3 (d_world = A d_local)
+    optional: A_rot (P, n, 3, 3) float32  local frames R (d_world = R d_local),
+              the polar rotation of the blended skinning 3x3 (pipelines.store)
     /surface  uv (u, 2), face_uv (k, 3), F (k, 3), source (n,) int64
 
 Only converged samples are kept.

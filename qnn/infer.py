@@ -1,5 +1,6 @@
-"""Inference bundle: ``x_net(θ) = skin(θ) + A_rot(θ) d_net(θ)`` for a batch
-of poses, the function the spring stage consumes (paper §3.2).
+"""Inference bundle: ``x_net(θ) = skin(θ) + R(θ) d_net(θ)`` for a batch
+of poses, the function the spring stage consumes (paper §3.2); R is the
+polar rotation of each vertex's blended skinning transform (``local_frames``).
 
 A bundle (``QNN.save`` / ``QNN.load``, one torch file) carries the weights,
 the model and train configs, the target normalisation (buffers), the joint
@@ -18,9 +19,9 @@ import torch
 from .config import CHECKPOINT_FORMAT, CODE_VERSION, CNNConfig, PCAMLPConfig, TrainConfig
 from .data import QuasistaticData, check_identity
 from .models import QNNModel, build_model
-from .skin import SkinRig, rotation_features, skinned_positions, world_displacements
+from .skin import SkinRig, local_frames, rotation_features, skinned_positions, world_displacements
 from .train import TrainResult, predict
-from .uvmap import uv_vertex_map
+from .uvmap import uv_samples
 
 
 @dataclass(frozen=True, eq=False)
@@ -108,7 +109,7 @@ class QNN:
             raise ValueError("pass rest=(n, 3) rest surface vertices with transforms=")
         if A.shape != (len(t), self.n_vertices, 3, 4):
             raise ValueError(f"transforms returned {A.shape}, need (P={len(t)}, n={self.n_vertices}, 3, 4)")
-        return skinned_positions(A, np.asarray(V, np.float64)) + world_displacements(A, self.d_local(t))
+        return skinned_positions(A, np.asarray(V, np.float64)) + world_displacements(local_frames(A), self.d_local(t))
 
     # -- persistence ----------------------------------------------------------
     def save(self, path) -> Path:
@@ -145,9 +146,8 @@ class QNN:
         tcfg = TrainConfig.from_dict(blob["train_config"])
         sd, n, surf = blob["state_dict"], int(blob["n_vertices"]), blob["surface"]
         if kind == "cnn":
-            uv = surf["uv"].numpy()
-            model = build_model("cnn", blob["in_features"], mcfg, uv=uv, n=n,
-                                uv_vertex=uv_vertex_map(surf["F"].numpy(), surf["face_uv"].numpy(), len(uv)))
+            points = uv_samples(surf["F"].numpy(), surf["face_uv"].numpy(), surf["uv"].numpy(), n)
+            model = build_model("cnn", blob["in_features"], mcfg, points=points, n=n)
         else:
             pca = {k: torch.zeros_like(sd[f"decoder.{k}"]) for k in ("basis", "scale", "mean")}
             model = build_model("pca", blob["in_features"], mcfg, pca=pca)

@@ -22,10 +22,11 @@ from .config import CNNConfig, PCAMLPConfig
 
 class UVReadback(nn.Module):
     """Image (B, C, R, R) -> per-vertex values (B, n, C): bilinear samples at
-    the u UV entries (align_corners=False, border clamp: the numpy
+    the s read-back points (align_corners=False, border clamp: the numpy
     ``qnn.uvmap.sample`` convention), averaged over each vertex's copies.
 
-    uv : (u, 2) float, uv_vertex : (u,) int64 vertex of each UV entry.
+    uv : (s, 2) float sample points, uv_vertex : (s,) int64 their vertices
+    (``qnn.uvmap.uv_samples``).
     """
 
     def __init__(self, uv: np.ndarray, uv_vertex: np.ndarray, n: int):
@@ -146,16 +147,17 @@ class QNNModel(nn.Module):
         return self.decoder(x) * self.std + self.mean
 
 
-def build_model(kind: str, in_features: int, cfg, *, uv=None, uv_vertex=None, n: int | None = None,
+def build_model(kind: str, in_features: int, cfg, *, points=None, n: int | None = None,
                 mean=None, std=None, pca: dict | None = None) -> QNNModel:
-    """Construct a ``QNNModel`` of ``kind`` 'cnn' (needs uv, uv_vertex, n) or
-    'pca' (needs ``pca`` from ``pca_basis``); mean, std : (3,) normalisation."""
+    """Construct a ``QNNModel`` of ``kind`` 'cnn' (needs ``points``, a
+    ``qnn.uvmap.UVSamples``, and n vertices) or 'pca' (needs ``pca`` from
+    ``pca_basis``); mean, std : (3,) normalisation."""
     mean = torch.as_tensor(np.zeros(3) if mean is None else mean, dtype=torch.float32)
     std = torch.as_tensor(np.ones(3) if std is None else std, dtype=torch.float32)
     if kind == "cnn":
         if not isinstance(cfg, CNNConfig):
             raise ValueError(f"kind 'cnn' needs a CNNConfig, got {type(cfg).__name__}")
-        dec = PixelDecoder(in_features, cfg, UVReadback(uv, uv_vertex, n))
+        dec = PixelDecoder(in_features, cfg, UVReadback(points.uv, points.vertex, n))
     elif kind == "pca":
         if not isinstance(cfg, PCAMLPConfig):
             raise ValueError(f"kind 'pca' needs a PCAMLPConfig, got {type(cfg).__name__}")

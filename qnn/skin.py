@@ -48,12 +48,24 @@ def skinned_positions(A: np.ndarray, V: np.ndarray) -> np.ndarray:
     return np.einsum("pnij,nj->pni", A[..., :3], V) + A[..., 3]
 
 
-def world_displacements(A: np.ndarray, d_local: np.ndarray) -> np.ndarray:
-    """d_world = A_rot d_local with A_rot the 3x3 part of the blended transform.
+def local_frames(A: np.ndarray) -> np.ndarray:
+    """Local skinning frames: the rotation R of the polar decomposition
+    A_3x3 = R S of each blended transform (det R = +1), the frame the dataset
+    stage expresses d_local in (pipelines.store: d_local = Rᵀ (x_qs − x_skin)).
 
-    A : (P, n, 3, 3) or (P, n, 3, 4), d_local : (P, n, 3) -> (P, n, 3)
+    A : (..., 3, 3) or (..., 3, 4) -> (..., 3, 3) float64
     """
-    return np.einsum("pnij,pnj->pni", A[..., :3, :3], d_local)
+    U, _, Vt = np.linalg.svd(np.asarray(A, np.float64)[..., :3, :3])
+    flip = np.linalg.det(U @ Vt) < 0
+    if np.any(flip):
+        U = U.copy()
+        U[flip, :, -1] *= -1
+    return U @ Vt
+
+
+def world_displacements(R: np.ndarray, d_local: np.ndarray) -> np.ndarray:
+    """d_world = R d_local.  R : (P, n, 3, 3) local frames, d_local : (P, n, 3) -> (P, n, 3)."""
+    return np.einsum("pnij,pnj->pni", R, d_local)
 
 
 @dataclass(frozen=True, eq=False)

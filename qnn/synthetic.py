@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .data import write_quasistatic
-from .skin import SkinRig, euler_matrices, skinned_positions, world_displacements
+from .skin import SkinRig, euler_matrices, local_frames, skinned_positions, world_displacements
 
 BONES = ("upper", "lower")
 
@@ -125,7 +125,8 @@ def bar_dataset(path, poses: int = 256, resolution: int = 16, seed: int = 0, sce
     A = skin.transforms(theta)
     x_skin = skinned_positions(A, surf.V)
     d = bar_displacements(surf, theta)
-    x_qs = x_skin + world_displacements(A, d)
+    R = local_frames(A)
+    x_qs = x_skin + world_displacements(R, d)
     return write_quasistatic(path, scene=scene, rig=rig, bones=BONES, joints=BONES, theta=theta,
                              x_skin=x_skin, x_qs=x_qs, d_local=d, uv=surf.uv, face_uv=surf.face_uv,
-                             F=surf.F, A_rot=A[..., :3], qs_solve_s=qs_solve_s)
+                             F=surf.F, A_rot=R, qs_solve_s=qs_solve_s)

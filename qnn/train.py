@@ -21,8 +21,8 @@ from tqdm.auto import tqdm
 from .config import CNNConfig, PCAMLPConfig, TrainConfig
 from .data import DatasetError, QuasistaticData
 from .models import QNNModel, build_model, pca_basis
-from .skin import rotation_features, world_displacements
-from .uvmap import uv_vertex_map
+from .skin import local_frames, rotation_features, world_displacements
+from .uvmap import uv_samples
 
 
 @dataclass(frozen=True)
@@ -112,8 +112,8 @@ def train(data: QuasistaticData, kind: str, model_config, train_config: TrainCon
     if kind == "pca":
         pca = pca_basis(Y[split.train].numpy(), model_config.components)
         explained = pca["explained"]
-    uv_vertex = uv_vertex_map(data.F, data.face_uv, len(data.uv)) if kind == "cnn" else None
-    model = build_model(kind, X.shape[1], model_config, uv=data.uv, uv_vertex=uv_vertex, n=data.n_vertices,
+    points = uv_samples(data.F, data.face_uv, data.uv, data.n_vertices) if kind == "cnn" else None
+    model = build_model(kind, X.shape[1], model_config, points=points, n=data.n_vertices,
                         mean=mean, std=std, pca=pca)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -184,7 +184,7 @@ class ErrorStats:
 class Evaluation:
     """Skinning alone vs skinning + QNN on held-out poses.
 
-    frame : 'world' (d_world = A_rot d_local) or 'local' (no skinning
+    frame : 'world' (d_world = R d_local, R the local frames) or 'local' (no skinning
     transforms known: the QNN error is measured in the local frame).
     """
     lbs: ErrorStats
@@ -197,15 +197,16 @@ def evaluate(model: QNNModel, data: QuasistaticData, joint_index: np.ndarray, id
              transforms: Callable | None = None) -> Evaluation:
     """Vertex errors on poses ``idx``.
 
-    transforms : optional theta (P, b, 3) -> (P, n, 3, 4|3) blended skinning
-        transforms; else ``data.A_rot``; else the error is taken in the local frame.
+    transforms : optional theta (P, b, 3) -> (P, n, 3, 4) blended skinning
+        transforms (their polar rotations are the frames); else the dataset's
+        ``A_rot`` frames; else the error is taken in the local frame.
     """
     sub = data.subset(np.asarray(idx))
     d_net = predict(model, rotation_features(sub.theta, joint_index))
     lbs = np.linalg.norm(sub.x_qs.astype(np.float64) - sub.x_skin, axis=-1)
-    A = transforms(sub.theta) if transforms is not None else sub.A_rot
-    if A is not None:
-        x = sub.x_skin + world_displacements(np.asarray(A, np.float64), d_net)
+    R = local_frames(transforms(sub.theta)) if transforms is not None else sub.A_rot
+    if R is not None:
+        x = sub.x_skin + world_displacements(np.asarray(R, np.float64), d_net)
         qnn, frame = np.linalg.norm(x - sub.x_qs, axis=-1), "world"
     else:
         qnn, frame = np.linalg.norm(d_net - sub.d_local, axis=-1), "local"

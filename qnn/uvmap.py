@@ -34,22 +34,35 @@ class Rasterisation:
     covered: np.ndarray
 
 
-def uv_vertex_map(F: np.ndarray, face_uv: np.ndarray, n_uv: int) -> np.ndarray:
-    """Surface vertex of each UV entry.
+@dataclass(frozen=True, eq=False)
+class UVSamples:
+    """Where each vertex is read back: one point per distinct (vertex, UV entry)
+    pair of the face corners, so a seam vertex has several.
 
-    F, face_uv : (k, 3) int64 -> (u,) int64; raises if a UV entry is shared by
-    two vertices or unused.
+    uv : (s, 2) float64 sample positions, vertex : (s,) int64 their vertices.
+    """
+    uv: np.ndarray
+    vertex: np.ndarray
+
+
+def uv_samples(F: np.ndarray, face_uv: np.ndarray, uv: np.ndarray, n: int | None = None) -> UVSamples:
+    """Read-back points of a layout.
+
+    F, face_uv : (k, 3) int64 corners (vertex, UV entry), uv : (u, 2).
+    UV entries no face uses are ignored; one entry may serve several vertices
+    (the pipeline gives untextured cap vertices their nearest textured uv).
+    Raises if one of the n vertices has no UV at all.
     """
     F, face_uv = np.asarray(F, np.int64), np.asarray(face_uv, np.int64)
-    if F.shape != face_uv.shape:
-        raise ValueError(f"F {F.shape} and face_uv {face_uv.shape} must have the same shape (k, 3)")
-    owner = np.full(n_uv, -1, np.int64)
-    owner[face_uv.ravel()] = F.ravel()
-    if np.any(owner[face_uv.ravel()] != F.ravel()):
-        raise ValueError("a UV entry belongs to two different vertices; face_uv must split them")
-    if np.any(owner < 0):
-        raise ValueError(f"{int((owner < 0).sum())} UV entries are used by no face; drop them from uv")
-    return owner
+    if F.shape != face_uv.shape or F.ndim != 2 or F.shape[1] != 3:
+        raise ValueError(f"F {F.shape} and face_uv {face_uv.shape} must both be (k, 3)")
+    n = int(F.max()) + 1 if n is None else int(n)
+    pairs = np.unique(np.stack([F.ravel(), face_uv.ravel()], 1), axis=0)
+    missing = np.setdiff1d(np.arange(n), pairs[:, 0])
+    if len(missing):
+        raise ValueError(f"{len(missing)} vertices (e.g. {missing[:5].tolist()}) are in no face and have no UV; "
+                         f"drop them from the surface or give them a face")
+    return UVSamples(np.asarray(uv, np.float64)[pairs[:, 1]], pairs[:, 0])
 
 
 def _pixel_coords(uv: np.ndarray, R: int) -> np.ndarray:
@@ -68,12 +81,14 @@ def _barycentric(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> 
 
 
 def rasterise(uv: np.ndarray, face_uv: np.ndarray, resolution: int, extrapolate: float = 2.0,
-              budget: int = 2_000_000) -> Rasterisation:
+              faces: np.ndarray | None = None, budget: int = 2_000_000) -> Rasterisation:
     """Rasterise a UV layout into an R x R image of triangle ids and weights.
 
-    uv : (u, 2) float in [0, 1]², face_uv : (k, 3) int64.
+    uv : (u, 2) float in [0, 1]², face_uv : (k, 3) int64; ``faces`` : optional
+    (f,) indices of the faces to draw (e.g. leave out untextured cap faces).
     Triangles are binned by bounding-box size (powers of two) and each bin is
     processed in chunks of at most ``budget`` candidate pixels, vectorised.
+    Zero-area UV triangles cover nothing.
     """
     R = int(resolution)
     P = _pixel_coords(uv, R)[np.asarray(face_uv, np.int64)]        # (k, 3, 2)
@@ -81,6 +96,8 @@ def rasterise(uv: np.ndarray, face_uv: np.ndarray, resolution: int, extrapolate:
     hi = np.clip(np.floor(P.max(1) + 1e-9), 0, R - 1).astype(np.int64)
     ext = hi - lo + 1                                               # (k, 2) bbox size in px
     empty = np.any(P.max(1) < -1e-9, 1) | np.any(P.min(1) > R - 1 + 1e-9, 1)
+    if faces is not None:
+        empty |= ~np.isin(np.arange(len(P)), faces)
     tri = np.full((R, R), -1, np.int64)
     bary = np.zeros((R, R, 3))
     bins = np.ceil(np.log2(np.maximum(ext, 1))).astype(np.int64)
@@ -149,7 +166,7 @@ def sample(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
 
 
 def vertex_average(samples: np.ndarray, uv_vertex: np.ndarray, n: int) -> np.ndarray:
-    """Per-vertex mean of the UV copies: samples (u, C), uv_vertex (u,) -> (n, C)."""
+    """Per-vertex mean of the UV copies: samples (s, C), uv_vertex (s,) -> (n, C)."""
     out = np.zeros((n,) + samples.shape[1:])
     np.add.at(out, uv_vertex, samples)
     count = np.bincount(uv_vertex, minlength=n).astype(np.float64)
@@ -158,6 +175,6 @@ def vertex_average(samples: np.ndarray, uv_vertex: np.ndarray, n: int) -> np.nda
     return out / count.reshape((-1,) + (1,) * (samples.ndim - 1))
 
 
-def readback(img: np.ndarray, uv: np.ndarray, uv_vertex: np.ndarray, n: int) -> np.ndarray:
+def readback(img: np.ndarray, points: UVSamples, n: int) -> np.ndarray:
     """Per-vertex field read back from an image: (R, R, C) -> (n, C)."""
-    return vertex_average(sample(img, uv), uv_vertex, n)
+    return vertex_average(sample(img, points.uv), points.vertex, n)

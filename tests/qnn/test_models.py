@@ -11,8 +11,8 @@ from qnn.synthetic import bar_surface
 
 def _bar_model(cfg, n_in=18):
     s = bar_surface(12)
-    uvv = uvmap.uv_vertex_map(s.F, s.face_uv, len(s.uv))
-    return s, build_model("cnn", n_in, cfg, uv=s.uv, uv_vertex=uvv, n=len(s.V))
+    pts = uvmap.uv_samples(s.F, s.face_uv, s.uv)
+    return s, build_model("cnn", n_in, cfg, points=pts, n=len(s.V))
 
 
 def test_default_decoder_is_jin_2020():
@@ -38,7 +38,7 @@ def test_cnn_output_is_the_readback_of_its_image():
     with torch.no_grad():
         img = m.decoder.image(x)[1].permute(1, 2, 0).double().numpy()
         out = m.normalised(x)[1].double().numpy()
-    ref = uvmap.readback(img, s.uv, uvmap.uv_vertex_map(s.F, s.face_uv, len(s.uv)), len(s.V))
+    ref = uvmap.readback(img, uvmap.uv_samples(s.F, s.face_uv, s.uv), len(s.V))
     assert np.abs(ref).max() > 1e-3
     assert np.allclose(out, ref, atol=1e-5)
 
@@ -46,8 +46,8 @@ def test_cnn_output_is_the_readback_of_its_image():
 def test_normalisation_is_applied():
     cfg = CNNConfig(hidden=16, base_channels=8, base_resolution=4, blocks=2)
     s = bar_surface(8)
-    uvv = uvmap.uv_vertex_map(s.F, s.face_uv, len(s.uv))
-    m = build_model("cnn", 9, cfg, uv=s.uv, uv_vertex=uvv, n=len(s.V), mean=[1, 2, 3], std=[10, 20, 30]).eval()
+    pts = uvmap.uv_samples(s.F, s.face_uv, s.uv)
+    m = build_model("cnn", 9, cfg, points=pts, n=len(s.V), mean=[1, 2, 3], std=[10, 20, 30]).eval()
     x = torch.randn(2, 9)
     with torch.no_grad():
         assert torch.allclose(m(x), m.normalised(x) * torch.tensor([10., 20, 30]) + torch.tensor([1., 2, 3]))

@@ -50,3 +50,21 @@ def test_synthetic_map_is_nonlinear_and_vanishes_at_rest():
     assert np.abs(d[1] - 2 * d[0]).max() > 0.2 * np.abs(d[0]).max()   # not linear in theta
     W = bar_rig(s).W
     assert np.allclose(W.sum(1), 1.0)
+
+
+def test_local_frames_are_the_polar_rotation():
+    from qnn.skin import local_frames
+    rng = np.random.default_rng(4)
+    R0 = euler_matrices(rng.uniform(-2, 2, (6, 3)))
+    S0 = np.eye(3) * 0.8 + 0.1 * np.ones((3, 3))                 # symmetric positive definite
+    A = np.concatenate([R0 @ S0, rng.normal(size=(6, 3, 1))], -1)  # (6, 3, 4) affine
+    R = local_frames(A)
+    assert np.allclose(R, R0)
+    assert np.allclose(np.linalg.det(R), 1.0)
+    # a blend of two rotations (LBS) is not a rotation, its frame is
+    blend = 0.5 * (R0[:3] + R0[3:])
+    Rb = local_frames(blend)
+    assert np.abs(np.linalg.det(blend) - 1).max() > 1e-3
+    assert np.allclose(Rb @ np.swapaxes(Rb, 1, 2), np.eye(3))
+    S = np.swapaxes(Rb, 1, 2) @ blend
+    assert np.allclose(S, np.swapaxes(S, 1, 2))

@@ -16,7 +16,7 @@ def smooth_field(X):
 def roundtrip_error(V, F, uv, face_uv, values, R):
     r = uvmap.rasterise(uv, face_uv, R)
     img = uvmap.image(r, F, values)
-    back = uvmap.readback(img, uv, uvmap.uv_vertex_map(F, face_uv, len(uv)), len(V))
+    back = uvmap.readback(img, uvmap.uv_samples(F, face_uv, uv), len(V))
     return np.abs(back - values).max()
 
 
@@ -70,11 +70,16 @@ def test_seam_vertices_average_their_copies():
     assert rb(img).shape == (1, 3, 1)
 
 
-def test_bad_uv_maps_are_refused():
+def test_read_back_points_are_distinct_vertex_uv_pairs():
     F = np.array([[0, 1, 2], [0, 2, 3]])
-    with pytest.raises(ValueError, match="two different vertices"):
-        uvmap.uv_vertex_map(F, np.array([[0, 1, 2], [1, 2, 3]]), 4)
-    with pytest.raises(ValueError, match="no vertex|no UV entry"):
+    face_uv = np.array([[0, 1, 2], [4, 2, 2]])          # vertex 0 on a seam; uv 2 shared by 2 and 3
+    uv = np.arange(12.0).reshape(6, 2)                  # uv 3 and 5 unused
+    p = uvmap.uv_samples(F, face_uv, uv)
+    assert p.vertex.tolist() == [0, 0, 1, 2, 3]
+    assert np.array_equal(p.uv, uv[[0, 4, 1, 2, 2]])
+    with pytest.raises(ValueError, match=r"1 vertices \(e.g. \[4\]\) are in no face"):
+        uvmap.uv_samples(F, face_uv, uv, n=5)
+    with pytest.raises(ValueError, match="no UV entry"):
         uvmap.vertex_average(np.ones((2, 1)), np.array([0, 0]), 2)
 
 
