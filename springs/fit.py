@@ -281,6 +281,8 @@ def fit_lm(x_net, x_D, dt, init: SpringParams | None = None,
 
 def subproblem(problem: FitProblem, idx: np.ndarray) -> FitProblem:
     """The FitProblem restricted to vertices ``idx`` (vertices are independent)."""
+    if idx.shape[0] == problem.x0.shape[0]:
+        return problem                  # every vertex, in order (idx from flatnonzero)
     t = problem.target
     sub = CubicTarget(q=t.q[:, idx], a=t.a[:, idx], b=t.b[:, idx], c=t.c[:, idx],
                       dt=t.dt, t0=t.t0)
@@ -313,17 +315,17 @@ def lm(problem: FitProblem, theta: np.ndarray, settings: LMSettings = LMSettings
         big = np.abs(delta).max(1)
         delta *= np.minimum(1.0, settings.max_step / np.maximum(big, 1e-300))[:, None]
         trial = theta[act] + delta
-        L_trial = vertex_loss(subproblem(problem, act), trial)
-        ok = L_trial < loss[act]
+        # one sensitivity pass at the trial point: its loss decides, its
+        # gradient and Hessian are kept where the step is accepted
+        new = loss_terms(subproblem(problem, act), trial)
+        ok = new.loss < loss[act]
         acc = act[ok]
         theta[acc] = trial[ok]
+        loss[acc], grad[acc], hess[acc] = new.loss[ok], new.gradient[ok], new.hessian[ok]
         lam[act] = np.where(ok, lam[act] / 3.0, lam[act] * 4.0)
         step = np.abs(delta).max(1)
         done[act] = (ok & (step < settings.step_tol)) | (lam[act] > settings.max_lam) \
             | (grad[act] == 0.0).all(1)
-        if acc.size:
-            new = loss_terms(subproblem(problem, acc), theta[acc])
-            loss[acc], grad[acc], hess[acc] = new.loss, new.gradient, new.hessian
         hist.append(loss.sum())
         times.append(time.perf_counter() - start)
         if done.all():
