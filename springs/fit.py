@@ -12,12 +12,13 @@ all vertices at once, and Adam (the paper's baseline).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from springs.closed_form import simulate, validated_params
 from springs.cubic import CubicTarget, cubic_target, validated_dt, validated_samples
+from springs.fused import PackedSequence, fused_loss_terms, packed_sequence
 from springs.sensitivity import trajectory_sensitivity
 
 
@@ -137,6 +138,7 @@ class FitProblem:
     x_D : (N, n, 3) float64 ground truth.
     x0, v0 : (n, 3) float64 initial state.
     weights : (N,) float64 frame weights >= 0.
+    packed : PackedSequence, the same data vertex-major for the fused kernel.
     """
 
     target: CubicTarget
@@ -144,6 +146,7 @@ class FitProblem:
     x0: np.ndarray
     v0: np.ndarray
     weights: np.ndarray = field(repr=False)
+    packed: PackedSequence = field(repr=False)
 
 
 def fit_problem(x_net, x_D, dt, x0=None, v0=None, frame_weights=None) -> FitProblem:
@@ -173,19 +176,27 @@ def fit_problem(x_net, x_D, dt, x0=None, v0=None, frame_weights=None) -> FitProb
     w = np.ones(N) if frame_weights is None else np.asarray(frame_weights, dtype=np.float64)
     if w.shape != (N,) or not np.all(np.isfinite(w)) or np.any(w < 0) or not np.any(w > 0):
         raise ValueError(f"frame_weights must be (N,) = ({N},) finite, >= 0, not all zero")
-    return FitProblem(target=target, x_D=xd, x0=x0, v0=v0, weights=w)
+    return FitProblem(target=target, x_D=xd, x0=x0, v0=v0, weights=w,
+                      packed=packed_sequence(target, xd, x0, v0))
 
 
 def _params(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.exp(theta[:, 0]), np.exp(theta[:, 1])
 
 
-def vertex_loss(problem: FitProblem, theta: np.ndarray) -> np.ndarray:
-    """(n,) per-vertex loss L_i at θ (n, 2) = (log ks, log kd)."""
+def _indices(problem: FitProblem, theta: np.ndarray, idx) -> np.ndarray:
+    idx = np.arange(problem.x0.shape[0]) if idx is None else np.asarray(idx, np.int64)
+    if theta.shape != (idx.shape[0], 2):
+        raise ValueError(f"theta must be (m, 2) for m = {idx.shape[0]} vertices, "
+                         f"got {theta.shape}")
+    return idx
+
+
+def vertex_loss(problem: FitProblem, theta: np.ndarray, idx=None) -> np.ndarray:
+    """(m,) per-vertex loss L_i at θ (m, 2) = (log ks, log kd) of vertices idx (all)."""
+    idx = _indices(problem, theta, idx)
     ks, kd = _params(theta)
-    x = simulate(ks, kd, problem.target, problem.x0, problem.v0).x
-    r = x - problem.x_D
-    return np.einsum("t,tia,tia->i", problem.weights, r, r)
+    return fused_loss_terms(problem.packed, problem.weights, ks, kd, idx, with_grad=False)[0]
 
 
 @dataclass(frozen=True)
@@ -200,8 +211,20 @@ class LossTerms:
     hessian: np.ndarray
 
 
-def loss_terms(problem: FitProblem, theta: np.ndarray) -> LossTerms:
-    """Loss, exact gradient and Gauss-Newton Hessian per vertex at θ (n, 2)."""
+def loss_terms(problem: FitProblem, theta: np.ndarray, idx=None) -> LossTerms:
+    """Loss, exact gradient and Gauss-Newton Hessian per vertex at θ (m, 2).
+
+    idx : (m,) int, the vertices θ belongs to (default all). Fused numba
+    kernel; ``loss_terms_reference`` is the same from stored trajectories.
+    """
+    idx = _indices(problem, theta, idx)
+    ks, kd = _params(theta)
+    L, g, H = fused_loss_terms(problem.packed, problem.weights, ks, kd, idx)
+    return LossTerms(loss=L, gradient=g, hessian=H)
+
+
+def loss_terms_reference(problem: FitProblem, theta: np.ndarray) -> LossTerms:
+    """``loss_terms`` for all vertices via ``trajectory_sensitivity`` (numpy reference)."""
     ks, kd = _params(theta)
     s = trajectory_sensitivity(ks, kd, problem.target, problem.x0, problem.v0)
     w = problem.weights
@@ -279,17 +302,6 @@ def fit_lm(x_net, x_D, dt, init: SpringParams | None = None,
     return lm(problem, _theta0(problem, init), settings)
 
 
-def subproblem(problem: FitProblem, idx: np.ndarray) -> FitProblem:
-    """The FitProblem restricted to vertices ``idx`` (vertices are independent)."""
-    if idx.shape[0] == problem.x0.shape[0]:
-        return problem                  # every vertex, in order (idx from flatnonzero)
-    t = problem.target
-    sub = CubicTarget(q=t.q[:, idx], a=t.a[:, idx], b=t.b[:, idx], c=t.c[:, idx],
-                      dt=t.dt, t0=t.t0)
-    return FitProblem(target=sub, x_D=problem.x_D[:, idx], x0=problem.x0[idx],
-                      v0=problem.v0[idx], weights=problem.weights)
-
-
 def lm(problem: FitProblem, theta: np.ndarray, settings: LMSettings = LMSettings()
        ) -> FitResult:
     """LM iterations from θ (n, 2) on a FitProblem (see ``fit_lm``).
@@ -317,7 +329,7 @@ def lm(problem: FitProblem, theta: np.ndarray, settings: LMSettings = LMSettings
         trial = theta[act] + delta
         # one sensitivity pass at the trial point: its loss decides, its
         # gradient and Hessian are kept where the step is accepted
-        new = loss_terms(subproblem(problem, act), trial)
+        new = loss_terms(problem, trial, act)
         ok = new.loss < loss[act]
         acc = act[ok]
         theta[acc] = trial[ok]
@@ -394,7 +406,8 @@ def robust_fit(x_net, x_D, dt, drop: float = 0.1, init: SpringParams | None = No
 
     Frames are ranked by their squared error summed over all vertices after the
     first fit (badly converged collisions in the ground truth spoil whole
-    frames); the refit starts from the first fit with those frames weighted 0.
+    frames); the refit weights those frames 0 and starts each vertex from the
+    better of the first fit and a fresh ``grid_guess``.
     Frame 0 (the fixed initial state) is never dropped.
     """
     if not 0.0 <= drop < 1.0:
@@ -409,9 +422,12 @@ def robust_fit(x_net, x_D, dt, drop: float = 0.1, init: SpringParams | None = No
     kept = np.ones(N, bool)
     if n_drop:
         kept[np.argsort(err[1:])[::-1][:n_drop] + 1] = False
-    problem2 = FitProblem(target=problem.target, x_D=problem.x_D, x0=problem.x0,
-                          v0=problem.v0, weights=kept.astype(np.float64))
-    refit = lm(problem2, _theta0(problem2, p), settings)
+    problem2 = replace(problem, weights=kept.astype(np.float64))
+    # start each vertex from the better of the first fit and a fresh grid guess:
+    # corrupted frames can pull the first fit into a far basin (e.g. ks -> 0)
+    a, b = _theta0(problem2, p), _theta0(problem2, grid_guess(problem2))
+    better = vertex_loss(problem2, b) < vertex_loss(problem2, a)
+    refit = lm(problem2, np.where(better[:, None], b, a), settings)
     return RobustFitResult(first=first, refit=refit, kept=kept, frame_error=err)
 
 

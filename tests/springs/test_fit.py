@@ -4,7 +4,7 @@ import pytest
 from springs.closed_form import simulate
 from springs.cubic import cubic_target
 from springs.fit import (AdamSettings, SpringParams, evaluate, fit_adam, fit_lm, fit_problem,
-                        loss_terms, robust_fit, vertex_loss)
+                        loss_terms, loss_terms_reference, robust_fit, vertex_loss)
 
 DT = 1 / 30
 
@@ -48,6 +48,25 @@ def test_gradient_and_gauss_newton_match_finite_differences():
     # Gauss-Newton blocks are symmetric positive definite
     np.testing.assert_allclose(t.hessian[:, 0, 1], t.hessian[:, 1, 0])
     assert np.all(np.linalg.eigvalsh(t.hessian) > 0)
+
+
+def test_fused_kernel_matches_numpy_reference():
+    x_net, x_D, ks, kd = _data(N=25, n=9, seed=2)
+    kd[:3] = np.sqrt(4 * ks[:3]) * np.array([1.0, 1 + 1e-10, 1 - 1e-10])   # at critical
+    rng = np.random.default_rng(8)
+    w = rng.uniform(0, 1, 25)
+    prob = fit_problem(x_net, x_D + 1e-3 * rng.normal(size=x_D.shape), DT, frame_weights=w)
+    theta = np.stack([np.log(ks) + 0.1, np.log(kd)], 1)
+    ref = loss_terms_reference(prob, theta)
+    fused = loss_terms(prob, theta)
+    assert np.abs(ref.gradient).min() > 1e-8
+    np.testing.assert_allclose(fused.loss, ref.loss, rtol=1e-12)
+    np.testing.assert_allclose(fused.gradient, ref.gradient, rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(fused.hessian, ref.hessian, rtol=1e-10, atol=1e-14)
+    idx = np.array([7, 2])
+    sub = loss_terms(prob, theta[idx], idx)
+    np.testing.assert_allclose(sub.gradient, ref.gradient[idx], rtol=1e-12)
+    np.testing.assert_allclose(vertex_loss(prob, theta[idx], idx), ref.loss[idx], rtol=1e-12)
 
 
 def test_lm_recovers_known_parameters():
