@@ -72,6 +72,15 @@ def cutaway(X: np.ndarray, T: np.ndarray, normal: np.ndarray, offset: float | No
     return boundary_faces(T[c <= offset])
 
 
+def section_normal(V: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """Normal of the vertical section plane through the body's widest
+    horizontal direction (a coronal cut for a standing body)."""
+    ext = np.ptp(V, axis=0) * (1.0 - np.abs(up))
+    n = np.zeros(3)
+    n[[i for i in range(3) if i != int(np.argmax(ext)) and abs(up[i]) < 0.5][0]] = 1.0
+    return n if view_basis(up)[2] @ n > 0 else -n
+
+
 def up_axis(V: np.ndarray) -> np.ndarray:
     """The coordinate axis along which ``V`` is tallest (a standing body)."""
     e = np.zeros(3)
@@ -91,17 +100,17 @@ def model_picture(model, path: Path, theta: np.ndarray | None = None) -> Path:
             n for n, w in zip(model.skeleton.names, W.max(axis=0)) if w > 0.5)[:4]
         theta = random_poses(model.skeleton, 1, joints, 0.8, seed=3)
     xs = model.skin(theta)[0]
-    cmap = plt.get_cmap("tab20")
+    cmap = plt.get_cmap("tab10")
     dom = W[: mesh.n_surface].argmax(axis=1)
-    fcol = np.asarray(cmap((dom[mesh.F[:, 0]] % 20) / 19.0))[:, :3]
+    fcol = np.asarray(cmap(dom[mesh.F[:, 0]] % 10))[:, :3]
     up = up_axis(mesh.X) if model.scene.character.source == "anny" else np.array([0.0, 0.0, 1.0])
-    basis = view_basis(up, azimuth_deg=25.0)
+    basis = view_basis(up, azimuth_deg=20.0)
     fig, axes = plt.subplots(1, 3, figsize=(15, 6), dpi=110)
     draw_surface(axes[0], xs, mesh.F, fcol, basis)
     axes[0].set_title("skinned (LBS), a sample pose\ncolour = dominant bone")
     draw_surface(axes[1], mesh.X, mesh.F, fcol, basis)
     axes[1].set_title(f"rest surface: {mesh.n_surface} vertices\n{len(mesh.F)} triangles")
-    cut = cutaway(mesh.X, mesh.T, basis[2])
+    cut = cutaway(mesh.X, mesh.T, section_normal(mesh.X, up))
     kin = model.kinematic[cut].mean(axis=1) > 0.5
     ccol = np.where(kin[:, None], [[0.85, 0.25, 0.2]], [[0.75, 0.75, 0.8]])
     draw_surface(axes[2], mesh.X, cut, ccol, basis)
