@@ -133,6 +133,9 @@ def train(data: QuasistaticData, kind: str, model_config, train_config: TrainCon
             opt.step()
             tot, cnt = tot + float(loss.detach()) * len(idx), cnt + len(idx)
         val = normalised_loss(model, X[va], Y[va])
+        if not np.isfinite(val):
+            raise FloatingPointError(f"{kind} training diverged at epoch {epoch} (validation loss {val}); "
+                                     f"lower TrainConfig.lr (now {cfg.lr:g})")
         history["train"].append(tot / max(cnt, 1))
         history["val"].append(val)
         bar.set_postfix(train=f"{history['train'][-1]:.3g}", val=f"{val:.3g}")

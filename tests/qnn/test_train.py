@@ -66,3 +66,9 @@ def test_interpenetration_counts_vertices_inside_a_closed_surface():
     X[1, n_box:] += np.array([3.0, 0, 0])               # pose 2: points moved out
     counts = interpenetration_counts(X, np.arange(n_box, n_box + 3), closed_surface_inside(box.faces))
     assert counts.tolist() == [2, 0]
+
+
+def test_divergence_is_reported_with_the_fix(bar_data):
+    from qnn_helpers import SMALL_PCA
+    with pytest.raises(FloatingPointError, match="lower TrainConfig.lr"):
+        train(bar_data, "pca", SMALL_PCA, TrainConfig(max_epochs=5, progress=False, lr=1e30))
