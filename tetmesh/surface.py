@@ -27,7 +27,8 @@ from scipy.sparse.csgraph import connected_components
 #: plane positions tried along a bone, as fractions of its length from the joint
 OFFSETS = (0.0, 0.25, 0.5, 0.75, 1.0)
 #: vertices closer to a plane than this fraction of the mean edge length are snapped onto it
-SNAP = 0.1
+#: (no short ring edges or slivers at the cut: the ROI tets keep dihedrals of a few degrees)
+SNAP = 0.3
 
 
 @dataclass(frozen=True, eq=False)
@@ -112,6 +113,12 @@ def cut_planes(skeleton, region: np.ndarray) -> list[tuple[np.ndarray, np.ndarra
     return out
 
 
+def _unique_edges(E: np.ndarray, n: int) -> np.ndarray:
+    """Unique rows of sorted vertex pairs ``E (e, 2)`` (1-D keys: much faster than axis=0)."""
+    key = np.unique(E[:, 0] * n + E[:, 1])
+    return np.column_stack([key // n, key % n])
+
+
 def _edge_lookup(E: np.ndarray, n: int) -> sp.csr_matrix:
     """Sparse (n, n) map from a sorted vertex pair to 1 + its row in ``E``."""
     return sp.csr_matrix((np.arange(1, len(E) + 1), (E[:, 0], E[:, 1])), shape=(n, n))
@@ -128,8 +135,8 @@ def split(s: _Surface, origin, normal, h: float) -> tuple[_Surface, np.ndarray]:
     sg = np.sign(d).astype(np.int64)
     F = s.F
     E = np.sort(F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    E = np.unique(E, axis=0)
     E = E[sg[E[:, 0]] * sg[E[:, 1]] < 0]
+    E = _unique_edges(E, len(V))
     n = len(V)
     t = (d[E[:, 0]] / (d[E[:, 0]] - d[E[:, 1]]))[:, None]
     Vn = np.vstack([V, (1 - t) * V[E[:, 0]] + t * V[E[:, 1]]])
@@ -180,7 +187,7 @@ def face_components(F: np.ndarray, mask: np.ndarray) -> np.ndarray:
     Fm = F[idx]
     E = np.sort(Fm[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
     fid = np.repeat(np.arange(len(idx)), 3)
-    _, inv = np.unique(E, axis=0, return_inverse=True)
+    _, inv = np.unique(E[:, 0] * (int(F.max()) + 1) + E[:, 1], return_inverse=True)
     inc = sp.csr_matrix((np.ones(len(fid)), (fid, inv.ravel())))
     adj = inc @ inc.T
     _, labels = connected_components(adj, directed=False)
@@ -188,60 +195,169 @@ def face_components(F: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return lab
 
 
-def _cut(s: _Surface, plane: CutPlane, in_region: np.ndarray, h: float) -> tuple[_Surface, np.ndarray]:
+def _cut(s: _Surface, plane: CutPlane, in_region: np.ndarray, h: float,
+         cap: bool = True) -> tuple[_Surface, np.ndarray, np.ndarray]:
     """Split at ``plane``, drop the far pieces that hold more outside-bone than
-    region weight, cap the holes. Returns the surface and which of its vertices
-    are region vertices (carried along)."""
+    region weight, cap the holes (if ``cap``). Returns the surface, which of its
+    vertices are region vertices (carried along) and which lie on the plane."""
     t, d = split(s, plane.origin, plane.normal, h)
-    region = np.r_[in_region, np.zeros(len(t.V) - len(in_region), bool)]
     centroid_d = d[t.F].sum(axis=1)
     lab = face_components(t.F, centroid_d < 0)
-    drop = np.zeros(len(t.F), bool)
     w_out = t.W[:, plane.outside].sum(axis=1)
-    w_in = 1.0 - w_out   # weight on every other bone: region bones and bones beyond other cuts
-    for c in range(lab.max() + 1):
-        f = lab == c
-        v = np.unique(t.F[f])
-        if w_out[v].sum() > w_in[v].sum():
-            drop |= f
-    if not drop.any():
-        return s, in_region
-    t.F = t.F[~drop]
-    return _capped(t, plane), region
+    # far pieces: drop those holding more weight on the outside bones than on all others
+    Fl, labs = t.F[lab >= 0], lab[lab >= 0]
+    m = np.zeros((labs.max() + 1 if len(labs) else 0, len(t.V)), bool)
+    m[np.repeat(labs, 3), Fl.ravel()] = True
+    out_w, all_w = m @ w_out, m.sum(axis=1)
+    dropped = np.flatnonzero(out_w > all_w - out_w)
+    if len(dropped) == 0:
+        return s, in_region, np.zeros(len(s.V), bool)
+    t.F = t.F[~np.isin(lab, dropped)]
+    on_plane = d == 0
+    if cap:
+        t = _capped(t, plane, h)
+        on_plane = np.r_[on_plane, np.ones(len(t.V) - len(on_plane), bool)]
+    return t, np.r_[in_region, np.zeros(len(t.V) - len(in_region), bool)], on_plane
 
 
-def _capped(s: _Surface, plane: CutPlane) -> _Surface:
-    """Close the open loops on ``plane`` with flat triangulated caps (outward = -normal)."""
+def _cap_lattice(poly, h: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Quality triangulation of a cap polygon: its ring vertices plus a hexagonal
+    lattice of interior points spaced like the mesh (``h``, at least the ring's
+    mean edge length), Delaunay, kept inside.
+
+    Ear clipping alone makes long slivers across a cap, and ``-Y`` forbids TetGen
+    to split them: near-zero dihedral angles. Ring points collinear with their
+    neighbours (a cut through existing vertices) are left out of the Delaunay
+    step and put back by splitting the boundary triangle they lie on.
+
+    Returns ``(ring (r, 2), interior points (p, 2), triangles (t, 3))`` with the
+    triangles indexing ``[ring; points]``, or None when the triangulation does
+    not conform to the ring (the caller then falls back to ear clipping).
+    """
+    import shapely
+    from scipy.spatial import Delaunay
+    loops = [np.asarray(poly.exterior.coords)[:-1]] + [np.asarray(r.coords)[:-1] for r in poly.interiors]
+    ring = np.vstack(loops)
+    start = np.cumsum([0] + [len(lp) for lp in loops])
+    nxt = np.concatenate([np.roll(np.arange(a, b), -1) for a, b in zip(start[:-1], start[1:])])
+    prv = np.concatenate([np.roll(np.arange(a, b), 1) for a, b in zip(start[:-1], start[1:])])
+    h = max(h, float(np.linalg.norm(ring[nxt] - ring, axis=1).mean()))
+    u, v = ring - ring[prv], ring[nxt] - ring
+    sin = np.abs(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]) / (np.linalg.norm(u, axis=1) * np.linalg.norm(v, axis=1))
+    straight = sin < 1e-6
+    x0, y0, x1, y1 = poly.bounds
+    gx, gy = np.meshgrid(np.arange(x0, x1 + h, h), np.arange(y0, y1 + h, h * np.sqrt(3) / 2))
+    gx = gx + (np.arange(gx.shape[0]) % 2)[:, None] * h / 2
+    inner = poly.buffer(-0.7 * h)
+    pts = np.column_stack([gx.ravel(), gy.ravel()])
+    pts = pts[shapely.contains_xy(inner, pts[:, 0], pts[:, 1])] if not inner.is_empty else pts[:0]
+    kept = np.flatnonzero(~straight)
+    allp = np.vstack([ring, pts])
+    use = np.r_[kept, len(ring) + np.arange(len(pts))]
+    if len(kept) < 3:
+        return None
+    tri = use[Delaunay(allp[use]).simplices]
+    c = allp[tri].mean(axis=1)
+    tri = tri[shapely.contains_xy(poly, c[:, 0], c[:, 1])]
+    if len(tri) == 0:
+        return None
+    # put each run of straight ring points back into the triangle on its boundary edge
+    nk = np.full(len(ring), -1)                   # next kept vertex along the ring
+    for i in kept:
+        j = nxt[i]
+        while straight[j]:
+            j = nxt[j]
+        nk[i] = j
+    E = np.sort(tri[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    owner = {tuple(e): k // 3 for k, e in enumerate(E)}
+    drop, extra = [], []
+    for a in kept:
+        if not straight[nxt[a]]:
+            continue
+        b = nk[a]
+        k = owner.get((min(a, b), max(a, b)))
+        if k is None:
+            return None
+        x = next(w for w in tri[k] if w != a and w != b)
+        chain = [a]
+        j = nxt[a]
+        while j != b:
+            chain.append(j)
+            j = nxt[j]
+        chain.append(b)
+        drop.append(k)
+        extra += [[chain[m], chain[m + 1], x] for m in range(len(chain) - 1)]
+    if drop:
+        tri = np.vstack([np.delete(tri, drop, axis=0), np.asarray(extra)])
+    a = allp[tri]
+    e1, e2 = a[:, 1] - a[:, 0], a[:, 2] - a[:, 0]
+    area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    if not np.isclose(area.sum(), poly.area, rtol=1e-9, atol=0) or area.min() <= 1e-9 * h * h:
+        return None
+    # conforming: every ring edge is a triangle edge used once, every other edge twice
+    E = np.sort(tri[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    u, cnt = np.unique(E, axis=0, return_counts=True)
+    ring_e = np.sort(np.column_stack([np.arange(len(ring)), nxt]), axis=1)
+    if np.any(cnt > 2) or (cnt == 1).sum() != len(ring) or \
+            not np.array_equal(np.unique(ring_e, axis=0), u[cnt == 1]):
+        return None
+    return ring, pts, tri
+
+
+def _capped(s: _Surface, plane: CutPlane, h: float) -> _Surface:
+    """Close the open loops on ``plane`` with flat triangulated caps (outward = -normal).
+    Interior cap points get ring weights by inverse squared distance."""
+    from scipy.spatial import cKDTree
     from trimesh import geometry
     from trimesh import transformations as tf
     from trimesh.creation import triangulate_polygon
     from trimesh.path.polygons import edges_to_polygons
     E = np.sort(s.F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    u, counts = np.unique(E, axis=0, return_counts=True)
-    open_e = u[counts == 1]
+    key, counts = np.unique(E[:, 0] * len(s.V) + E[:, 1], return_counts=True)
+    open_e = np.column_stack([key[counts == 1] // len(s.V), key[counts == 1] % len(s.V)])
     if len(open_e) == 0:
         return s
     to_2d = geometry.plane_transform(origin=plane.origin, normal=-plane.normal)
+    to_3d = np.linalg.inv(to_2d)
     P2 = tf.transform_points(s.V, to_2d)[:, :2]
     ring = np.unique(open_e)
-    from scipy.spatial import cKDTree
     tree = cKDTree(P2[ring])
-    new = []
+    tol = 1e-9 * max(1.0, float(np.abs(P2[ring]).max()))
+    V, W, F = [s.V], [s.W], [s.F]
+    n = len(s.V)
     for poly in edges_to_polygons(open_e, P2):
-        vn, fn = triangulate_polygon(poly, engine="earcut", force_vertices=True)
-        dist, j = tree.query(np.asarray(vn)[:, :2])
-        if dist.max() > 1e-9 * max(1.0, np.abs(P2).max()):
-            raise ValueError(f"capping the cut at {plane.joint} inserted vertices; "
-                             "try another region threshold")
-        f = ring[j][fn]
+        lat = _cap_lattice(poly, h)
+        if lat is None:
+            vn, fn = triangulate_polygon(poly, engine="earcut", force_vertices=True)
+            dist, j = tree.query(np.asarray(vn)[:, :2])
+            if dist.max() > tol:
+                raise ValueError(f"capping the cut at {plane.joint} inserted vertices; "
+                                 "try another region threshold")
+            f = ring[j][fn]
+        else:
+            coords, pts, tri = lat
+            dist, j = tree.query(coords)
+            if dist.max() > tol:
+                raise ValueError(f"capping the cut at {plane.joint} lost the cut ring; "
+                                 "try another region threshold")
+            idx = ring[j]
+            X3 = tf.transform_points(np.column_stack([pts, np.zeros(len(pts))]), to_3d)
+            d2 = ((pts[:, None, :] - coords[None]) ** 2).sum(axis=2) + 1e-30
+            w = 1.0 / d2                           # inverse squared distance to the ring vertices
+            Wp = (w @ s.W[idx]) / w.sum(axis=1, keepdims=True)
+            f = np.r_[idx, n + np.arange(len(pts))][tri]
+            V.append(X3)
+            W.append(Wp)
+            n += len(pts)
         f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
-        nrm = np.cross(s.V[f[:, 1]] - s.V[f[:, 0]], s.V[f[:, 2]] - s.V[f[:, 0]]) @ plane.normal
+        Vall = np.vstack(V)
+        nrm = np.cross(Vall[f[:, 1]] - Vall[f[:, 0]], Vall[f[:, 2]] - Vall[f[:, 0]]) @ plane.normal
         f[nrm > 0] = f[nrm > 0][:, [0, 2, 1]]              # cap faces point away from the region
-        new.append(f)
-    s.F = np.vstack([s.F] + new)
-    s.cap = s.cap.copy()
-    s.cap[ring] = True
-    return s
+        F.append(f)
+    added = n - len(s.V)
+    cap = np.r_[s.cap, np.ones(added, bool)]
+    cap[ring] = True
+    return _Surface(np.vstack(V), np.vstack(F), np.vstack(W), np.r_[s.source, np.full(added, -1)], cap)
 
 
 def _compact(s: _Surface) -> _Surface:
@@ -292,16 +408,16 @@ def region_surface(character, bones: tuple[str, ...] = (), threshold: float = 0.
     s = _Surface(V, F, W, np.arange(len(V)), np.zeros(len(V), bool))
     for joint, end, normal, outside, bone, other in cut_planes(sk, region):
         best = None
-        for a in OFFSETS:
+        for a in OFFSETS:  # score each position uncapped (cheap), then cap the best
             plane = CutPlane(joint + a * (end - joint), normal, outside, bone, other)
-            t, reg = _cut(_Surface(s.V, s.F, s.W, s.source, s.cap), plane, in_region, h)
+            t, _, on_plane = _cut(_Surface(s.V, s.F, s.W, s.source, s.cap), plane, in_region, h, cap=False)
             kept = np.zeros(len(t.V), bool)
             kept[np.unique(t.F)] = True
             lost = int((in_region & ~kept[:len(in_region)]).sum())
-            stray = int((kept & (t.W[:, outside].sum(axis=1) >= threshold)).sum())
+            stray = int((kept & ~on_plane & (t.W[:, outside].sum(axis=1) >= threshold)).sum())
             if best is None or lost + stray < best[0]:
-                best = (lost + stray, t, reg)
-        _, s, in_region = best
+                best = (lost + stray, plane)
+        s, in_region, _ = _cut(s, best[1], in_region, h)
     s = _compact(_largest_region_component(s, in_region))
     m = trimesh.Trimesh(s.V, s.F, process=False)
     if not m.is_watertight or not m.is_winding_consistent:

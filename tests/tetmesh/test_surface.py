@@ -5,6 +5,7 @@ import pytest
 import trimesh
 
 from tetmesh.procedural import bar
+from tetmesh.quality import quality
 from tetmesh.surface import region_surface, subtree
 from tetmesh.tetgen import TetgenSettings, tetrahedralize
 
@@ -69,6 +70,18 @@ def test_procedural_bar_elbow_cut():
     axis /= np.linalg.norm(axis)
     t = (r.V - elbow) @ axis
     assert t.max() < 1e-9 and np.all(np.abs(t[r.cap]) < 1e-9) and r.cap.any()
+    # the cap is a quality triangulation with interior points, not an ear-clipped fan of slivers
+    cap_faces = r.F[r.cap[r.F].all(axis=1)]
+    assert min_angle(r.V, cap_faces) > 10.0 and np.unique(cap_faces).size > r.cap[r.source >= 0].sum()
+    m = tetrahedralize(r.V, r.F, TetgenSettings(max_volume=4e-7, radius_edge=1.6, check_intersections=False))
+    assert quality(m)["min_dihedral_deg"] > 3.0
+
+
+def min_angle(V, F) -> float:
+    P = V[F]
+    a, b = P[:, [1, 2, 0]] - P, P[:, [2, 0, 1]] - P
+    c = (a * b).sum(2) / np.linalg.norm(a, axis=2) / np.linalg.norm(b, axis=2)
+    return float(np.degrees(np.arccos(np.clip(c, -1, 1))).min())
 
 
 def test_whole_surface_and_bad_inputs():
