@@ -6,7 +6,7 @@ from springs.closed_form import (SERIES_RADIUS, damped_basis, simulate, trajecto
 
 KS = 50.0
 # kd² − 4ks values: both sides of critical damping down to 1e-10, and far from it
-DISCRIMINANTS = [-190.0, -1e-2, -1e-6, -1e-10, 0.0, 1e-10, 1e-6, 1e-2, 1e4]
+DISCRIMINANTS = [-1e4, -190.0, -1e-2, -1e-6, -1e-10, 0.0, 1e-10, 1e-6, 1e-2, 1e4]
 
 
 def _kd(D, ks=KS):
@@ -22,9 +22,11 @@ def _state(target, seed=1):
 def test_matches_solve_ivp(D, ivp, random_target):
     target = random_target(seed=3)
     x0, v0 = _state(target)
-    kd = _kd(D)
-    traj = simulate(np.full(3, KS), np.full(3, kd), target, x0, v0)
-    ref = ivp(KS, kd, target, x0, v0)
+    ks = max(KS, -D / 4 + 1.0)           # D = -1e4 needs a stiffer spring (kd² >= 0)
+    kd = _kd(D, ks)
+    assert abs((kd * kd - 4 * ks) - D) <= 1e-12 * 4 * ks
+    traj = simulate(np.full(3, ks), np.full(3, kd), target, x0, v0)
+    ref = ivp(ks, kd, target, x0, v0)
     scale = np.abs(ref).max()
     assert np.abs(traj.x - ref).max() <= 1e-10 * scale
     # the start state is carried: motion is not trivially the target
