@@ -234,7 +234,8 @@ def charts(res: dict, out: Path, quick: bool) -> list[Path]:
         curves[method.replace("_", " ") + " (h=Δt)"] = tr.x[:, 0, 0]
         res[f"stability_{method}_final_dev_m"] = float(np.abs(tr.x[-1] - exact.x[-1]).max())
     p2 = stability_png(out / "stability.png", tgt.times, exact.x[:, 0, 0], curves,
-                       title=f"ks={ks1:g}, kd={kd1:g}, h=Δt={big_dt} s (ωh={np.sqrt(ks1)*big_dt:.2f})")
+                       title=f"ks={ks1:g}, kd={kd1:g}, h=Δt={big_dt} s "
+                             f"(ωh={np.sqrt(ks1) * big_dt:.2f})")
     return [p1, p2]
 
 

@@ -15,7 +15,8 @@ def _kd(D, ks=KS):
 
 def _state(target, seed=1):
     rng = np.random.default_rng(seed)
-    return target.c[0] + 0.02 * rng.normal(size=target.c[0].shape), rng.normal(size=target.c[0].shape)
+    shape = target.c[0].shape
+    return target.c[0] + 0.02 * rng.normal(size=shape), rng.normal(size=shape)
 
 
 @pytest.mark.parametrize("D", DISCRIMINANTS)

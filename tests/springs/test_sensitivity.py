@@ -33,7 +33,8 @@ def test_trajectory_derivatives_match_finite_differences(D, random_target):
         assert np.abs(fd_v - exact_v).max() <= 2e-6 * np.abs(exact_v).max()
 
 
-@pytest.mark.parametrize("z", [0.0, 1e-12, -1e-12, 0.5, -0.5, 1.0 - 1e-9, 1.0 + 1e-9, -1.0 - 1e-9, 30.0, -3.5])
+@pytest.mark.parametrize("z", [0.0, 1e-12, -1e-12, 0.5, -0.5, 1.0 - 1e-9, 1.0 + 1e-9,
+                               -1.0 - 1e-9, 30.0, -3.5])
 def test_transition_derivatives_match_finite_differences(z):
     w = 0.1
     ks = 400.0
