@@ -124,8 +124,9 @@ def _view_polygons(V, F, right, up, depth):
     return tri[keep], keep
 
 
-def param_heatmap_png(path, V, F, values, title: str, up_axis: int = 1,
-                      diverging: bool | None = None, cmap: str | None = None) -> Path:
+def param_heatmap_png(path, V, F, values, title: str, up=(0.0, 1.0, 0.0),
+                      front=(0.0, 0.0, 1.0), diverging: bool | None = None,
+                      cmap: str | None = None) -> Path:
     """A per-vertex quantity on a surface mesh, front and back orthographic views.
 
     Parameters
@@ -133,8 +134,9 @@ def param_heatmap_png(path, V, F, values, title: str, up_axis: int = 1,
     V : (n, 3) float vertex positions; F : (k, 3) int outward-oriented triangles.
     values : (n,) float per-vertex value (e.g. ks, kd or kd² − 4ks).
     title : str
-    up_axis : int, the axis pointing up (1 = y for the MakeHuman body); the
-        front view looks along −z when up is y (along −y when up is z).
+    up : (3,) float, the model's up direction (the anny body: (0, 0, 1)).
+    front : (3,) float, the direction the model faces, toward the viewer of the
+        front view (the anny body: (0, −1, 0)); the back view looks from −front.
     diverging : centre the colour map at 0 (default: when values change sign).
     """
     V = np.asarray(V, float)
@@ -146,9 +148,12 @@ def param_heatmap_png(path, V, F, values, title: str, up_axis: int = 1,
         raise ValueError(f"F must be (k, 3) indices into V's {len(V)} vertices")
     if values.shape != (len(V),) or not np.all(np.isfinite(values)):
         raise ValueError(f"values must be finite (n,) = ({len(V)},), got {values.shape}")
-    axes = np.eye(3)
-    up = axes[up_axis]
-    depth = axes[(up_axis + 1) % 3]              # toward the viewer in the front view
+    up = np.asarray(up, float) / np.linalg.norm(up)
+    depth = np.asarray(front, float)
+    depth = depth - (depth @ up) * up            # toward the viewer in the front view
+    if np.linalg.norm(depth) < 1e-12:
+        raise ValueError("front must not be parallel to up; pass the direction the model faces")
+    depth /= np.linalg.norm(depth)
     right = np.cross(up, depth)
     if diverging is None:
         diverging = values.min() < 0.0 < values.max()
@@ -165,8 +170,10 @@ def param_heatmap_png(path, V, F, values, title: str, up_axis: int = 1,
     fig, axs = plt.subplots(1, 2, figsize=(9, 7))
     for ax, sign, name in ((axs[0], 1.0, "front"), (axs[1], -1.0, "back")):
         polys, keep = _view_polygons(V, F, sign * right, up, sign * depth)
-        ax.add_collection(PolyCollection(polys, facecolors=cm(norm(face_val[keep])),
-                                         edgecolors="none"))
+        colours = cm(norm(face_val[keep]))
+        # edges in the face colour hide anti-aliasing seams between triangles
+        ax.add_collection(PolyCollection(polys, facecolors=colours, edgecolors=colours,
+                                         linewidths=0.3))
         P = np.stack([V @ (sign * right), V @ up], axis=1)
         ax.set_xlim(P[:, 0].min(), P[:, 0].max())
         ax.set_ylim(P[:, 1].min(), P[:, 1].max())

@@ -48,3 +48,6 @@ def test_heatmap_bad_input(tmp_path):
         param_heatmap_png(tmp_path / "x.png", V, F, np.ones(5), "t")
     with pytest.raises(ValueError, match="F must be"):
         param_heatmap_png(tmp_path / "x.png", V, F + 10, np.ones(6), "t")
+    with pytest.raises(ValueError, match="front must not be parallel"):
+        param_heatmap_png(tmp_path / "x.png", V, F, np.ones(6), "t", up=(0, 0, 1),
+                          front=(0, 0, 2))
