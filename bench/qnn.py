@@ -58,7 +58,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default=str(ROOT / "out" / "arm" / "quasistatic.h5"))
     ap.add_argument("--out", default=str(ROOT / "out" / "qnn"))
-    ap.add_argument("--poses", type=int, default=2000, help="synthetic poses when --data is absent")
+    ap.add_argument("--poses", type=int, default=1500, help="synthetic poses when --data is absent")
     ap.add_argument("--budget", type=float, default=150.0, help="training seconds per model")
     ap.add_argument("--quick", action="store_true", help="small synthetic problem, short training")
     ap.add_argument("--json", action="store_true", help="last line: one JSON object")
@@ -75,7 +75,8 @@ def main(argv=None):
     data = load_quasistatic(data_path)
     budget = 20.0 if args.quick else args.budget
     small = synthetic or data.n_vertices < 3000
-    cnn_cfg = CNNConfig(base_resolution=8) if small else CNNConfig()        # 64 px for small scenes
+    # small scenes: 64 px and half the channels (32->16->8->4), ~4x cheaper per step on this 2-core box
+    cnn_cfg = CNNConfig(base_resolution=8, base_channels=32) if small else CNNConfig()
     pca_cfg = PCAMLPConfig(components=min(64, data.n_poses // 4), hidden=(256, 256))
     tcfg = dict(max_epochs=1000, patience=25, max_seconds=budget, progress=not args.json)
     skin = bar_rig(bar_surface(SYNTH_RES)) if synthetic else None

@@ -80,3 +80,24 @@ def test_missing_pieces_are_named(tmp_path):
         del f["surface/uv"]
     with pytest.raises(DatasetError, match="'surface/uv' missing"):
         load_quasistatic(p)
+
+
+def test_reads_the_pipeline_writer_layout(bar_data, tmp_path):
+    """The file the dataset stage publishes (pipelines.store.write_h5): extra
+    groups (/stats, /failed), all-True converged, empty joints list."""
+    from pipelines.store import write_h5
+    d = bar_data
+    P, n = d.theta.shape[0], d.n_vertices
+    attrs = {"scene": "bar", "rig": "game_engine", "bones": json.dumps(list(d.bones)), "joints": "[]",
+             "surface_vertices": n, "code_version": "abc", "scene_hash": "h", "qs_solve_s": 1.5,
+             "schema": "fleshforge.quasistatic/1"}
+    root = {"theta": (d.theta, np.float64), "x_skin": (d.x_skin, np.float32), "x_qs": (d.x_qs, np.float32),
+            "d_local": (d.d_local, np.float32), "A_rot": (d.A_rot, np.float32),
+            "converged": (np.ones(P, bool), bool), "sample_id": (np.arange(P) * 2, np.int64)}
+    surface = {"F": (d.F, np.int64), "source": (np.arange(n), np.int64), "uv": (d.uv, np.float64),
+               "face_uv": (d.face_uv, np.int64)}
+    p = write_h5(tmp_path / "quasistatic.h5", attrs, {"": root, "stats": {"seconds": (np.ones(P), np.float64)},
+                                                       "surface": surface, "failed": {"sample_id": (np.zeros(0), np.int64)}})
+    got = load_quasistatic(p, scene="bar", rig="game_engine", bones=d.bones)
+    assert got.joints == () and got.qs_solve_s == 1.5 and got.sample_id[-1] == 2 * (P - 1)
+    assert np.array_equal(got.d_local, d.d_local)
