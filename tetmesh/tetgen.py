@@ -87,7 +87,8 @@ class TetgenSettings:
             raise ValueError(f"min_dihedral={self.min_dihedral} must be in [0, 30) degrees")
         if self.max_volume < 0:
             raise ValueError(f"max_volume={self.max_volume} must be >= 0 (0 disables the bound)")
-        s = f"-pYzq{self.radius_edge:g}/{self.min_dihedral:g}"
+        # -F: no .face/.edge output (F is derived from the tets; saves TetGen ~10 %)
+        s = f"-pYzFq{self.radius_edge:g}/{self.min_dihedral:g}"
         if self.max_volume > 0:
             s += f"a{self.max_volume:.6g}"
         return s
@@ -145,20 +146,19 @@ def checked_surface(V, F) -> tuple[np.ndarray, np.ndarray]:
 
 def write_smesh(path: Path, V: np.ndarray, F: np.ndarray) -> None:
     """ASCII ``.smesh`` (nodes + triangle facets, zero-based, no holes/regions)."""
-    with open(path, "w") as f:
-        f.write(f"{len(V)} 3 0 0\n")
-        np.savetxt(f, np.column_stack([np.arange(len(V)), V]), fmt=["%d", "%.17g", "%.17g", "%.17g"])
-        f.write(f"{len(F)} 0\n")
-        np.savetxt(f, np.column_stack([np.full(len(F), 3), F]), fmt="%d")
-        f.write("0\n0\n")
+    # repr() is the shortest exact round trip of a float64: -Y then gives V back bit for bit
+    nodes = "\n".join(f"{i} {x!r} {y!r} {z!r}" for i, (x, y, z) in enumerate(V.tolist()))
+    facets = "\n".join(f"3 {a} {b} {c}" for a, b, c in F.tolist())
+    path.write_text(f"{len(V)} 3 0 0\n{nodes}\n{len(F)} 0\n{facets}\n0\n0\n")
 
 
 def _table(path: Path) -> tuple[list[int], np.ndarray]:
-    """Header ints and the numeric body of a TetGen ``.node``/``.ele``/``.face`` file."""
-    lines = [ln for ln in path.read_text().splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
-    header = [int(x) for x in lines[0].split()]
-    body = np.array(" ".join(lines[1:]).split(), dtype=np.float64)
-    return header, body
+    """Header ints and the numeric body of a TetGen ``.node``/``.ele``/``.face`` file
+    (TetGen writes comments only after the data, and no other ``#``)."""
+    text = path.read_text()
+    cut = text.find("#")
+    first, _, rest = (text if cut < 0 else text[:cut]).lstrip().partition("\n")
+    return [int(x) for x in first.split()], np.fromstring(rest, dtype=np.float64, sep=" ")
 
 
 def read_node(path: Path) -> np.ndarray:
@@ -173,12 +173,25 @@ def read_ele(path: Path) -> np.ndarray:
     return body.reshape(m, 1 + npt + nattr)[:, 1:5].astype(np.int64)
 
 
+def face_keys(F: np.ndarray, n: int) -> np.ndarray:
+    """(k,) int64 orientation-free key of each triangle (its sorted vertex triple)."""
+    if n >= 2 ** 21:
+        raise ValueError(f"{n} nodes exceed the 2^21 a face key can index")
+    S = np.sort(F, axis=1).astype(np.int64)
+    return (S[:, 0] << 42) | (S[:, 1] << 21) | S[:, 2]
+
+
 def boundary_faces(T: np.ndarray) -> np.ndarray:
     """(k, 3) faces used by exactly one tet, outward for positively oriented ``T``."""
     faces = T[:, TET_FACES].reshape(-1, 3)
-    key = np.sort(faces, axis=1)
-    _, idx, counts = np.unique(key, axis=0, return_index=True, return_counts=True)
-    return faces[idx[counts == 1]]
+    key = face_keys(faces, int(T.max()) + 1)
+    order = np.argsort(key, kind="stable")
+    k = key[order]
+    lone = np.ones(len(k), bool)
+    same = k[1:] == k[:-1]
+    lone[1:] &= ~same
+    lone[:-1] &= ~same
+    return faces[order[lone]]
 
 
 def _run(args: list[str], cwd: Path, quiet: bool) -> subprocess.CompletedProcess:
@@ -201,10 +214,9 @@ def _intersecting_faces(V, F, cwd: Path, quiet: bool) -> tuple[np.ndarray, subpr
     if not out.exists():
         return np.zeros(0, np.int64), p
     (k, _), body = _table(out)
-    tris = np.sort(body.reshape(k, -1)[:, 1:4].astype(np.int64), axis=1)
-    lookup = {tuple(t): i for i, t in enumerate(np.sort(F, axis=1))}
-    faces = sorted({lookup[tuple(t)] for t in tris if tuple(t) in lookup})
-    return np.asarray(faces, dtype=np.int64), p
+    tris = body.reshape(k, -1)[:, 1:4].astype(np.int64)
+    hit = np.isin(face_keys(F, len(V)), face_keys(tris, len(V)))
+    return np.flatnonzero(hit).astype(np.int64), p
 
 
 def self_intersections(V, F) -> np.ndarray:
@@ -283,11 +295,11 @@ def _checked_mesh(V, F, X, T, p) -> TetMesh:
     B = boundary_faces(T)
     if len(B) != len(F) or B.max() >= n:
         raise fail(f"the mesh boundary ({len(B)} faces) is not the input surface ({len(F)} faces)")
-    order = {tuple(k): i for i, k in enumerate(np.sort(F, axis=1))}
-    try:
-        idx = np.array([order[tuple(k)] for k in np.sort(B, axis=1)])
-    except KeyError:
-        raise fail("the mesh boundary has faces that are not input faces (-Y broken)") from None
+    kF, kB = face_keys(F, n), face_keys(B, n)
+    order = np.argsort(kF)
+    idx = order[np.clip(np.searchsorted(kF[order], kB), 0, len(F) - 1)]
+    if np.any(kF[idx] != kB):
+        raise fail("the mesh boundary has faces that are not input faces (-Y broken)")
     if len(np.unique(idx)) != len(F):
         raise fail("the mesh boundary does not cover every input face")
     Fout = np.empty_like(F)
