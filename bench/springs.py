@@ -131,7 +131,7 @@ def runtime_section(res: dict, quick: bool) -> None:
     target = cubic_target(sub, DT)
     x0, v0 = sub[0], target.b[0] / DT
     ref = ivp_positions(ks_s, kd_s, target, x0, v0)
-    fast, _ = run(FrameStepper(ks_s, kd_s, DT), sub, x0, v0)
+    fast = run(FrameStepper(ks_s, kd_s, DT), sub, x0, v0).x
     res["max_rel_err_vs_ivp"] = float(np.abs(fast - ref).max() / np.abs(ref).max())
     res["max_abs_err_vs_ivp_m"] = float(np.abs(fast - ref).max())
 
@@ -184,8 +184,8 @@ def charts(res: dict, out: Path, quick: bool) -> list[Path]:
 
     series = {}
     st = FrameStepper(ks, kd, DT)
-    c, (xf, _) = cost(lambda: run(st, x_net, x0, v0))
-    series["closed form (runtime fast path)"] = ([c], [np.abs(xf - ref).max()])
+    c, tf = cost(lambda: run(st, x_net, x0, v0))
+    series["closed form (runtime fast path)"] = ([c], [np.abs(tf.x - ref).max()])
     c, tr = cost(lambda: simulate(ks, kd, target, x0, v0))
     series["closed form (numpy reference)"] = ([c], [np.abs(tr.x - ref).max()])
     subs = [1, 2, 4, 8, 16, 32] if quick else [1, 2, 4, 8, 16, 32, 64]

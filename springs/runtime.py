@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import numba
 
-from springs.closed_form import particular_terms, transition, validated_params
+from springs.closed_form import Trajectory, particular_terms, transition, validated_params
 from springs.cubic import CubicTarget, cubic_target, validated_dt, validated_samples
 
 
@@ -113,7 +113,7 @@ class FrameStepper:
         return self.n * item * (10 + 4 * 3 + 2 * 3 + 2 * 3)
 
 
-def run(stepper: FrameStepper, x_net, x0=None, v0=None) -> tuple[np.ndarray, np.ndarray]:
+def run(stepper: FrameStepper, x_net, x0=None, v0=None) -> Trajectory:
     """Drive a FrameStepper over a whole sequence (ghost samples at both ends).
 
     Parameters
@@ -122,7 +122,7 @@ def run(stepper: FrameStepper, x_net, x0=None, v0=None) -> tuple[np.ndarray, np.
 
     Returns
     -------
-    x, v : (N, n, 3) arrays of the stepper's dtype at the sample times.
+    Trajectory with times (N,) from 0, x and v (N, n, 3) of the stepper's dtype.
     """
     xs = validated_samples(x_net)
     N = xs.shape[0]
@@ -139,4 +139,4 @@ def run(stepper: FrameStepper, x_net, x0=None, v0=None) -> tuple[np.ndarray, np.
     for i in range(N - 1):
         stepper.advance(x, v, pad[i], pad[i + 1], pad[i + 2], pad[i + 3])
         out_x[i + 1], out_v[i + 1] = x, v
-    return out_x, out_v
+    return Trajectory(times=stepper.dt * np.arange(N), x=out_x, v=out_v)

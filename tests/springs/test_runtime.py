@@ -27,12 +27,14 @@ def test_stepper_reproduces_reference_including_end_intervals():
     dt = 1 / 30
     ref = simulate(ks, kd, cubic_target(x, dt))
     st = FrameStepper(ks, kd, dt)
-    xs, vs = run(st, x)
+    out = run(st, x)
+    xs, vs = out.x, out.v
+    np.testing.assert_allclose(out.times, ref.times)
     scale = np.abs(ref.x).max()
     assert np.abs(xs - ref.x).max() <= 1e-12 * scale
     assert np.abs(vs - ref.v).max() <= 1e-10 * np.abs(ref.v).max()
     st32 = FrameStepper(ks, kd, dt, np.float32)
-    x32, _ = run(st32, x)
+    x32 = run(st32, x).x
     err32 = np.abs(x32 - ref.x).max() / scale
     assert 1e-9 < err32 < 1e-5           # float32 is float32: visible but small
 
