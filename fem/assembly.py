@@ -2,9 +2,12 @@
 
 The sparsity of a P1 stiffness matrix depends only on the tets, so the CSR
 pattern and the map from every entry of the (m, 12, 12) element blocks to its
-slot in ``csr.data`` are computed once per mesh (``Pattern``). Each assembly is
-then one segmented sum (entries pre-sorted by destination) straight into the
-data array: no COO build, no duplicate summing, no index sort per Newton step.
+slot in ``csr.data`` are computed once per mesh (``Pattern``). Each assembly
+then writes straight into the data array: no COO build, no duplicate summing,
+no index sort per Newton step. Two paths: on one thread a fused serial kernel
+computes each element block and adds it at its slots (``block_slot``); with
+more threads the blocks are computed in parallel and summed per slot by a
+parallel segmented sum (entries pre-sorted by destination, ``order/starts``).
 """
 from __future__ import annotations
 
@@ -30,12 +33,15 @@ class Pattern:
     order : (m * 144,) int64, element-block entries sorted by destination slot.
     starts : (nnz + 1,) int64, segment bounds of ``order`` for each slot.
     n_dofs : int
+    block_slot : (m, 4, 4) int64, data index of entry (3 T[e, a], 3 T[e, b]) (the 3x3 node
+        block of rows 3 T[e, a] + r sits at the same offset within each of its three rows).
     """
     indptr: np.ndarray
     indices: np.ndarray
     order: np.ndarray
     starts: np.ndarray
     n_dofs: int
+    block_slot: np.ndarray
 
     @property
     def nnz(self) -> int:
@@ -66,9 +72,12 @@ def pattern(T: np.ndarray, n_nodes: int) -> Pattern:
     indptr = np.zeros(n + 1, dtype=np.int64)
     np.cumsum(np.bincount(urow, minlength=n), out=indptr[1:])
     starts = np.append(slots, len(sk)).astype(np.int64)
+    slot_of = np.empty(len(sk), dtype=np.int64)
+    slot_of[order] = np.cumsum(first) - 1
+    block_slot = slot_of.reshape(len(T), 12, 12)[:, ::3, ::3].copy()
     idx_dtype = np.int32 if max(n, len(ukey)) < 2**31 else np.int64
     return Pattern(indptr=indptr.astype(idx_dtype), indices=ucol.astype(idx_dtype),
-                   order=order.astype(np.int64), starts=starts, n_dofs=n)
+                   order=order.astype(np.int64), starts=starts, n_dofs=n, block_slot=block_slot)
 
 
 @numba.njit(cache=True, parallel=True)

@@ -28,7 +28,7 @@ full IPC.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Sequence
 
 import numpy as np
@@ -125,13 +125,15 @@ class ContactSurface:
         self.closed = bool(np.all(counts == 2))
 
     # ---------------------------------------------------------------- queries
-    def candidates(self, x: np.ndarray, radius: float) -> Pairs:
+    def candidates(self, x: np.ndarray, radius: float, distinct: bool = True) -> Pairs:
         """Vertex-triangle pairs closer than ``radius`` (unsigned distance).
 
         Parameters
         ----------
         x : (n, 3) float64 current node positions.
         radius : float, metres.
+        distinct : keep one pair per (vertex, closest feature) — a vertex nearest to an edge
+            shared by two triangles counts once (as in IPC's collision set); False: every pair.
         """
         vs, fs = [], []
         for verts, faces in self.directed:
@@ -144,9 +146,9 @@ class ContactSurface:
                 continue
             vs.append(np.repeat(verts, lens))
             fs.append(faces[np.concatenate([h for h in hits if h]).astype(np.int64)])
-        return self._pairs(x, vs, fs, radius)
+        return self._pairs(x, vs, fs, radius, distinct)
 
-    def _pairs(self, x, vs, fs, radius):
+    def _pairs(self, x, vs, fs, radius, distinct=True):
         if not vs:
             z = np.zeros(0, dtype=np.int64)
             return Pairs(z, z, np.zeros((0, 4), dtype=np.int64), z, np.zeros(0))
@@ -161,7 +163,8 @@ class ContactSurface:
         kind = point_triangle_distance_type(p, t[:, 0], t[:, 1], t[:, 2])
         s = point_triangle_distance(p, t[:, 0], t[:, 1], t[:, 2], kind)
         near = np.nonzero(s < radius * radius)[0]
-        near = near[self._distinct_features(v[near], f[near], kind[near])]
+        if distinct:
+            near = near[self._distinct_features(v[near], f[near], kind[near])]
         v, f = v[near], f[near]
         return Pairs(v, f, np.column_stack([v, self.F[f]]), kind[near], s[near])
 
@@ -191,7 +194,7 @@ class ContactSurface:
         phi : (P,) float64 signed distance (< 0 inside), metres.
         normal : (P, 3) float64 unit outward direction of the other part at the closest point.
         """
-        c = self.candidates(x, depth)
+        c = self._nearest(x, depth)
         if len(c.v) == 0:
             return c, np.zeros(0), np.zeros((0, 3))
         order = np.lexsort((c.s, c.v))
@@ -211,6 +214,29 @@ class ContactSurface:
         dist = np.sqrt(c.s)
         unit = np.where(dist[:, None] > 1e-12 * (1 + np.abs(p).max()), r / np.maximum(dist, 1e-300)[:, None], pseudo)
         return c, sign * dist, sign[:, None] * unit
+
+    def _nearest(self, x, depth, k=4):
+        """Pairs of each vertex with every triangle of the other group that can be its closest
+        one: the k nearest triangle centres bound the distance d_v, then a ball of radius
+        d_v + (largest centre-to-corner distance) around the vertex holds the closest triangle."""
+        vs, fs = [], []
+        for verts, faces in self.directed:
+            tri = x[self.F[faces]]
+            centre = tri.mean(axis=1)
+            reach = np.sqrt(((tri - centre[:, None]) ** 2).sum(2).max())
+            tree = cKDTree(centre)
+            kk = min(k, len(faces))
+            _, j = tree.query(x[verts], kk)
+            j = j.reshape(len(verts), kk)
+            t = x[self.F[faces[j.ravel()]]]
+            s = point_triangle_distance(np.repeat(x[verts], kk, axis=0), t[:, 0], t[:, 1], t[:, 2])
+            bound = np.minimum(np.sqrt(s.reshape(len(verts), kk).min(1)), depth)
+            hits = tree.query_ball_point(x[verts], bound + reach)
+            lens = np.fromiter((len(hh) for hh in hits), dtype=np.int64, count=len(hits))
+            if lens.sum():
+                vs.append(np.repeat(verts, lens))
+                fs.append(faces[np.concatenate([hh for hh in hits if hh]).astype(np.int64)])
+        return self._pairs(x, vs, fs, depth, distinct=False)
 
     def _vertex_normals(self, x):
         n = np.cross(x[self.F[:, 1]] - x[self.F[:, 0]], x[self.F[:, 2]] - x[self.F[:, 0]])
@@ -598,7 +624,8 @@ def solve_with_contact(potential, x0, contact: SelfContact, fixed=None, settings
         if not contact.penetrating(x):
             break
         pen = contact.penalty_at(x, contact.settings.penalty_stiffness * 4.0 ** k)
-        r = newton(Sum([potential, wrap(pen)]), x, fixed, settings)
+        # this phase only has to separate the parts: the barrier phase converges tightly
+        r = newton(Sum([potential, wrap(pen)]), x, fixed, replace(settings, tol=max(settings.tol, 1e-3)))
         x, iters = r.x, iters + r.stats.iterations
     else:
         if contact.penetrating(x):

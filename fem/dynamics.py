@@ -128,7 +128,7 @@ class DynamicsSettings:
     """
     dt: float
     gravity: tuple = (0.0, 0.0, 0.0)
-    motion_fraction: float = 0.5
+    motion_fraction: float = 2.0
     max_substeps: int = 64
     newton: NewtonSettings = field(default_factory=lambda: NewtonSettings(tol=1e-6, max_iters=40))
 
@@ -169,9 +169,11 @@ class Trajectory:
         return np.array([getattr(s, name) for s in self.stats])
 
 
-def _step(internal, mass, x, v, kin_dofs, target, h, g, contact, nsettings):
+def _step(internal, mass, x, v, kin_dofs, target, h, g, contact, nsettings, shift=None):
     """One backward-Euler step from (x, v) (3n,) with kinematic dofs at ``target``.
 
+    ``shift`` (3n,), optional: a guessed displacement of the whole mesh for this step (e.g.
+    the skinning motion), tried as a warm start besides the predictor x_n + h v_n + h^2 g.
     Returns x_new, v_new, Newton iterations, seconds spent in contact.
     """
     x_tilde = x + h * v + h * h * np.tile(g, len(x) // 3)
@@ -183,9 +185,12 @@ def _step(internal, mass, x, v, kin_dofs, target, h, g, contact, nsettings):
     # the mass term makes every step's Hessian positive definite: no rigid-mode check needed
     # (it also misfires when fewer than six dofs are free, e.g. a single free node)
     nsettings = replace(nsettings, check_rigid_modes=False)
-    predictor = np.where(fixed, start, x_tilde)          # warm start
+    guesses = [np.where(fixed, start, x_tilde)]          # warm start: the predictor ...
+    if shift is not None:
+        guesses.append(np.where(fixed, start, x + shift))  # ... or the guessed motion
     if contact is None:
-        r = newton(inertial, predictor, fixed, nsettings)
+        x0 = min(guesses, key=inertial.energy)
+        r = newton(inertial, x0, fixed, nsettings)
         return r.x, (r.x - x) / h, r.stats.iterations, 0.0
     t = time.perf_counter()
     timers = []
@@ -196,22 +201,29 @@ def _step(internal, mass, x, v, kin_dofs, target, h, g, contact, nsettings):
 
     if contact.penetrating(start):
         csec = time.perf_counter() - t
-        r, _ = solve_with_contact(inertial, predictor, contact, fixed, nsettings, wrap=timed)
+        x0 = min(guesses, key=inertial.energy)
+        r, _ = solve_with_contact(inertial, x0, contact, fixed, nsettings, wrap=timed)
     else:
-        # kinematic move, then the predictor, each only as far as CCD allows
+        # kinematic move, then each guess only as far as CCD allows; a CCD-truncated guess can
+        # push resting contacts deep into the barrier, so the unmoved state competes too
         if contact.surface.max_step(x.reshape(-1, 3), (start - x).reshape(-1, 3)) < 1.0:
             raise NewtonError("the kinematic motion of this step collides; sub-step")
-        dx = (predictor - start).reshape(-1, 3)
-        x0 = start + contact.surface.max_step(start.reshape(-1, 3), dx) * dx.ravel()
+        starts = [start]
+        for gs in guesses:
+            dx = (gs - start).reshape(-1, 3)
+            starts.append(start + contact.surface.max_step(start.reshape(-1, 3), dx) * dx.ravel())
         csec = time.perf_counter() - t
-        r = newton(Sum([inertial, timed(contact.barrier)]), x0, fixed, nsettings)
+        pot = Sum([inertial, timed(contact.barrier)])
+        x0 = min(starts, key=pot.energy)
+        r = newton(pot, x0, fixed, nsettings)
     return r.x, (r.x - x) / h, r.stats.iterations, csec + sum(tm.seconds for tm in timers)
 
 
 def simulate(internal, mass: np.ndarray, x0: np.ndarray, kinematic_nodes: np.ndarray,
              kinematic_frames: np.ndarray, settings: DynamicsSettings,
              contact: SelfContact | None = None, v0: np.ndarray | None = None,
-             mean_edge: float | None = None) -> Trajectory:
+             mean_edge: float | None = None, on_frame=None,
+             guess_frames: np.ndarray | None = None) -> Trajectory:
     """Backward-Euler sequence driven by kinematic frames.
 
     Parameters
@@ -225,8 +237,11 @@ def simulate(internal, mass: np.ndarray, x0: np.ndarray, kinematic_nodes: np.nda
     settings : DynamicsSettings.
     contact : SelfContact or None.
     v0 : (n, 3) start velocities, default zero.
-    mean_edge : length scale for automatic sub-stepping (m); default from the kinematic motion
-        is not split.
+    mean_edge : length scale for automatic sub-stepping (m); without it a frame is split only
+        when Newton fails.
+    on_frame : optional callable(FrameStats) after each frame (progress, logging).
+    guess_frames : (F, n, 3) float64, optional whole-mesh motion (e.g. skinned positions); its
+        per-step displacement is tried as a warm start besides the predictor.
 
     Returns
     -------
@@ -252,6 +267,10 @@ def simulate(internal, mass: np.ndarray, x0: np.ndarray, kinematic_nodes: np.nda
         raise ValueError(f"kinematic_frames has NaN/inf at frame {f}: fix the animation")
     if (mass[np.setdiff1d(np.arange(n), kin)] <= 0).any():
         raise ValueError("every free node needs mass > 0 (a massless free node makes the step singular)")
+    if guess_frames is not None:
+        guess_frames = np.asarray(guess_frames, dtype=np.float64)
+        if guess_frames.shape != (len(frames), n, 3):
+            raise ValueError(f"guess_frames must be (F, n, 3) = {(len(frames), n, 3)}, got {guess_frames.shape}")
     kin_dofs = (3 * kin[:, None] + np.arange(3)).ravel()
     g = np.asarray(settings.gravity, dtype=np.float64)
     x = x0.ravel().copy()
@@ -271,8 +290,9 @@ def simulate(internal, mass: np.ndarray, x0: np.ndarray, kinematic_nodes: np.nda
                 h = settings.dt / sub
                 for k in range(1, sub + 1):
                     target = (frames[f - 1] + (k / sub) * (frames[f] - frames[f - 1])).ravel()
+                    shift = None if guess_frames is None else ((guess_frames[f] - guess_frames[f - 1]) / sub).ravel()
                     xs, vs, it, cs = _step(internal, mass, xs, vs, kin_dofs, target, h, g, contact,
-                                           settings.newton)
+                                           settings.newton, shift)
                     iters, csec = iters + it, csec + cs
                 break
             except NewtonError as e:
@@ -285,6 +305,8 @@ def simulate(internal, mass: np.ndarray, x0: np.ndarray, kinematic_nodes: np.nda
         X_out.append(x.reshape(n, 3).copy())
         V_out.append(v.reshape(n, 3).copy())
         stats.append(_frame_stats(f, iters, sub, contact, x, time.perf_counter() - t0, csec))
+        if on_frame is not None:
+            on_frame(stats[-1])
     return Trajectory(np.array(X_out), np.array(V_out), tuple(stats))
 
 

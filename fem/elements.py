@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 
@@ -87,11 +88,41 @@ def rest_elements(X: np.ndarray, T: np.ndarray, min_relative_volume: float = 1e-
 
 def deformation_gradients(elements: Elements, x: np.ndarray) -> np.ndarray:
     """(m, 3, 3) deformation gradients F = sum_a x_a ⊗ G_a for positions ``x`` (n, 3) or (3n,)."""
-    x = np.asarray(x, dtype=np.float64).reshape(-1, 3)
-    xe = x[elements.T]                                # (m, 4, 3)
-    return np.einsum("mai,maj->mij", xe, elements.gradients, optimize=False)
+    x = np.ascontiguousarray(x, dtype=np.float64).reshape(-1, 3)
+    return _deformation_gradients(x, elements.T, elements.gradients)
 
 
 def nodal_forces(elements: Elements, P: np.ndarray) -> np.ndarray:
     """(m, 4, 3) element gradient blocks V P G_a^T of the energy sum V Psi(F), given P (m, 3, 3)."""
     return elements.volumes[:, None, None] * np.einsum("maj,mij->mai", elements.gradients, P, optimize=False)
+
+
+def assembled_forces(elements: Elements, P: np.ndarray) -> np.ndarray:
+    """(3n,) gradient sum_e V_e P_e G_a^T scattered to the nodes, given P (m, 3, 3)."""
+    return _assembled_forces(np.ascontiguousarray(P), elements.T, elements.gradients,
+                             elements.volumes, elements.n_nodes).ravel()
+
+
+@numba.njit(cache=True, parallel=True)
+def _deformation_gradients(x, T, G):
+    m = T.shape[0]
+    F = np.zeros((m, 3, 3))
+    for e in numba.prange(m):
+        for a in range(4):
+            n = T[e, a]
+            for i in range(3):
+                xi = x[n, i]
+                for j in range(3):
+                    F[e, i, j] += xi * G[e, a, j]
+    return F
+
+
+@numba.njit(cache=True)
+def _assembled_forces(P, T, G, vol, n_nodes):
+    f = np.zeros((n_nodes, 3))
+    for e in range(T.shape[0]):
+        for a in range(4):
+            n = T[e, a]
+            for i in range(3):
+                f[n, i] += vol[e] * (P[e, i, 0] * G[e, a, 0] + P[e, i, 1] * G[e, a, 1] + P[e, i, 2] * G[e, a, 2])
+    return f

@@ -10,11 +10,13 @@ from __future__ import annotations
 
 from typing import Protocol, Sequence, runtime_checkable
 
+import numba
 import numpy as np
 import scipy.sparse as sp
 
-from .assembly import assemble_matrix, assemble_vector, pattern
-from .elements import deformation_gradients, nodal_forces, rest_elements
+from .assembly import assemble_matrix, pattern
+from .elements import assembled_forces, deformation_gradients, rest_elements
+from .materials import stiffness
 
 
 @runtime_checkable
@@ -121,7 +123,7 @@ class Elastic:
 
     def gradient(self, x):
         P = self.material.gradient(self.deformation_gradients(x))
-        return assemble_vector(self.elements.T, nodal_forces(self.elements, P), self.n_nodes)
+        return assembled_forces(self.elements, P)
 
     has_exact_hessian = True
 
@@ -131,8 +133,14 @@ class Elastic:
         F = self.deformation_gradients(x)
         e = self.elements
         project = self.project if project is None else project
-        blocks = self.material.element_hessians(F, e.gradients, e.volumes, project=project)
-        return assemble_matrix(self.pattern, blocks)
+        mu, h1, h2 = self.material.stiffness_parameters(F)
+        pat = self.pattern
+        if numba.get_num_threads() == 1:
+            data = stiffness.assemble_hessian(F, e.gradients, e.volumes, mu, h1, h2, bool(project), e.T,
+                                              pat.indptr, pat.block_slot, pat.nnz)
+            return pat.matrix(data)
+        blocks = stiffness.element_hessians(F, e.gradients, e.volumes, mu, h1, h2, bool(project))
+        return assemble_matrix(pat, blocks)
 
 
 def _diagonal(values: np.ndarray, n_dofs: int) -> sp.csr_matrix:

@@ -91,6 +91,11 @@ class _NeoHookeanFamily:
         h1, h2 = self.volumetric(J, 2)
         return stiffness.element_hessians(np.ascontiguousarray(F), G, volumes, float(self.mu), h1, h2, project)
 
+    def stiffness_parameters(self, F: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        """(mu, h'(J) (m,), h''(J) (m,)): what the diagonal-space stiffness kernels need."""
+        h1, h2 = self.volumetric(determinants(F), 2)
+        return float(self.mu), np.ascontiguousarray(h1, dtype=np.float64), np.ascontiguousarray(h2, dtype=np.float64)
+
     @property
     def stiffness_scale(self) -> float:
         """A modulus (Pa) setting the scale of forces: mu + lam."""

@@ -322,3 +322,62 @@ def element_hessians(F, G, vol, mu, h1, h2, project):
                     H[e, r, q] = He[r, q]
                     H[e, q, r] = He[r, q]
     return H
+
+
+@numba.njit(cache=True)
+def assemble_hessian(F, G, vol, mu, h1, h2, project, T, indptr, block_slot, nnz):
+    """(nnz,) CSR data of the assembled Hessian: element blocks computed and scattered in one
+    serial pass in element order (no (m, 12, 12) buffer; the fastest path on one thread).
+
+    ``block_slot[e, a, b]`` is the data index of entry (3 T[e, a], 3 T[e, b]); the 3x3 block of
+    rows 3 T[e, a] + r starts at indptr[3 T[e, a] + r] + (block_slot - indptr[3 T[e, a]]).
+    """
+    data = np.zeros(nnz)
+    U = np.empty((3, 3))
+    V = np.empty((3, 3))
+    s = np.empty(3)
+    A = np.empty((3, 3))
+    B = np.empty((3, 3))
+    Qe = np.empty((3, 3))
+    w = np.empty(3)
+    lam = np.empty(9)
+    D = np.empty((9, 3, 3))
+    GV = np.empty((4, 3))
+    M = np.empty((3, 3))
+    g = np.empty(12)
+    He = np.empty((12, 12))
+    for e in range(F.shape[0]):
+        _rotation_svd(F[e], U, s, V, A)
+        _diagonal_modes(s, mu, h1[e], h2[e], project, lam, D, A, B, w, Qe)
+        for a in range(4):
+            for c in range(3):
+                GV[a, c] = G[e, a, 0] * V[0, c] + G[e, a, 1] * V[1, c] + G[e, a, 2] * V[2, c]
+        for r in range(12):
+            for q in range(12):
+                He[r, q] = 0.0
+        for k in range(9):
+            if lam[k] == 0.0:
+                continue
+            for c in range(3):
+                for i in range(3):
+                    M[c, i] = D[k, 0, c] * U[i, 0] + D[k, 1, c] * U[i, 1] + D[k, 2, c] * U[i, 2]
+            for a in range(4):
+                for i in range(3):
+                    g[3 * a + i] = GV[a, 0] * M[0, i] + GV[a, 1] * M[1, i] + GV[a, 2] * M[2, i]
+            wk = vol[e] * lam[k]
+            for r in range(12):
+                wr = wk * g[r]
+                for q in range(r, 12):
+                    He[r, q] += wr * g[q]
+        for r in range(12):
+            for q in range(r):
+                He[r, q] = He[q, r]
+        for a in range(4):
+            ra = 3 * T[e, a]
+            for b in range(4):
+                k0 = block_slot[e, a, b] - indptr[ra]
+                for r in range(3):
+                    start = indptr[ra + r] + k0
+                    for q in range(3):
+                        data[start + q] += He[3 * a + r, 3 * b + q]
+    return data

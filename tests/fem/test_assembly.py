@@ -29,3 +29,18 @@ def test_vector_assembly():
     ref = np.zeros((mesh.n_nodes, 3))
     np.add.at(ref, mesh.T, blocks)
     assert np.abs(ref).max() > 0.1 and np.abs(v - ref.ravel()).max() < 1e-12
+
+
+def test_fused_serial_and_parallel_hessian_paths_agree():
+    from fem.materials import InvertibleNeoHookean, stiffness
+    from fem.potentials import Elastic
+    mesh = box_mesh((3, 3, 2))
+    el = Elastic(mesh.X, mesh.T, InvertibleNeoHookean.from_youngs(1.0, 0.3))
+    x = mesh.X + 0.2 * np.random.default_rng(2).standard_normal(mesh.X.shape)
+    F = el.deformation_gradients(x.ravel())
+    mu, h1, h2 = el.material.stiffness_parameters(F)
+    e, pat = el.elements, el.pattern
+    fused = pat.matrix(stiffness.assemble_hessian(F, e.gradients, e.volumes, mu, h1, h2, True, e.T,
+                                                  pat.indptr, pat.block_slot, pat.nnz))
+    blocks = assemble_matrix(pat, stiffness.element_hessians(F, e.gradients, e.volumes, mu, h1, h2, True))
+    assert abs(blocks).max() > 1e-2 and abs(fused - blocks).max() < 1e-12 * abs(blocks).max()

@@ -214,3 +214,34 @@ def test_interpenetrating_start_is_resolved_then_barrier_keeps_it_apart():
     # force balance: the barrier holds the springs' pull (0.05 + gap) * k per vertex
     f = B.forces(x).reshape(-1, 3)[8:12, 2]
     np.testing.assert_allclose(f, 10.0 * (x.reshape(-1, 3)[8:12, 2] - X[8:12, 2]), rtol=1e-6)
+
+
+@pytest.mark.slow
+def test_armpit_pose_of_the_arm_scene_that_interpenetrates_under_skinning_is_resolved():
+    """upperarm_l rotated -0.6 rad about z: skinning pushes ~20 arm vertices up to ~0.45 mean
+    edge lengths into the torso; the quasistatic solve with contact separates them."""
+    from tetmesh.build import scene_model
+
+    from fem.contact import ContactSettings, SelfContact, barrier_stiffness, solve_with_contact
+    from fem.materials import InvertibleNeoHookean
+    from fem.newton import NewtonSettings
+    from fem.potentials import Elastic
+    m = scene_model("arm", verbose=False)
+    h = m.mesh.mean_edge_length()
+    E = m.scene.material.youngs
+    dhat = 0.01 * h
+    contact = SelfContact(ContactSurface(m.mesh.F, m.contact_faces),
+                          ContactSettings(dhat, barrier_stiffness(E * h * h, dhat), E * h, 3 * h))
+    theta = np.zeros((len(m.skeleton.names), 3))
+    theta[m.skeleton.names.index("upperarm_l"), 2] = -0.6
+    x = m.skin(theta)[0]
+    before = contact.stats(x.ravel())
+    assert before.penetrating >= 10 and before.max_penetration > 0.3 * h
+    psi = Elastic(m.mesh.X, m.mesh.T, InvertibleNeoHookean.from_youngs(E, m.scene.material.poisson))
+    r, after = solve_with_contact(psi, x.ravel(), contact, np.repeat(m.kinematic, 3),
+                                  NewtonSettings(tol=1e-5, max_iters=60))
+    assert r.stats.converged
+    assert after.penetrating == 0 and after.max_penetration == 0.0
+    assert 0 < after.min_distance                           # barrier phase: apart, no contact lost
+    moved = np.linalg.norm(r.x.reshape(-1, 3) - x, axis=1)
+    assert moved.max() > 0.3 * h                            # the flesh really was pushed out

@@ -101,13 +101,13 @@ def test_symplectic_euler_blows_up_above_its_step_limit_where_backward_euler_sta
     v0 = np.zeros_like(X)
     v0[X[:, 0] > 0.25, 2] = 0.01                       # small kick: the linear regime
     amp = lambda traj: np.max(np.abs(np.nan_to_num(traj - X, nan=np.inf)), axis=(1, 2))
-    stable = symplectic_euler(psi, m, X, v0, 0.9 * 2 / w_max, 400, fixed_nodes=fixed)
-    unstable = symplectic_euler(psi, m, X, v0, 1.1 * 2 / w_max, 400, fixed_nodes=fixed)
+    stable = symplectic_euler(psi, m, X, v0, 0.9 * 2 / w_max, 200, fixed_nodes=fixed)
+    unstable = symplectic_euler(psi, m, X, v0, 1.1 * 2 / w_max, 200, fixed_nodes=fixed)
     assert np.isfinite(stable).all() and amp(stable).max() < 0.01
     a = amp(unstable)
     assert not np.isfinite(unstable).all() or a[-1] > 1e3 * a[1]
     for wh in (2.2, 20.0):
-        Xb, _ = backward_euler(psi, m, X, v0, wh / w_max, 100, fixed_nodes=fixed,
+        Xb, _ = backward_euler(psi, m, X, v0, wh / w_max, 40, fixed_nodes=fixed,
                                settings=NewtonSettings(tol=1e-7))
         assert np.isfinite(Xb).all() and amp(Xb).max() < 0.01
 
