@@ -103,11 +103,11 @@ def assembled_forces(elements: Elements, P: np.ndarray) -> np.ndarray:
                              elements.volumes, elements.n_nodes).ravel()
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True)
 def _deformation_gradients(x, T, G):
     m = T.shape[0]
     F = np.zeros((m, 3, 3))
-    for e in numba.prange(m):
+    for e in range(m):
         for a in range(4):
             n = T[e, a]
             for i in range(3):

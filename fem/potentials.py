@@ -88,6 +88,9 @@ class Sum:
         return np.unique(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.int64)
 
 
+PARALLEL_MIN_TETS = 20000   # below this, thread start-up costs more than it saves (fused serial path)
+
+
 class Elastic:
     """Hyperelastic energy sum_e V_e Psi(F_e) over P1 tets.
 
@@ -135,7 +138,7 @@ class Elastic:
         project = self.project if project is None else project
         mu, h1, h2 = self.material.stiffness_parameters(F)
         pat = self.pattern
-        if numba.get_num_threads() == 1:
+        if numba.get_num_threads() == 1 or e.n_tets < PARALLEL_MIN_TETS:
             data = stiffness.assemble_hessian(F, e.gradients, e.volumes, mu, h1, h2, bool(project), e.T,
                                               pat.indptr, pat.block_slot, pat.nnz)
             return pat.matrix(data)
