@@ -58,3 +58,18 @@ def test_bad_inputs(limb):
         capsules(sk, s.vertices, s.faces, ["femur"], 0.4)
     with pytest.raises(ValueError, match="radius_scale"):
         capsules(sk, s.vertices, s.faces, ["lower"], 1.5)
+
+
+def test_procedural_bar_pins_both_bones():
+    from tetmesh.procedural import bar
+    c = bar()
+    mesh = tetrahedralize(c.V, c.F, TetgenSettings(max_volume=4e-7, radius_edge=1.6, check_intersections=False))
+    caps = capsules(c.skeleton, c.V, c.F, c.skeleton.names, radius_scale=0.4)
+    nodes, bone = pinned_nodes(mesh, caps)
+    assert set(bone) == {0, 1} and nodes.min() >= mesh.n_surface
+    assert np.all(caps.radius < 0.4 * 0.05 * 1.01)                # never more than 0.4 x the radius
+    # pinned nodes sit on their bone's side of the elbow
+    elbow = c.skeleton.heads[1]
+    axis = (c.skeleton.tails[1] - c.skeleton.heads[0]) / np.linalg.norm(c.skeleton.tails[1] - c.skeleton.heads[0])
+    t = (mesh.X[nodes] - elbow) @ axis
+    assert np.all(t[bone == 0] < 0.01) and np.all(t[bone == 1] > -0.01)

@@ -105,3 +105,15 @@ def test_laplace_convergence_rate():
     slope = np.polyfit(np.log(h), np.log(e), 1)[0]
     assert e[-1] < e[0] / 10
     assert abs(slope - 2.0) < 0.15, (h, e, slope)
+
+
+def test_procedural_bar_weights():
+    from tetmesh.procedural import bar
+    c = bar()
+    m = tetrahedralize(c.V, c.F, TetgenSettings(max_volume=4e-7, radius_edge=1.6, check_intersections=False))
+    W, st = propagate_weights(m, c.W)
+    assert W.shape == (m.n_nodes, 2) and st.min_weight >= 0 and st.max_sum_err <= 1e-9
+    # the interior blends along the bar: upper-bone weight falls off across the elbow
+    x = m.X[m.n_surface:, 0]
+    w = W[m.n_surface:, 0]
+    assert w[x < 0.1].min() > 0.9 and w[x > 0.3].max() < 0.1
