@@ -24,8 +24,9 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-#: plane positions tried along a bone, as fractions of its length from the joint
-OFFSETS = (0.0, 0.25, 0.5, 0.75, 1.0)
+#: plane positions tried, as fractions of the bone length from the joint: > 0 away from
+#: the region (into the outside bone), < 0 into the region bone; ties go to the earlier
+OFFSETS = (0.0, 0.125, -0.125, 0.25, -0.25, 0.5, 0.75, 1.0)
 #: vertices closer to a plane than this fraction of the mean edge length are snapped onto it
 #: (no short ring edges or slivers at the cut: the ROI tets keep dihedrals of a few degrees)
 SNAP = 0.3
@@ -83,17 +84,31 @@ def subtree(parents: np.ndarray, root: int) -> np.ndarray:
     return inside
 
 
-def cut_planes(skeleton, region: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, str, str]]:
-    """Candidate cut axes where the region bones meet outside bones.
+def cut_planes(skeleton, region: np.ndarray) -> list[tuple]:
+    """Cut axes where the region bones meet outside bones.
 
-    Returns a list of ``(joint, axis_end, normal, outside, bone, other)``: the
-    plane moves from ``joint`` toward ``axis_end`` (the outside child's tail, or
-    the region bone's tail for a cut below it); ``normal`` points into the region.
+    Returns a list of ``(joint, span, normals, outside, bone, other)``: planes
+    through ``joint + a * span`` (``a`` in ``OFFSETS``) with a unit normal from
+    ``normals`` (k, 3), each pointing into the region: across the outside bone
+    and across the region bone (a clavicle leaves the spine sideways, so a plane
+    across the spine there would slice the chest; a foot leaves the shin forward,
+    so a plane across the foot would keep the heel). ``span`` runs along the
+    outside child (or, for a cut below a region bone, from its head toward its
+    parent, the bone's length); ``outside`` (b,) marks the bones beyond the cut.
     """
     parents = np.asarray(skeleton.parents)
     heads = np.asarray(skeleton.heads, np.float64)
     tails = np.asarray(skeleton.tails, np.float64)
     names = list(skeleton.names)
+    unit = lambda v: v / np.linalg.norm(v) if np.linalg.norm(v) > 0 else None  # noqa: E731
+
+    def normals(*cands):
+        out = []
+        for n in cands:
+            if n is not None and all(abs(n @ m) < np.cos(np.radians(15)) for m in out):
+                out.append(n)
+        return np.array(out)
+
     out = []
     for b in np.flatnonzero(region):
         for c in np.flatnonzero(parents == b):
@@ -103,13 +118,13 @@ def cut_planes(skeleton, region: np.ndarray) -> list[tuple[np.ndarray, np.ndarra
             if np.linalg.norm(d) == 0:
                 d = heads[c] - heads[b]
             outside = subtree(parents, c) & ~region
-            out.append((heads[c], tails[c], -d / np.linalg.norm(d), outside, names[b], names[c]))
+            nb = unit(tails[b] - heads[b])
+            out.append((heads[c], d, normals(-unit(d), None if nb is None else -nb), outside, names[b], names[c]))
         p = parents[b]
         if p >= 0 and not region[p]:
             d = tails[b] - heads[b]
             outside = ~subtree(parents, b) & ~region
-            # move toward the parent: the region bone's own flesh starts at its head
-            out.append((heads[b], heads[b] - 0.5 * d, d / np.linalg.norm(d), outside, names[b], names[p]))
+            out.append((heads[b], -d, normals(unit(d), unit(tails[p] - heads[p])), outside, names[b], names[p]))
     return out
 
 
@@ -205,10 +220,11 @@ def _cut(s: _Surface, plane: CutPlane, in_region: np.ndarray, h: float,
     lab = face_components(t.F, centroid_d < 0)
     w_out = t.W[:, plane.outside].sum(axis=1)
     # far pieces: drop those holding more weight on the outside bones than on all others
-    Fl, labs = t.F[lab >= 0], lab[lab >= 0]
-    m = np.zeros((labs.max() + 1 if len(labs) else 0, len(t.V)), bool)
-    m[np.repeat(labs, 3), Fl.ravel()] = True
-    out_w, all_w = m @ w_out, m.sum(axis=1)
+    far = lab >= 0
+    pairs = np.unique(np.repeat(lab[far], 3) * len(t.V) + t.F[far].ravel())   # (piece, vertex) once
+    piece, vert = pairs // len(t.V), pairs % len(t.V)
+    out_w = np.bincount(piece, weights=w_out[vert], minlength=lab.max() + 1)
+    all_w = np.bincount(piece, minlength=lab.max() + 1)
     dropped = np.flatnonzero(out_w > all_w - out_w)
     if len(dropped) == 0:
         return s, in_region, np.zeros(len(s.V), bool)
@@ -406,17 +422,22 @@ def region_surface(character, bones: tuple[str, ...] = (), threshold: float = 0.
                          "lower [region] threshold or name other bones")
     h = float(np.linalg.norm(V[F[:, 0]] - V[F[:, 1]], axis=1).mean())
     s = _Surface(V, F, W, np.arange(len(V)), np.zeros(len(V), bool))
-    for joint, end, normal, outside, bone, other in cut_planes(sk, region):
+    for joint, span, normals, outside, bone, other in cut_planes(sk, region):
         best = None
-        for a in OFFSETS:  # score each position uncapped (cheap), then cap the best
-            plane = CutPlane(joint + a * (end - joint), normal, outside, bone, other)
-            t, _, on_plane = _cut(_Surface(s.V, s.F, s.W, s.source, s.cap), plane, in_region, h, cap=False)
+        for normal, a in ((n, a) for n in normals for a in OFFSETS):  # score uncapped, cap the best
+            plane = CutPlane(joint + a * span, normal, outside, bone, other)
+            t, reg, on_plane = _cut(_Surface(s.V, s.F, s.W, s.source, s.cap), plane, in_region, h, cap=False)
+            # what survives is the piece holding most region vertices (as at the end)
+            lab = face_components(t.F, np.ones(len(t.F), bool))
+            score = np.bincount(lab, weights=reg[t.F].sum(axis=1), minlength=lab.max() + 1)
             kept = np.zeros(len(t.V), bool)
-            kept[np.unique(t.F)] = True
+            kept[t.F[lab == np.argmax(score)]] = True
             lost = int((in_region & ~kept[:len(in_region)]).sum())
             stray = int((kept & ~on_plane & (t.W[:, outside].sum(axis=1) >= threshold)).sum())
             if best is None or lost + stray < best[0]:
                 best = (lost + stray, plane)
+            if best[0] == 0:
+                break
         s, in_region, _ = _cut(s, best[1], in_region, h)
     s = _compact(_largest_region_component(s, in_region))
     m = trimesh.Trimesh(s.V, s.F, process=False)

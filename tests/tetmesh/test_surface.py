@@ -96,9 +96,14 @@ def test_whole_surface_and_bad_inputs():
         region_surface(c, ("mid",), threshold=0.0)
 
 
-def test_anny_arm_region():
+@pytest.fixture(scope="module")
+def anny():
     from tetmesh.character import load_anny
-    c = load_anny("game_engine")
+    return load_anny("game_engine")
+
+
+def test_anny_arm_region(anny):
+    c = anny
     bones = ("upperarm_l", "clavicle_l", "spine_03", "spine_02")
     names = list(c.skeleton.names)
     r = region_surface(c, bones, 0.5)
@@ -112,3 +117,18 @@ def test_anny_arm_region():
     for far, at_most in (("lowerarm_l", 25), ("head", 0), ("thigh_l", 0), ("thigh_r", 0), ("upperarm_r", 5)):
         assert (c.W[kept, names.index(far)] >= 0.5).sum() <= at_most, far
     assert r.V[:, 0].min() < -0.12 and r.cap.sum() > 100
+
+
+def test_anny_leg_region_leaves_the_other_leg(anny):
+    # an infinite plane across the hip joint has both legs on its region side: the
+    # plane must sit below the crotch and the right leg must not come along
+    c = anny
+    names = list(c.skeleton.names)
+    r = region_surface(c, ("thigh_l", "calf_l"))
+    assert closed(r)
+    kept = r.source[r.source >= 0]
+    # (a flat cut at the ankle keeps a few heel vertices: < 10 % of the foot's 325)
+    for far, at_most in (("thigh_r", 5), ("calf_r", 0), ("foot_l", 30), ("spine_01", 5)):
+        assert (c.W[kept, names.index(far)] >= 0.5).sum() <= at_most, far
+    region = c.W[:, [names.index("thigh_l"), names.index("calf_l")]].sum(1) >= 0.5
+    assert np.isin(np.flatnonzero(region), kept).mean() > 0.75
