@@ -152,7 +152,9 @@ def main(argv=None):
                pairs_fcl_agree=_set(ours) == _set(fp))
     for name, bp in (("lbvh", ipctk.LBVH()), ("hashgrid", ipctk.HashGrid()), ("sweep_and_prune", ipctk.SweepAndPrune())):
         t, (ip, nfv, nee) = median_time(lambda: ipctk_pairs(x, F, S.directed, cm, cv, cf, radius, bp))
+        t_build, _ = median_time(lambda: ipctk.Candidates().build(cm, x[cv], radius, bp))
         res.update({f"pairs_ipctk_{name}": len(ip), f"pairs_ipctk_{name}_s": t,
+                    f"pairs_ipctk_{name}_build_only_s": t_build,
                     f"pairs_ipctk_{name}_agree": _set(ours) == _set(ip),
                     f"ipctk_{name}_raw_fv_candidates": nfv, f"ipctk_{name}_raw_ee_candidates": nee})
 
@@ -175,6 +177,15 @@ def main(argv=None):
         return col, bpot(col, cm, V), bpot.gradient(col, cm, V), bpot.hessian(col, cm, V)
 
     t_i, (col, e_i, g_i, H_i) = median_time(ipc_eval)
+    # the same restricted to cross-group pairs (patch filter: border vertices count as group A)
+    patch = np.zeros(len(cv), np.int32)
+    patch[np.isin(cv, np.unique(F[pairs[0][1]]))] = 1
+    patch[np.isin(cv, np.unique(F[pairs[0][0]]))] = 0
+    cm.can_collide = ipctk.make_vertex_patches_filter(patch)
+    t_x, (colx, e_x, _, _) = median_time(ipc_eval)
+    res.update(barrier_ipctk_cross_s=t_x, energy_ipctk_cross=e_x,
+               ipctk_cross_collisions=dict(vv=len(colx.vv_collisions), ev=len(colx.ev_collisions),
+                                           fv=len(colx.fv_collisions), ee=len(colx.ee_collisions)))
     res.update(barrier_ours_s=t_b, barrier_ipctk_s=t_i, energy_ours=e_o, energy_ipctk=e_i,
                ipctk_collisions=dict(vv=len(col.vv_collisions), ev=len(col.ev_collisions),
                                      fv=len(col.fv_collisions), ee=len(col.ee_collisions)),
@@ -184,6 +195,7 @@ def main(argv=None):
     dx = XS[1] - XS[0]
     t_c, a_o = median_time(lambda: S.max_step(x, dx))
     t_ci, a_i = median_time(lambda: ipctk.compute_collision_free_stepsize(cm, x[cv], XS[1][cv], 0.0, ipctk.LBVH()))
+    # (cm carries the cross-group filter here: same pair set as ours plus edge-edge)
     res.update(ccd_ours=a_o, ccd_ours_s=t_c, ccd_ipctk=a_i, ccd_ipctk_s=t_ci)
 
     # penetration at the interpenetrating armpit pose
@@ -208,12 +220,15 @@ def main(argv=None):
         ("near pairs < 0.5 edge: ours kd-tree", f"{res['pairs_ours']} pairs  {1e3 * t_ours:.1f} ms"),
         ("  python-fcl BVH (octahedra)", f"{res['pairs_fcl']} pairs  {1e3 * t_fcl:.1f} ms  "
                                         f"agree={res['pairs_fcl_agree']}  ratio {t_fcl / t_ours:.1f}x"),
-    ] + [(f"  ipctk {n}", f"{res[f'pairs_ipctk_{n}']} pairs  {1e3 * res[f'pairs_ipctk_{n}_s']:.1f} ms  "
+    ] + [(f"  ipctk {n}", f"{res[f'pairs_ipctk_{n}']} pairs  {1e3 * res[f'pairs_ipctk_{n}_s']:.1f} ms "
+                           f"(build alone {1e3 * res[f'pairs_ipctk_{n}_build_only_s']:.1f} ms, all-pairs: "
+                           f"{res[f'ipctk_{n}_raw_fv_candidates']} fv + {res[f'ipctk_{n}_raw_ee_candidates']} ee)  "
                            f"agree={res[f'pairs_ipctk_{n}_agree']}  ratio {res[f'pairs_ipctk_{n}_s'] / t_ours:.1f}x")
          for n in ("lbvh", "hashgrid", "sweep_and_prune")] + [
         ("barrier E+g+H: ours", f"{1e3 * t_b:.1f} ms  E={e_o:.4g}  ({res['barrier_pairs_ours']} point-triangle pairs)"),
         ("  ipctk (build + E+g+H)", f"{1e3 * t_i:.1f} ms  E={e_i:.4g}  {res['ipctk_collisions']}  "
                                     f"ratio {t_i / t_b:.2f}x"),
+        ("  ipctk, cross-group only (patch filter)", f"{1e3 * t_x:.1f} ms  E={e_x:.4g}  {res['ipctk_cross_collisions']}"),
         ("CCD step to -0.4 rad: ours (ACCD)", f"alpha={a_o:.4f}  {1e3 * t_c:.1f} ms"),
         ("  ipctk compute_collision_free_stepsize", f"alpha={a_i:.4f}  {1e3 * t_ci:.1f} ms"),
         ("penetration at -0.6 rad: ours", f"{len(pv)} vertices, deepest {pd.max(initial=0) / h:.3f} edge, "

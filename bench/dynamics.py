@@ -110,7 +110,7 @@ def run(problem, fps: float) -> dict:
     kin = problem["kinematic"]
     XS = problem["XS"]
     skin_pen = max(contact.stats(x.ravel()).max_penetration for x in XS)
-    settings = DynamicsSettings(dt=1.0 / fps, newton=NewtonSettings(tol=1e-6, max_iters=40))
+    settings = DynamicsSettings(dt=1.0 / fps)          # Newton tol 1e-5 (force-scaled residual)
     t0 = time.perf_counter()
     tr = simulate(psi, mass, XS[0], kin, XS[:, kin], settings, contact, mean_edge=h,
                   on_frame=lambda s: print(f"  frame {s.frame}: {s.seconds:.2f} s, {s.newton_iterations} Newton, "

@@ -12,14 +12,17 @@ the pairs of face groups that may touch, e.g. arm skin against torso skin):
   needs an intersection-free start.
 - :class:`PenetrationPenalty` — resolves a start that interpenetrates (a
   skinned extreme pose does): a vertex of one group is *inside* the other part
-  when its closest point on the other group lies within ``depth``, the
-  vertex is behind it (angle-weighted pseudo-normal, Baerentzen & Aanaes 2005)
-  and the two surfaces face each other. Each such vertex, and each vertex
-  closer than ``offset`` on the outside, gets ``k/2 (offset - phi)^2`` in its
-  signed distance ``phi``: C1 across the surface, finite everywhere, pushing
-  out along the closest-point direction. Gauss-Newton Hessian
-  ``k grad(phi) grad(phi)^T`` (PSD by construction; the curvature term of
-  ``phi`` is dropped, which only slows Newton in this start-up phase).
+  when its closest point on the other group lies within ``depth``, the vertex
+  is behind it (angle-weighted pseudo-normal, Baerentzen & Aanaes 2005) and the
+  two surfaces face each other. Each such vertex keeps that triangle for the
+  whole solve (pairs frozen at the solve's start) and gets
+  ``k/2 (offset - phi)^2`` in its signed distance ``phi`` to the triangle's
+  plane while ``phi < offset``: smooth, finite everywhere, exact gradient,
+  Gauss-Newton Hessian (PSD).
+- :class:`SelfContact` / :func:`solve_with_contact` — the policy: penalty
+  rounds (stiffened x4) while anything interpenetrates, then the barrier from
+  the separated state. The same function serves a quasistatic solve and one
+  backward-Euler step (``fem.dynamics``).
 
 Candidates come from a k-d tree over triangle centres (``bench/contact_compare.py``
 measured it against python-fcl BVHs and ipctk's broad phases). Point-triangle
@@ -336,14 +339,16 @@ def additive_ccd(x: np.ndarray, dx: np.ndarray, eta: float = 0.9, max_iters: int
     for _ in range(max_iters):
         if active.size == 0:
             return result
-        tl = eta * d[active] / lp[active]
+        # never advance past the end of the step: a pair that only gets close after it must
+        # not limit the step (IPC's ACCD overshoots here and returns a needlessly small step)
+        tl = np.minimum(eta * d[active] / lp[active], 1.0 - toi[active])
         x[active] += tl[:, None, None] * dx[active]
         xa = x[active]
         d[active] = np.sqrt(point_triangle_distance(xa[:, 0], xa[:, 1], xa[:, 2], xa[:, 3]))
         hit = (toi[active] > 0) & (d[active] < gap[active])
         result = min(result, toi[active][hit].min(initial=1.0))
         toi[active] += np.where(hit, 0.0, tl)
-        done = hit | (toi[active] >= result)
+        done = hit | (toi[active] >= min(result, 1.0 - 1e-12))
         active = active[~done]
     return float(min(result, toi[active].min(initial=1.0)))
 

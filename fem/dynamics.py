@@ -130,7 +130,7 @@ class DynamicsSettings:
     gravity: tuple = (0.0, 0.0, 0.0)
     motion_fraction: float = 2.0
     max_substeps: int = 64
-    newton: NewtonSettings = field(default_factory=lambda: NewtonSettings(tol=1e-6, max_iters=40))
+    newton: NewtonSettings = field(default_factory=lambda: NewtonSettings(tol=1e-5, max_iters=40))
 
     def __post_init__(self):
         _check_dt(self.dt, "dt")

@@ -120,6 +120,10 @@ def test_additive_ccd_on_a_point_through_a_triangle():
     dx[0, 0, 2] = -4.0                                  # crosses the plane at t = 0.25
     t = additive_ccd(x.copy(), dx)
     assert 0.2 <= t < 0.25
+    dx[0, 0, 2] = -0.85                                 # ends 0.15 above: 15 % of the start gap
+    assert additive_ccd(x.copy(), dx) == 1.0            # no collision within the step: full step
+    dx[0, 0, 2] = -0.95                                 # ends 5 % above: inside ACCD's 10 % margin
+    assert 0.8 < additive_ccd(x.copy(), dx) < 0.95
 
 
 def test_penetration_depths_and_facing_filter():
