@@ -2,19 +2,26 @@
 
 The region is the set of vertices whose summed skinning weight on the region
 bones is at least ``threshold``. It is cut from the body by planes the rig
-gives: where a region bone's child is outside the region, a plane across the
-child bone near its head; where a region bone's parent is outside, a plane
-across the bone near its head. Each cut is *local*: the surface is split
-along the plane and only the far-side pieces that belong to the outside bones
-are removed (an infinite plane through the elbow also crosses the waist, and
-must not cut it there). Each hole is capped flat; cap vertices are where the
-region meets the rest of the body, and later stages skin them (kinematic).
+gives: where a region bone's child is outside the region, a plane near the
+child's head; where a region bone's parent is outside, a plane near the bone's
+head. Each cut is *local*: the surface is split along the plane and only the
+far-side pieces holding mostly outside-bone weight are removed (an infinite
+plane through the elbow also crosses the waist, and must not cut it there).
+Each hole is capped flat with a quality triangulation; cap vertices are where
+the region meets the rest of the body, and later stages skin them (kinematic).
 
-Where along the outside bone the plane sits is chosen from a few candidates
-(head, quarter points, tail) by the skinning weights: the plane that loses
-the fewest region vertices plus keeps the fewest outside-bone vertices. Through
-the right clavicle's head, for example, a plane splits the chest at the
-midline; one at the shoulder end does not.
+Each plane's normal (across the outside bone, or across the region bone) and
+offset (``OFFSETS`` along the bone, on both sides of the joint) is chosen by
+the skinning weights: the candidate that loses the fewest region vertices plus
+keeps the fewest outside-bone vertices in the piece that survives. A plane
+through the right clavicle's head across the spine would slice the chest and
+the shoulders off; across the clavicle it sits at the armpit. A plane across
+the hip joint has both legs on its region side; moved below the crotch, the
+other leg falls away.
+
+Snapping (``SNAP``) moves vertices within 0.3 mean edge lengths of a plane onto
+it, along the plane normal (``V`` of a retained vertex may differ from the
+character's by that much; ``source`` still names it).
 """
 from __future__ import annotations
 
