@@ -3,6 +3,10 @@
 Elasticity needs the six rigid-body modes as the near-nullspace ``B`` of
 smoothed aggregation (NOTES §8). ``auto`` picks the direct solver up to
 ``direct_max_dofs`` unknowns (fast and exact on small systems) and AMG above.
+Within one Newton solve ``StepSolver`` keeps the AMG hierarchy of an earlier
+Hessian as the CG preconditioner for later ones (their sparsity is identical
+and the values change slowly) and rebuilds it only when CG slows down: the
+hierarchy setup costs more than the CG solve.
 """
 from __future__ import annotations
 
@@ -69,7 +73,7 @@ def direct_solve(A: sp.csr_matrix, b: np.ndarray) -> LinearSolution:
 
 def amg_solve(A: sp.csr_matrix, b: np.ndarray, B: np.ndarray, rtol: float, maxiter: int = 500) -> LinearSolution:
     """Solve A dx = b by smoothed-aggregation AMG-preconditioned CG with near-nullspace B (k, 6)."""
-    ml = pyamg.smoothed_aggregation_solver(A, B=B, symmetry="hermitian", max_coarse=500)
+    ml = pyamg.smoothed_aggregation_solver(A, B=B, symmetry="hermitian", max_coarse=300, coarse_solver="splu")
     res: list[float] = []
     dx = ml.solve(b, tol=rtol, accel="cg", maxiter=maxiter, residuals=res)
     if not np.isfinite(dx).all():
@@ -80,3 +84,53 @@ def amg_solve(A: sp.csr_matrix, b: np.ndarray, B: np.ndarray, rtol: float, maxit
 def _relres(A, dx, b) -> float:
     nb = np.linalg.norm(b)
     return float(np.linalg.norm(A @ dx - b) / nb) if nb > 0 else 0.0
+
+
+class StepSolver:
+    """Linear solves of one Newton solve: direct each time, or AMG-preconditioned CG with a
+    reused hierarchy (rebuilt when CG needs more than ``rebuild_factor`` x the iterations it
+    took right after the last build).
+
+    Parameters
+    ----------
+    method : 'direct' | 'amg'.
+    rebuild_factor : float.
+    """
+
+    def __init__(self, method: str, rebuild_factor: float = 2.0, maxiter: int = 500):
+        if method not in ("direct", "amg"):
+            raise ValueError(f"method must be 'direct' or 'amg', got {method!r}")
+        self.method, self.rebuild_factor, self.maxiter = method, rebuild_factor, maxiter
+        self._ml = None
+        self._base_iterations = 0
+        self.builds = 0
+
+    def solve(self, A: sp.csr_matrix, b: np.ndarray, B: np.ndarray, rtol: float) -> LinearSolution:
+        """Solve A dx = b (A SPD (k, k), b (k,)); B (k, 6) near-nullspace for AMG."""
+        if self.method == "direct":
+            return direct_solve(A, b)
+        if self._ml is not None:
+            sol = self._pcg(A, b, rtol)
+            if sol is not None and sol.iterations <= self.rebuild_factor * max(self._base_iterations, 5):
+                return sol
+        self._ml = pyamg.smoothed_aggregation_solver(A, B=B, symmetry="hermitian", max_coarse=300,
+                                                     coarse_solver="splu")
+        self.builds += 1
+        sol = self._pcg(A, b, rtol)
+        if sol is None:
+            raise LinearSolveError("AMG-preconditioned CG did not converge: the stiffness matrix is "
+                                   "singular or indefinite (a free rigid mode?); use linear='direct' to check")
+        self._base_iterations = sol.iterations
+        return sol
+
+    def _pcg(self, A, b, rtol):
+        count = [0]
+
+        def step(_):
+            count[0] += 1
+
+        dx, info = spla.cg(A, b, rtol=rtol, maxiter=self.maxiter, M=self._ml.aspreconditioner(cycle="V"),
+                           callback=step)
+        if info != 0 or not np.isfinite(dx).all():
+            return None
+        return LinearSolution(dx, count[0], "amg", _relres(A, dx, b))

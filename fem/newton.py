@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .linear import LinearSolveError, amg_solve, direct_solve, method_for, rigid_modes
+from .linear import LinearSolveError, StepSolver, method_for, rigid_modes
 
 
 class RigidModeError(ValueError):
@@ -53,7 +53,7 @@ class NewtonSettings:
     max_backtracks: int = 30
     linear: str = "auto"
     line_search: bool = True
-    direct_max_dofs: int = 40000
+    direct_max_dofs: int = 3000
     amg_rtol: float = 1e-4
     raise_on_failure: bool = True
     force_scale: float | None = None
@@ -146,14 +146,11 @@ def _restricted(H, free):
     return H if free.all() else H[free][:, free]
 
 
-def _solve_step(H_ff, rhs, x, free, settings, r, stats):
-    method = method_for(len(rhs), settings.linear, settings.direct_max_dofs)
-    if method == "direct":
-        sol = direct_solve(H_ff, rhs)
-    else:
-        # forcing term ~ residual keeps the quadratic tail of inexact Newton
-        rtol = float(np.clip(0.1 * r, 1e-10, settings.amg_rtol))
-        sol = amg_solve(H_ff, rhs, rigid_modes(x)[free], rtol)
+def _solve_step(solver, H_ff, rhs, x, free, settings, r, stats):
+    # forcing term ~ residual keeps the quadratic tail of inexact Newton
+    rtol = float(np.clip(0.1 * r, 1e-10, settings.amg_rtol))
+    B = rigid_modes(x)[free] if solver.method == "amg" else None
+    sol = solver.solve(H_ff, rhs, B, rtol)
     stats.linear_iterations.append(sol.iterations)
     stats.linear_solver = sol.method if stats.linear_solver in ("", sol.method) else "mixed"
     return sol.dx
@@ -206,6 +203,7 @@ def newton(potential, x0, fixed=None, settings: NewtonSettings = NewtonSettings(
     stats.force_scale = fscale
     if settings.check_rigid_modes:
         _check_rigid_modes(potential, x.reshape(-1, 3), free)
+    solver = StepSolver(method_for(int(free.sum()), settings.linear, settings.direct_max_dofs))
     exact_allowed = settings.exact_below > 0 and bool(getattr(potential, "has_exact_hessian", False))
     while True:
         r = float(np.abs(g[free]).max()) / fscale
@@ -223,7 +221,7 @@ def newton(potential, x0, fixed=None, settings: NewtonSettings = NewtonSettings(
         if exact:
             H_ff = _restricted(potential.hessian(x, project=False), free)
             try:
-                dx_f = _solve_step(H_ff, -g_f, x, free, settings, r, stats)
+                dx_f = _solve_step(solver, H_ff, -g_f, x, free, settings, r, stats)
                 slope = float(g_f @ dx_f)
             except LinearSolveError:
                 slope = np.nan
@@ -234,7 +232,7 @@ def newton(potential, x0, fixed=None, settings: NewtonSettings = NewtonSettings(
         if dx_f is None:
             H_ff = _restricted(potential.hessian(x), free)
             try:
-                dx_f = _solve_step(H_ff, -g_f, x, free, settings, r, stats)
+                dx_f = _solve_step(solver, H_ff, -g_f, x, free, settings, r, stats)
             except LinearSolveError as e:
                 stats.iterations += 1
                 return finish(False, str(e))

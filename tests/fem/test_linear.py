@@ -33,3 +33,18 @@ def test_auto_choice_and_stats_name_the_solver():
     p = twisted_bar((6, 2, 2), angle=0.5)
     res = newton(p.potential, p.x0, p.fixed, NewtonSettings(direct_max_dofs=10))
     assert res.stats.linear_solver == "amg" and min(res.stats.linear_iterations) > 0
+
+
+def test_step_solver_reuses_the_hierarchy_and_stays_exact():
+    from fem.linear import StepSolver
+    p = twisted_bar((10, 3, 3))
+    free = ~p.fixed
+    solver = StepSolver("amg")
+    rng = np.random.default_rng(1)
+    for k in range(4):   # a sequence of slowly changing Hessians, as along a Newton solve
+        x = p.x0 + 0.01 * k * rng.standard_normal(p.x0.shape) * free
+        H = p.potential.hessian(x)[free][:, free]
+        b = rng.standard_normal(free.sum())
+        sol = solver.solve(H, b, rigid_modes(x)[free], rtol=1e-9)
+        assert sol.relative_residual < 1e-8
+    assert solver.builds < 4
