@@ -278,7 +278,8 @@ class ContactSurface:
         inside = phi < 0
         return c.v[inside], -phi[inside]
 
-    def max_step(self, x: np.ndarray, dx: np.ndarray, eta: float = 0.9, max_iters: int = 200) -> float:
+    def max_step(self, x: np.ndarray, dx: np.ndarray, eta: float = 0.9, max_iters: int = 200,
+                 exclude: np.ndarray | None = None) -> float:
         """Largest fraction of ``dx`` keeping every vertex-triangle pair apart.
 
         Additive CCD (Li et al. 2021, conservative rescaling ``eta``): each pair
@@ -289,10 +290,13 @@ class ContactSurface:
         Parameters
         ----------
         x, dx : (n, 3) float64 positions and step.
+        exclude : (q,) int vertices whose pairs are skipped (already inside the other part).
         """
         p0, p1 = x, x + dx
         vs, fs = [], []
         for verts, faces in self.directed:
+            if exclude is not None:
+                verts = np.setdiff1d(verts, exclude)
             tri = np.concatenate([p0[self.F[faces]], p1[self.F[faces]]], axis=1)   # (k, 6, 3) swept corners
             centre = tri.mean(axis=1)
             reach = np.sqrt(((tri - centre[:, None]) ** 2).sum(2).max())
@@ -515,6 +519,11 @@ class PenetrationPenalty:
             grad = (a[:, :, None] * n[act, None, :]).reshape(len(w), 12)
             return self.nodes[act], phi[act], grad
         return self._cache.get(x, make)
+
+    def max_step(self, x, dx) -> float:
+        """CCD for every vertex not already inside: the penalty phase never makes new intersections."""
+        return self.surface.max_step(np.asarray(x, float).reshape(-1, 3), np.asarray(dx, float).reshape(-1, 3),
+                                     exclude=self.nodes[:, 0])
 
     def energy(self, x) -> float:
         _, phi, _ = self._state(np.asarray(x, dtype=np.float64))

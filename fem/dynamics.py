@@ -22,7 +22,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import scipy.sparse as sp
 
-from fem.contact import SelfContact, solve_with_contact
+from fem.contact import PenetrationError, SelfContact, solve_with_contact
 from fem.newton import NewtonError, NewtonSettings, newton
 from fem.potentials import Sum, lumped_masses
 
@@ -295,7 +295,7 @@ def simulate(internal, mass: np.ndarray, x0: np.ndarray, kinematic_nodes: np.nda
                                            settings.newton, shift)
                     iters, csec = iters + it, csec + cs
                 break
-            except NewtonError as e:
+            except (NewtonError, PenetrationError) as e:
                 if sub >= settings.max_substeps:
                     raise MotionError(f"frame {f} does not converge even with {sub} sub-steps ({e}); "
                                       f"the kinematic frames jump too far ({motion:.3g} m in one frame): "

@@ -249,3 +249,14 @@ def test_armpit_pose_of_the_arm_scene_that_interpenetrates_under_skinning_is_res
     assert 0 < after.min_distance                           # barrier phase: apart, no contact lost
     moved = np.linalg.norm(r.x.reshape(-1, 3) - x, axis=1)
     assert moved.max() > 0.3 * h                            # the flesh really was pushed out
+
+
+def test_penalty_phase_never_makes_a_new_intersection():
+    X, S = _two_cubes(-0.05)
+    pen = PenetrationPenalty(S, 1e3, depth=0.3, offset=0.01, x_ref=X)
+    assert sorted(pen.nodes[:, 0]) == [8, 9, 10, 11]
+    dx = np.zeros_like(X)
+    dx[8, 2] = -0.1                                    # an inside vertex may move (the penalty pulls it back)
+    assert pen.max_step(X.ravel(), dx.ravel()) == 1.0
+    dx[12, 2] = -1.0                                   # an outside top vertex would cross the big cube's top
+    assert pen.max_step(X.ravel(), dx.ravel()) < 0.5
