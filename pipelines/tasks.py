@@ -167,8 +167,10 @@ def solve_chunk(task: PoseChunk) -> list[dict]:
         x0 = None if prev is None else warm_start(model, theta, *prev)
         t0 = time.perf_counter()
         x, stats = solve(model, theta, x0)
+        # "warm": the solve started from the neighbour (a solver may decline a poor warm start)
+        warm = bool(stats.get("warm_used", x0 is not None))
         stats = dict(stats, seconds=float(stats.get("seconds", time.perf_counter() - t0)),
-                     warm=x0 is not None, sample_id=int(sid))
+                     warm=warm, warm_offered=x0 is not None, sample_id=int(sid))
         ok = bool(stats.get("converged")) and bool(np.all(np.isfinite(x)))
         if not ok:
             stats["converged"] = False
@@ -177,7 +179,7 @@ def solve_chunk(task: PoseChunk) -> list[dict]:
             store.save(key, sample_arrays(model, theta, x), stats)
             prev = (theta, x)
         out.append({"key": key, "id": sid, "status": "computed" if ok else "failed",
-                    "iterations": int(stats.get("iterations", 0)), "warm": x0 is not None,
+                    "iterations": int(stats.get("iterations", 0)), "warm": warm,
                     "seconds": stats["seconds"]})
     return out
 

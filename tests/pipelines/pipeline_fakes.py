@@ -25,7 +25,7 @@ from tetmesh.mesh import TetMesh
 from tetmesh.rig import Skeleton, bone_frames
 from pipelines.tasks import Physics
 
-PHYSICS = Physics(model="fakes:model", solve="fakes:solve", simulate="fakes:simulate")
+PHYSICS = Physics(model="pipeline_fakes:model", solve="pipeline_fakes:solve", simulate="pipeline_fakes:simulate")
 
 
 def _grid_mesh(nx=5, ny=3, nz=3, length=0.4, width=0.1) -> TetMesh:

@@ -1,6 +1,6 @@
 import pytest
 
-import fakes
+import pipeline_fakes as fakes
 from pipelines import cluster
 
 

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-import fakes
+import pipeline_fakes as fakes
 from pipelines import poses
 from pipelines.poses import MotionError
 from tetmesh.character import load_anny

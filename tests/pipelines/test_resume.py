@@ -10,7 +10,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-import fakes
+import pipeline_fakes as fakes
 from pipelines import stages
 from tetmesh.scene import parse
 
@@ -21,7 +21,7 @@ SCRIPT = f"""
 import sys
 sys.path[:0] = [{str(REPO)!r}, {str(HERE)!r}]
 from pathlib import Path
-import fakes
+import pipeline_fakes as fakes
 from pipelines import stages
 from tetmesh.scene import parse
 if __name__ == "__main__":

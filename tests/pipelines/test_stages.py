@@ -4,7 +4,7 @@ import h5py
 import numpy as np
 import pytest
 
-import fakes
+import pipeline_fakes as fakes
 from pipelines import cluster, stages
 from pipelines.store import SampleStore
 from pipelines.tasks import warm_start_order

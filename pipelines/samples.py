@@ -1,0 +1,229 @@
+"""One sample's physics: compose the fem pieces for a scene model (what a task calls).
+
+- ``solve_pose``: quasistatic equilibrium at pose θ — elasticity (invertible
+  neo-Hookean by default) + penalty pins (``pins.mode = "spring"``) + self-contact,
+  kinematic nodes (bone-pinned, caps) held on their skinned positions, one
+  Newton (``fem.newton``; ``fem.contact.solve_with_contact`` with contact).
+- ``simulate_segment``: backward Euler (``fem.dynamics.simulate``) over a run
+  of frames, starting from the state the previous segment ended in, or from
+  the quasistatic equilibrium of the first frame at rest.
+
+The fem objects of a model are built once per process (``_physics``).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+SOLVER = {"tol": 1e-6, "max_iters": 60}
+
+
+def load_model(scene, out: Path):
+    """The scene model (``tetmesh.build.scene_model``), built once and then loaded."""
+    from tetmesh.build import scene_model
+    return scene_model(scene, Path(out), verbose=False)
+
+
+def material(spec):
+    """The fem material of a ``tetmesh.scene.MaterialSpec``."""
+    from fem.materials import InvertibleNeoHookean, NeoHookean
+    if spec.model == "neohookean":
+        return NeoHookean(mu=spec.mu, lam=spec.lam)
+    return InvertibleNeoHookean(mu=spec.mu, lam=spec.lam, compression_threshold=spec.compression_threshold)
+
+
+@dataclass(frozen=True, eq=False)
+class ModelPhysics:
+    """The fem pieces of one model: elastic term, pins, contact, masses, edge length."""
+    elastic: object
+    pins: object | None
+    contact: object | None
+    mass: np.ndarray
+    mean_edge: float
+    fixed: np.ndarray          # (3N,) bool kinematic dofs
+
+
+_CACHE: dict = {}
+
+
+def contact_settings(scene, mesh, mean_edge: float):
+    """Contact controls from ``[contact]``; zeros mean "derive from the mesh and material"."""
+    from fem.contact import ContactSettings, barrier_stiffness
+    c, E = scene.contact, scene.material.youngs
+    dhat = c.dhat or 0.01 * mean_edge
+    # an element-scale force E h^2 at a quarter of d_hat (fem.contact.barrier_stiffness)
+    kappa = c.stiffness or barrier_stiffness(E * mean_edge**2, dhat)
+    return ContactSettings(dhat=dhat, stiffness=kappa, penalty_stiffness=E * mean_edge,
+                           depth=3.0 * mean_edge)
+
+
+def _physics(model) -> ModelPhysics:
+    key = (id(model), model.key, model.scene.digest())
+    if key in _CACHE:
+        return _CACHE[key]
+    from fem.contact import ContactSurface, SelfContact
+    from fem.dynamics import lumped_mass
+    from fem.potentials import Elastic, PinSprings
+    scene, mesh = model.scene, model.mesh
+    h = mesh.mean_edge_length()
+    elastic = Elastic(mesh.X, mesh.T, material(scene.material))
+    pins = None
+    if len(model.spring_nodes):
+        pins = PinSprings(model.spring_nodes, mesh.X[model.spring_nodes], scene.pins.stiffness, mesh.n_nodes)
+    contact = None
+    if len(model.contact_faces):
+        contact = SelfContact(ContactSurface(mesh.F, model.contact_faces), contact_settings(scene, mesh, h))
+    fixed = np.repeat(np.asarray(model.kinematic, bool), 3)
+    _CACHE.clear()
+    _CACHE[key] = ModelPhysics(elastic, pins, contact, lumped_mass(mesh.X, mesh.T, scene.material.density),
+                               h, fixed)
+    return _CACHE[key]
+
+
+def _internal(ph: ModelPhysics, x_skin: np.ndarray, spring_nodes: np.ndarray):
+    from fem.potentials import Sum
+    terms = [ph.elastic]
+    if ph.pins is not None:
+        terms.append(ph.pins.with_targets(x_skin[spring_nodes]))
+    return Sum(terms)
+
+
+def _stats(r, seconds: float) -> dict:
+    s = r.stats
+    return {"iterations": int(s.iterations), "residual": float(s.residuals[-1]) if s.residuals else float("nan"),
+            "converged": bool(s.converged), "message": s.message, "seconds": seconds,
+            "line_search_steps": int(np.sum(s.line_search_steps)) if s.line_search_steps else 0,
+            "linear_iterations": int(np.sum(s.linear_iterations)) if s.linear_iterations else 0,
+            "linear_solver": s.linear_solver}
+
+
+def solve_pose(model, theta: np.ndarray, x0: np.ndarray | None = None, settings=None):
+    """Quasistatic equilibrium of ``model`` at pose ``theta``.
+
+    Parameters
+    ----------
+    model : tetmesh.build.SceneModel
+    theta : (b, 3) float64 Euler XYZ radians per bone.
+    x0 : (N, 3) float64 start (a warm start), default the skinned positions;
+        kinematic nodes are put on their targets either way, and the warm start
+        is used only if its energy is below the skinned start's.
+    settings : fem.newton.NewtonSettings (default tol 1e-6, 60 iterations).
+
+    Returns
+    -------
+    x : (N, 3) float64 equilibrium (the last iterate if not converged).
+    stats : dict with iterations, residual, converged, message, seconds,
+        line_search_steps, linear_iterations, linear_solver, warm_used.
+    """
+    from fem.contact import PenetrationError, solve_with_contact
+    from fem.newton import NewtonError, NewtonSettings, newton
+    t0 = time.perf_counter()
+    ph = _physics(model)
+    settings = settings or NewtonSettings(**SOLVER, raise_on_failure=False)
+    xs = model.skin(np.asarray(theta, np.float64)[None])[0]
+    pot = _internal(ph, xs, model.spring_nodes)
+    x, warm = xs.copy(), False
+    if x0 is not None:
+        # a safeguarded warm start: keep it only if its energy is below the skinned start's
+        # (a far neighbour's transported solution can be worse than plain skinning)
+        xw = np.array(x0, np.float64)
+        xw[model.kinematic] = xs[model.kinematic]
+        ew, ec = pot.energy(xw.ravel()), pot.energy(x.ravel())
+        if np.isfinite(ew) and ew < ec:
+            x, warm = xw, True
+    try:
+        if ph.contact is None:
+            r = newton(pot, x.ravel(), ph.fixed, settings)
+        else:
+            r, _ = solve_with_contact(pot, x.ravel(), ph.contact, ph.fixed, settings)
+    except NewtonError as e:
+        if e.result is None:
+            raise
+        r = e.result
+    except PenetrationError as e:
+        return x, {"iterations": 0, "residual": float("nan"), "converged": False, "message": str(e),
+                   "seconds": time.perf_counter() - t0, "line_search_steps": 0, "linear_iterations": 0,
+                   "linear_solver": "", "warm_used": warm}
+    return r.x.reshape(-1, 3), dict(_stats(r, time.perf_counter() - t0), warm_used=warm)
+
+
+def simulate_segment(model, thetas: np.ndarray, fps: float, state: dict | None = None,
+                     root_translation: np.ndarray | None = None):
+    """Backward-Euler frames of one motion segment.
+
+    Parameters
+    ----------
+    model : tetmesh.build.SceneModel
+    thetas : (F, b, 3) float64 poses of the segment's frames.
+    fps : frame rate; ``scene.dynamics.substeps`` steps per frame.
+    state : {"x": (N, 3), "v": (N, 3)} at the frame before the segment, or None
+        to start at the quasistatic equilibrium of frame 0, at rest.
+    root_translation : (F, 3) float64 world translation per frame, or None.
+
+    Returns
+    -------
+    X : (F, N, 3) float64 positions (NaN after a frame that failed).
+    stats : dict of (F,) lists: iterations, residual, seconds, converged, substeps,
+        contact_pairs, max_penetration.
+    state : {"x", "v"} after the last frame.
+    """
+    from fem.dynamics import DynamicsSettings, MotionError, simulate
+    from fem.newton import NewtonError
+    ph = _physics(model)
+    dyn = model.scene.dynamics
+    thetas = np.asarray(thetas, np.float64)
+    F, N = len(thetas), model.mesh.n_nodes
+    tr = np.zeros((F, 3)) if root_translation is None else np.asarray(root_translation, np.float64)
+    XS = model.skin(thetas) + tr[:, None]
+    kin = np.flatnonzero(model.kinematic)
+    sub = int(dyn.substeps)
+    settings = DynamicsSettings(dt=1.0 / (fps * sub), gravity=(0.0, 0.0, -float(dyn.gravity)))
+    X = np.full((F, N, 3), np.nan)
+    st = {k: [] for k in ("iterations", "residual", "seconds", "converged", "substeps", "contact_pairs",
+                          "max_penetration")}
+
+    def record(it, secs, ok, subs=0, pairs=0, pen=0.0):
+        for k, v in zip(st, (it, float("nan"), secs, ok, subs, pairs, pen)):
+            st[k].append(v)
+
+    start = 0
+    if state is None:
+        t0 = time.perf_counter()
+        x, s0 = solve_pose(model, thetas[0])
+        x = x + tr[0]
+        v = np.zeros_like(x)
+        X[0] = x
+        record(s0["iterations"], time.perf_counter() - t0, s0["converged"])
+        st["residual"][-1] = s0["residual"]
+        if not s0["converged"]:
+            return X, _pad(st, F), {"x": x, "v": v}
+        start = 1
+    else:
+        x, v = np.array(state["x"], np.float64), np.array(state["v"], np.float64)
+    for f in range(start, F):
+        t0 = time.perf_counter()
+        a = np.linspace(0.0, 1.0, sub + 1)[:, None, None]
+        frames = (1 - a) * x[kin][None] + a * XS[f, kin][None]
+        try:
+            traj = simulate(_internal(ph, XS[f], model.spring_nodes), ph.mass, x, kin, frames, settings,
+                            contact=ph.contact, v0=v, mean_edge=ph.mean_edge)
+        except (MotionError, NewtonError) as e:
+            record(0, time.perf_counter() - t0, False)
+            st.setdefault("message", []).append(f"frame {f}: {e}")
+            break
+        x, v = traj.positions[-1], traj.velocities[-1]
+        X[f] = x
+        fs = traj.stats[1:]
+        record(int(sum(s.newton_iterations for s in fs)), time.perf_counter() - t0, True,
+               int(sum(s.substeps for s in fs)), int(fs[-1].contact_pairs), float(fs[-1].max_penetration))
+    return X, _pad(st, F), {"x": x, "v": v}
+
+
+def _pad(st: dict, F: int) -> dict:
+    """Stats lists padded to F frames (frames never reached: not converged)."""
+    fill = {"iterations": 0, "residual": float("nan"), "seconds": 0.0, "converged": False, "substeps": 0,
+            "contact_pairs": 0, "max_penetration": float("nan")}
+    return {k: (v + [fill[k]] * (F - len(v)) if k in fill else v) for k, v in st.items()}

@@ -1,0 +1,32 @@
+"""The real physics composition on the bar scene (tetmesh.build + fem)."""
+import numpy as np
+import pytest
+
+from pipelines import samples
+from pipelines.tasks import sample_arrays, warm_start
+from tetmesh.scene import load
+
+
+@pytest.fixture(scope="module")
+def bar(tmp_path_factory):
+    return samples.load_model(load("bar"), tmp_path_factory.mktemp("bar"))
+
+
+def test_rest_pose_is_its_own_equilibrium(bar):
+    x, st = samples.solve_pose(bar, np.zeros((2, 3)))
+    assert st["converged"] and st["iterations"] == 0
+    np.testing.assert_allclose(x, bar.mesh.X, atol=1e-12)
+
+
+def test_bent_pose_converges_and_warm_start_from_solution_is_free(bar):
+    th = np.zeros((2, 3))
+    th[1, 2] = np.radians(25)
+    x, st = samples.solve_pose(bar, th)
+    assert st["converged"] and st["iterations"] >= 2 and st["residual"] <= 1e-6
+    xs = bar.skin(th[None])[0]
+    np.testing.assert_array_equal(x[bar.kinematic], xs[bar.kinematic])     # pins held exactly
+    d = sample_arrays(bar, th, x)["d_local"]
+    assert np.abs(d).max() > 1e-5                                           # flesh moves off the skin
+    x2, st2 = samples.solve_pose(bar, th, warm_start(bar, th, th, x))
+    assert st2["warm_used"] and st2["iterations"] <= 1
+    np.testing.assert_allclose(x2, x, atol=1e-8)
