@@ -44,7 +44,7 @@ def client(workers: int = 2, scheduler: str | None = None, quiet: bool = True):
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}; pass --workers 1 or more")
     cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                           dashboard_address=None, env=dict(THREAD_ENV),
+                           dashboard_address=":0", env=dict(THREAD_ENV),
                            silence_logs=logging.ERROR if quiet else logging.WARNING)
     c = Client(cluster)
     try:

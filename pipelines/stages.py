@@ -469,7 +469,8 @@ def _check_dyn(f, problems: list, name: str) -> None:
 
 
 def validate(scene, out: Path) -> ValidationReport:
-    """Check the scene's published files: schema, shapes, finiteness, convergence, freshness.
+    """Check the scene's published files: schema, shapes, finiteness, convergence, and that
+    they were written with the scene's current settings.
 
     A corrupted file is reported (with how to rebuild it) and the others are
     still checked. ``ok`` is False when there is any problem (the CLI exits 1).
@@ -493,6 +494,11 @@ def validate(scene, out: Path) -> ValidationReport:
                     mine.append(f"{p}: written for scene {f.attrs.get('scene')!r}, not {scene.name!r}")
                 if str(f.attrs.get("scene_hash", "")).startswith("incomplete:"):
                     mine.append(f"{p}: incomplete (an interrupted run); rerun the stage to resume")
+                if "settings" in f.attrs:
+                    stale = cache.changes(json.loads(str(f.attrs["settings"])), scene.to_dict())
+                    if stale:
+                        mine.append(f"{p}: stale, written with other settings ({'; '.join(stale[:3])}); "
+                                    f"rerun the stage")
                 check(f, mine, str(p))
                 problems += mine
         except StoreError as e:

@@ -67,6 +67,8 @@ def test_material_change_recomputes_all_and_says_so(tmp_path):
     assert b.computed == 16 and "material.youngs: 30000.0 -> 40000.0" in b.message
     x_b = h5py.File(b.path, "r")["x_qs"][()]
     assert np.abs(x_a - x_b).max() > 1e-4
+    v = stages.validate(scene(), tmp_path)       # the file now holds the 4e4 data
+    assert not v.ok and "stale" in v.message and "material.youngs" in v.message
     c = run(scene(), tmp_path)                   # back to the old value: reused from the store
     assert c.computed == 0 and c.reused == 16
 

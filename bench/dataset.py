@@ -1,0 +1,120 @@
+"""Quasistatic dataset generation throughput and the value of warm starts.
+
+    python3 bench/dataset.py [--scene bar] [--poses 16] [--workers 2] [--cold 6] [--frames 4] [--json]
+
+1. Runs ``pipelines.stages.dataset`` on ``--poses`` seeded random poses of the
+   scene (its own joints and limits) with ``--workers`` local Dask workers, in
+   a fresh per-sample store (the scene model is built once and reused):
+   ``poses_per_hour`` = solved poses / wall time of the stage (cluster start
+   included), ``failed`` = poses whose solve did not converge.
+2. Pairs warm against cold on the same poses: ``--cold`` of the warm-started
+   poses are solved again from the skinned positions (in this process), so
+   ``warm_start_iter_ratio = newton_iters_warm / newton_iters_cold`` compares
+   Newton iterations on identical poses (goal <= 0.5).
+3. The same comparison on ``--frames`` consecutive frames (30 fps) of the
+   ``jumping_jacks`` keyframed motion, where neighbours are close: keys
+   ``motion_iters_cold``, ``motion_iters_warm``, ``motion_warm_ratio``.
+
+Each solve takes seconds to minutes, so each number is from one run (no
+median of repeats); the machine is shared, so ``poses_per_hour`` is noisy.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import h5py
+import numpy as np
+
+from pipelines import poses, samples, stages
+from pipelines.tasks import warm_start, warm_start_order
+from tetmesh.scene import load
+
+
+def _scene(name: str, n: int):
+    sc = load(name)
+    return dataclasses.replace(sc, poses=dataclasses.replace(sc.poses, random=n, motions=()))
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    # arm is the target scene; its contact solves do not converge yet (see the report), so bar
+    ap.add_argument("--scene", default="bar")
+    ap.add_argument("--poses", type=int, default=16)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--cold", type=int, default=6, help="warm-started poses re-solved cold for the pairing")
+    ap.add_argument("--frames", type=int, default=4, help="jumping_jacks frames for the motion pairing (0: skip)")
+    ap.add_argument("--out", type=Path, default=Path("out/bench_dataset"))
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args(argv)
+
+    sc = _scene(a.scene, a.poses)
+    store = a.out / sc.name / "quasistatic"
+    shutil.rmtree(store, ignore_errors=True)
+    (a.out / sc.name / "quasistatic.h5").unlink(missing_ok=True)
+    model = samples.load_model(sc, a.out)            # built once (or loaded) before timing
+    t0 = time.perf_counter()
+    rep = stages.dataset(sc, a.out, workers=a.workers, progress=not a.json)
+    wall = time.perf_counter() - t0
+    with h5py.File(rep.path, "r") as f:
+        it, warm, sid = f["stats/iterations"][()], f["stats/warm"][()], f["sample_id"][()]
+    # pairing: re-solve cold some poses the run solved from a warm start (from the pose
+    # just before them in their chunk); same pose, same solver, only the start differs
+    thetas = poses.training_poses(sc, model.skeleton)
+    order = warm_start_order(thetas)
+    size = stages.chunk_size(len(thetas), a.workers)
+    pos = {int(p): k for k, p in enumerate(order)}
+    done = {int(s): k for k, s in enumerate(sid)}
+    pairs = [int(s) for s, w in zip(sid, warm) if w and pos[int(s)] % size
+             and int(order[pos[int(s)] - 1]) in done][: a.cold]
+    cold_it, warm_it = [], []
+    for s in pairs:
+        _, st = samples.solve_pose(model, thetas[s])
+        cold_it.append(st["iterations"])
+        warm_it.append(int(it[done[s]]))
+    out = {"scene": sc.name, "poses": int(rep.computed), "failed": int(rep.failed),
+           "workers": a.workers, "tets": int(model.mesh.n_tets), "nodes": int(model.mesh.n_nodes),
+           "seconds": round(wall, 1), "poses_per_hour": round(3600 * rep.computed / wall, 1),
+           "newton_iters_cold": float(np.mean(cold_it)) if cold_it else None,
+           "newton_iters_warm": float(np.mean(warm_it)) if warm_it else None,
+           "paired_poses": len(pairs),
+           "run_iters_mean_all": float(it.mean()) if len(it) else None,
+           "run_warm_share": float(warm.mean()) if len(warm) else None}
+    with h5py.File(rep.path, "r") as f:
+        out["solve_s_median"] = float(np.median(f["stats/seconds"][()])) if len(f["stats/seconds"]) else None
+    out["warm_start_iter_ratio"] = (round(out["newton_iters_warm"] / out["newton_iters_cold"], 3)
+                                    if cold_it and out["newton_iters_cold"] else None)
+    if a.frames > 0:
+        m = poses.motion("jumping_jacks", model.skeleton, fps=30.0, seconds=a.frames / 30.0) \
+            if "upperarm_l" in model.skeleton.names else poses.sweep(model.skeleton, 30.0, a.frames / 30.0)
+        sol: dict = {}
+        mc, mw = [], []
+        for i, th in enumerate(m.theta):
+            x, s_c = samples.solve_pose(model, th)
+            sol[i] = x
+            mc.append(s_c["iterations"])
+            if i:
+                _, s_w = samples.solve_pose(model, th, warm_start(model, th, m.theta[i - 1], sol[i - 1]))
+                mw.append(s_w["iterations"])
+        out["motion"] = m.name
+        out["motion_iters_cold"] = float(np.mean(mc[1:])) if len(mc) > 1 else None
+        out["motion_iters_warm"] = float(np.mean(mw)) if mw else None
+        out["motion_warm_ratio"] = (round(out["motion_iters_warm"] / out["motion_iters_cold"], 3)
+                                    if mw and out["motion_iters_cold"] else None)
+    print(f"{'key':<24}value")
+    for k, v in out.items():
+        print(f"{k:<24}{v}")
+    if a.json:
+        print(json.dumps(out))
+    return out
+
+
+if __name__ == "__main__":
+    main()
