@@ -37,7 +37,8 @@ PHYSICS_TABLES = {
 
 
 def code_version(stage: str, root: Path = ROOT) -> str:
-    """Hash of the stage version and the source files that compute its samples.
+    """Hash of the stage version and the code (AST, without docstrings and comments) of the
+    source files that compute its samples.
 
     Parameters
     ----------
@@ -52,8 +53,24 @@ def code_version(stage: str, root: Path = ROOT) -> str:
         files = sorted(p.rglob("*.py")) if p.is_dir() else [p] if p.exists() else []
         for f in files:
             h.update(str(f.relative_to(root)).encode())
-            h.update(f.read_bytes())
+            h.update(_code_text(f.read_text()).encode())
     return h.hexdigest()[:16]
+
+
+def _code_text(source: str) -> str:
+    """The code of a module without comments, docstrings or layout (its AST), so that
+    editing documentation does not invalidate a dataset; unparsable text is kept as is."""
+    import ast
+    try:
+        tree = ast.parse(source)
+    except SyntaxError:
+        return source
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if isinstance(body, list) and body and isinstance(body[0], ast.Expr) \
+                and isinstance(body[0].value, ast.Constant) and isinstance(body[0].value.value, str):
+            node.body = body[1:] or [ast.Pass()]
+    return ast.dump(tree)
 
 
 def physics_inputs(scene, stage: str) -> dict:

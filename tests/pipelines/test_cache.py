@@ -34,6 +34,8 @@ def test_code_version_follows_source_text(tmp_path):
     (tmp_path / "fem" / "newton.py").write_text("b = 1\n")
     v1 = cache.code_version("quasistatic", tmp_path)
     assert v1 == cache.code_version("quasistatic", tmp_path)
+    (tmp_path / "fem" / "newton.py").write_text('"""Docs."""\n# a comment\nb = 1  # why\n')
+    assert cache.code_version("quasistatic", tmp_path) == v1          # documentation only
     (tmp_path / "fem" / "newton.py").write_text("b = 2\n")
     assert cache.code_version("quasistatic", tmp_path) != v1
 
