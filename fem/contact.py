@@ -286,7 +286,7 @@ class ContactSurface:
         return c.v[inside], -phi[inside]
 
     def max_step(self, x: np.ndarray, dx: np.ndarray, eta: float = 0.9, max_iters: int = 200,
-                 exclude: np.ndarray | None = None) -> float:
+                 exclude: np.ndarray | None = None, min_distance: float = 0.0) -> float:
         """Largest fraction of ``dx`` keeping every vertex-triangle pair apart.
 
         Additive CCD (Li et al. 2021, conservative rescaling ``eta``): each pair
@@ -298,7 +298,14 @@ class ContactSurface:
         ----------
         x, dx : (n, 3) float64 positions and step.
         exclude : (q,) int vertices whose pairs are skipped (already inside the other part).
+        min_distance : also stop before a pair comes closer than ``min(min_distance, d0 / 2)``
+            (a warm start should not land deep in the barrier).
         """
+        nodes = self._swept_pairs(x, dx, exclude)
+        return additive_ccd(x[nodes], dx[nodes], eta, max_iters, min_distance)
+
+    def _swept_pairs(self, x, dx, exclude=None):
+        """(P, 4) vertex-triangle pairs whose swept bounding spheres over x -> x + dx overlap."""
         p0, p1 = x, x + dx
         vs, fs = [], []
         for verts, faces in self.directed:
@@ -315,53 +322,83 @@ class ContactSurface:
                 vs.append(np.repeat(verts, lens))
                 fs.append(faces[np.concatenate([h for h in hits if h]).astype(np.int64)])
         if not vs:
-            return 1.0
+            return np.zeros((0, 4), dtype=np.int64)
         v, f = np.concatenate(vs), np.concatenate(fs)
         keep = np.all(self.F[f] != v[:, None], axis=1)
         nodes = np.column_stack([v[keep], self.F[f[keep]]])
-        return additive_ccd(x[nodes], dx[nodes], eta, max_iters)
+        return nodes
+
+    def vertex_steps(self, x: np.ndarray, dx: np.ndarray, min_distance: float = 0.0) -> np.ndarray:
+        """(n,) per-vertex step fractions: each pair's CCD time applied to its four vertices
+        (1 for vertices in no limiting pair). Used to clamp a warm start locally."""
+        nodes = self._swept_pairs(x, dx)
+        t = additive_ccd_times(x[nodes], dx[nodes], min_distance=min_distance)
+        out = np.ones(len(x))
+        np.minimum.at(out, nodes.ravel(), np.repeat(t, 4))
+        return out
 
 
-def additive_ccd(x: np.ndarray, dx: np.ndarray, eta: float = 0.9, max_iters: int = 200) -> float:
-    """Conservative time of impact of point-triangle pairs moving linearly.
+
+def additive_ccd(x: np.ndarray, dx: np.ndarray, eta: float = 0.9, max_iters: int = 200,
+                 min_distance: float = 0.0) -> float:
+    """Conservative time of impact of point-triangle pairs moving linearly (the minimum of
+    :func:`additive_ccd_times`)."""
+    return float(additive_ccd_times(x, dx, eta, max_iters, min_distance, prune=True).min(initial=1.0))
+
+
+def additive_ccd_times(x: np.ndarray, dx: np.ndarray, eta: float = 0.9, max_iters: int = 200,
+                       min_distance: float = 0.0, prune: bool = False) -> np.ndarray:
+    """Per-pair conservative times of impact (additive CCD, Li et al. 2021).
+
+    Each pair keeps a thickness ``xi = min(min_distance, d0 / 2)`` (d0: its start distance)
+    and advances by ``eta (d - xi) / l_p`` (``l_p`` bounds its relative speed) until
+    ``d - xi`` has shrunk to ``(1 - eta)`` of its start value.
 
     Parameters
     ----------
-    x, dx : (P, 4, 3) float64 (point, t0, t1, t2) positions and displacements.
+    x, dx : (P, 4, 3) float64 (point, t0, t1, t2) positions and displacements (x is not modified).
+    prune : stop refining pairs that cannot beat the smallest time found (for the minimum only).
 
     Returns
     -------
-    float in [0, 1]: every pair stays at distance >= (1 - eta) x its start distance
-    for steps up to it (1 when no pair comes that close).
+    (P,) float64 in [0, 1]: pair p stays at distance >= xi + (1 - eta)(d0 - xi) up to its time
+    (1 when it never comes that close within the step; 0 for a pair already touching).
     """
+    out = np.ones(len(x))
     if len(x) == 0:
-        return 1.0
+        return out
     dx = dx - dx.mean(axis=1, keepdims=True)                 # relative motion only
     lp = np.linalg.norm(dx[:, 0], axis=1) + np.linalg.norm(dx[:, 1:], axis=2).max(1)
-    moving = lp > 0
-    x, dx, lp = x[moving], dx[moving], lp[moving]
+    idx = np.flatnonzero(lp > 0)
+    x, dx, lp = x[idx].copy(), dx[idx], lp[idx]
     d = np.sqrt(point_triangle_distance(x[:, 0], x[:, 1], x[:, 2], x[:, 3]))
     if np.any(d <= 0):
-        return 0.0
-    gap = (1 - eta) * d
+        out[idx[d <= 0]] = 0.0
+        if prune:
+            return out
+    xi = np.minimum(min_distance, 0.5 * d)
+    gap = (1 - eta) * (d - xi)
+    dfun = d - xi
     toi = np.zeros(len(x))
     result = 1.0
-    active = np.arange(len(x))
+    active = np.flatnonzero(d > 0)
     for _ in range(max_iters):
         if active.size == 0:
-            return result
+            break
         # never advance past the end of the step: a pair that only gets close after it must
         # not limit the step (IPC's ACCD overshoots here and returns a needlessly small step)
-        tl = np.minimum(eta * d[active] / lp[active], 1.0 - toi[active])
+        tl = np.minimum(eta * dfun[active] / lp[active], 1.0 - toi[active])
         x[active] += tl[:, None, None] * dx[active]
         xa = x[active]
-        d[active] = np.sqrt(point_triangle_distance(xa[:, 0], xa[:, 1], xa[:, 2], xa[:, 3]))
-        hit = (toi[active] > 0) & (d[active] < gap[active])
-        result = min(result, toi[active][hit].min(initial=1.0))
+        dfun[active] = np.sqrt(point_triangle_distance(xa[:, 0], xa[:, 1], xa[:, 2], xa[:, 3])) - xi[active]
+        hit = (toi[active] > 0) & (dfun[active] < gap[active])
         toi[active] += np.where(hit, 0.0, tl)
+        if prune:
+            result = min(result, toi[active][hit].min(initial=1.0))
         done = hit | (toi[active] >= min(result, 1.0 - 1e-12))
         active = active[~done]
-    return float(min(result, toi[active].min(initial=1.0)))
+    out[idx[d > 0]] = np.minimum(toi[d > 0], 1.0)
+    return out
 
 
 # ---------------------------------------------------------------- assembly

@@ -209,9 +209,17 @@ def _step(internal, mass, x, v, kin_dofs, target, h, g, contact, nsettings, shif
         if contact.surface.max_step(x.reshape(-1, 3), (start - x).reshape(-1, 3)) < 1.0:
             raise NewtonError("the kinematic motion of this step collides; sub-step")
         starts = [start]
+        s3 = start.reshape(-1, 3)
         for gs in guesses:
             dx = (gs - start).reshape(-1, 3)
-            starts.append(start + contact.surface.max_step(start.reshape(-1, 3), dx) * dx.ravel())
+            # clamp only the vertices of pairs that would come close (a global clamp would also
+            # hold back the far-away flesh and leave it badly strained), then verify by CCD
+            local = dx * contact.surface.vertex_steps(s3, dx, min_distance=contact.settings.dhat)[:, None]
+            if contact.surface.max_step(s3, local) >= 1.0:
+                starts.append(start + local.ravel())
+            else:
+                a = contact.surface.max_step(s3, dx, min_distance=contact.settings.dhat)
+                starts.append(start + a * dx.ravel())
         csec = time.perf_counter() - t
         pot = Sum([inertial, timed(contact.barrier)])
         x0 = min(starts, key=pot.energy)

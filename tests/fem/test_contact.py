@@ -114,6 +114,15 @@ def test_ccd_step_is_conservative_and_close_to_the_time_of_impact():
     assert S.max_step(X, -dx) == 1.0                   # moving away: full step
 
 
+def test_vertex_steps_clamp_only_the_vertices_that_would_collide():
+    X, S = _two_cubes(0.05)
+    dx = np.zeros_like(X)
+    dx[8:, 2] = -0.2
+    t = S.vertex_steps(X, dx)
+    assert np.all(t[8:12] < 0.25) and np.all(t[0:4] == 1.0)     # bottom of the big cube is far
+    assert S.max_step(X, t[:, None] * dx) == 1.0                # the clamped step is collision-free
+
+
 def test_additive_ccd_on_a_point_through_a_triangle():
     x = np.array([[[0.2, 0.2, 1.0], [0, 0, 0], [1, 0, 0], [0, 1, 0]]], float)
     dx = np.zeros_like(x)
@@ -124,6 +133,8 @@ def test_additive_ccd_on_a_point_through_a_triangle():
     assert additive_ccd(x.copy(), dx) == 1.0            # no collision within the step: full step
     dx[0, 0, 2] = -0.95                                 # ends 5 % above: inside ACCD's 10 % margin
     assert 0.8 < additive_ccd(x.copy(), dx) < 0.95
+    t = additive_ccd(x.copy(), dx, min_distance=0.3)   # warm-start use: stay 0.3 away
+    assert 0.5 < t <= 0.7
 
 
 def test_penetration_depths_and_facing_filter():
