@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -36,14 +37,18 @@ from qnn.train import evaluate, loss_curve_png, train  # noqa: E402
 SYNTH_RES = 24
 
 
-def median_ms(fn, repeats: int) -> float:
+def timings_ms(fn, repeats: int) -> np.ndarray:
     fn()  # warm-up
     ts = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t0)
-    return 1000.0 * float(np.median(ts))
+    return 1000.0 * np.array(ts)
+
+
+def median_ms(fn, repeats: int) -> float:
+    return float(np.median(timings_ms(fn, repeats)))
 
 
 def proxy_skin(n: int, b: int) -> SkinRig:
@@ -88,7 +93,8 @@ def main(argv=None):
         q.save(out / f"qnn_{kind}.pt")
         loss_curve_png(r.history, out / f"loss_{kind}.png", title=f"{data.scene}: {kind} (best epoch {r.best_epoch})")
         th1 = data.theta[r.split.test[:1]]
-        res[kind] = dict(ev=ev, result=r, infer_ms=median_ms(lambda: q.d_local(th1), 51))
+        t = timings_ms(lambda: q.d_local(th1), 51)
+        res[kind] = dict(ev=ev, result=r, infer_ms=float(np.median(t)), infer_min_ms=float(t.min()))
         bundles[kind] = q
     split = res["pca"]["result"].split
     # skinning time per pose (batch 1): the real rig for the synthetic bar, a same-size proxy otherwise
@@ -123,7 +129,9 @@ def main(argv=None):
         "pca_err_mm": res["pca"]["ev"].qnn.mean_mm, "pca_p95_mm": res["pca"]["ev"].qnn.p95_mm,
         "pca_max_mm": res["pca"]["ev"].qnn.max_mm, "error_frame": res["pca"]["ev"].frame,
         "infer_ms": res[best]["infer_ms"], "cnn_infer_ms": res["cnn"]["infer_ms"],
-        "pca_infer_ms": res["pca"]["infer_ms"], "torchscript_ms": ts_ms, "lbs_ms": lbs_ms,
+        "pca_infer_ms": res["pca"]["infer_ms"],
+        "cnn_infer_min_ms": res["cnn"]["infer_min_ms"], "pca_infer_min_ms": res["pca"]["infer_min_ms"],
+        "load_average": list(os.getloadavg()), "torchscript_ms": ts_ms, "lbs_ms": lbs_ms,
         "frames_ms": frames_ms,
         "lbs_timing": "bar rig" if skin else "same-size proxy LBS",
         "qs_solve_s": data.qs_solve_s,

@@ -5,7 +5,7 @@ from torch import nn
 
 from qnn import uvmap
 from qnn.config import CNNConfig, PCAMLPConfig
-from qnn.models import PixelDecoder, UVReadback, build_model, pca_basis
+from qnn.models import UVReadback, build_model, pca_basis
 from qnn.synthetic import bar_surface
 
 
