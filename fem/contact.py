@@ -13,8 +13,9 @@ the pairs of face groups that may touch, e.g. arm skin against torso skin):
 - :class:`PenetrationPenalty` — resolves a start that interpenetrates (a
   skinned extreme pose does): a vertex of one group is *inside* the other part
   when its closest point on the other group lies within ``depth``, the vertex
-  is behind it (angle-weighted pseudo-normal, Baerentzen & Aanaes 2005) and the
-  two surfaces face each other. Each such vertex keeps that triangle for the
+  is behind it (angle-weighted pseudo-normal, Baerentzen & Aanaes 2005), the
+  two surfaces face each other and that closest feature is not on the group's
+  rim (passing round a rim flips the sign without crossing anything). Each such vertex keeps that triangle for the
   whole solve (pairs frozen at the solve's start) and gets
   ``k/2 (offset - phi)^2`` in its signed distance ``phi`` to the triangle's
   plane while ``phi < offset``: smooth, finite everywhere, exact gradient,
@@ -133,6 +134,21 @@ class ContactSurface:
         _, self._edge_of, counts = np.unique(e, axis=0, return_inverse=True, return_counts=True)
         self._edge_of = self._edge_of.reshape(-1, 3)   # (k, 3) edge id of face edge (t0t1, t1t2, t2t0)
         self.closed = bool(np.all(counts == 2))
+        # features on the rim of a group: a vertex near the rim can pass round it (onto faces of
+        # no group) and flip the pseudo-normal sign without crossing anything, so the "inside"
+        # test only trusts closest features interior to their group
+        n_edges = self._edge_of.max() + 1
+        self._rim_face = np.zeros((len(F), 3), bool)       # per face corner-edge: rim edge?
+        self._rim_vertex = np.zeros((len(F), 3), bool)     # per face corner: rim vertex?
+        for _, faces in directed:
+            in_group = np.zeros(len(F), bool)
+            in_group[faces] = True
+            per_edge = np.bincount(self._edge_of[faces].ravel(), minlength=n_edges)
+            self._rim_face[faces] |= per_edge[self._edge_of[faces]] < 2
+            nv = F.max() + 1
+            all_faces = np.bincount(F.ravel(), minlength=nv)
+            group_faces = np.bincount(F[faces].ravel(), minlength=nv)
+            self._rim_vertex[faces] |= (group_faces < all_faces)[F[faces]]
 
     # ---------------------------------------------------------------- queries
     def candidates(self, x: np.ndarray, radius: float, distinct: bool = True) -> Pairs:
@@ -220,7 +236,11 @@ class ContactSurface:
         # surfaces that do not face each other (the same sheet continuing across
         # the group border) are never "inside" each other.
         facing = (self._vertex_normals(x)[c.v] * _face_normals(x, self.F[c.f])).sum(1) < 0
-        sign = np.where(facing, sign, 1.0)
+        pe, pp = (c.kind >= PE0) & (c.kind < PT), c.kind <= PP2
+        rim = np.zeros(len(c.v), bool)
+        rim[pe] = self._rim_face[c.f[pe], c.kind[pe] - PE0]
+        rim[pp] = self._rim_vertex[c.f[pp], c.kind[pp]]
+        sign = np.where(facing & ~rim, sign, 1.0)
         dist = np.sqrt(c.s)
         unit = np.where(dist[:, None] > 1e-12 * (1 + np.abs(p).max()), r / np.maximum(dist, 1e-300)[:, None], pseudo)
         return c, sign * dist, sign[:, None] * unit

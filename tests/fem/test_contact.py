@@ -233,8 +233,9 @@ def test_interpenetrating_start_is_resolved_then_barrier_keeps_it_apart():
 
 @pytest.mark.slow
 def test_armpit_pose_of_the_arm_scene_that_interpenetrates_under_skinning_is_resolved():
-    """upperarm_l rotated -0.6 rad about z: skinning pushes ~20 arm vertices up to ~0.45 mean
-    edge lengths into the torso; the quasistatic solve with contact separates them."""
+    """upperarm_l rotated -0.6 rad about z: skinning pushes 16 arm vertices up to ~0.24 mean
+    edge lengths into the torso (ipctk agrees the groups intersect); the quasistatic solve with
+    contact separates them."""
     from tetmesh.build import scene_model
 
     from fem.contact import ContactSettings, SelfContact, barrier_stiffness, solve_with_contact
@@ -251,7 +252,7 @@ def test_armpit_pose_of_the_arm_scene_that_interpenetrates_under_skinning_is_res
     theta[m.skeleton.names.index("upperarm_l"), 2] = -0.6
     x = m.skin(theta)[0]
     before = contact.stats(x.ravel())
-    assert before.penetrating >= 10 and before.max_penetration > 0.3 * h
+    assert before.penetrating >= 10 and before.max_penetration > 0.2 * h
     psi = Elastic(m.mesh.X, m.mesh.T, InvertibleNeoHookean.from_youngs(E, m.scene.material.poisson))
     r, after = solve_with_contact(psi, x.ravel(), contact, np.repeat(m.kinematic, 3),
                                   NewtonSettings(tol=1e-5, max_iters=60))
@@ -259,7 +260,7 @@ def test_armpit_pose_of_the_arm_scene_that_interpenetrates_under_skinning_is_res
     assert after.penetrating == 0 and after.max_penetration == 0.0
     assert 0 < after.min_distance                           # barrier phase: apart, no contact lost
     moved = np.linalg.norm(r.x.reshape(-1, 3) - x, axis=1)
-    assert moved.max() > 0.3 * h                            # the flesh really was pushed out
+    assert moved.max() > 0.2 * h                            # the flesh really was pushed out
 
 
 def test_penalty_phase_never_makes_a_new_intersection():
