@@ -3,10 +3,11 @@
 Elasticity needs the six rigid-body modes as the near-nullspace ``B`` of
 smoothed aggregation (NOTES §8). ``auto`` picks the direct solver up to
 ``direct_max_dofs`` unknowns (fast and exact on small systems) and AMG above.
-Within one Newton solve ``StepSolver`` keeps the AMG hierarchy of an earlier
-Hessian as the CG preconditioner for later ones (their sparsity is identical
-and the values change slowly) and rebuilds it only when CG slows down: the
-hierarchy setup costs more than the CG solve.
+Within one Newton solve ``StepSolver`` keeps the LU factors (direct) or the
+AMG hierarchy of an earlier Hessian as the CG preconditioner for later ones
+(their sparsity is identical and the values change slowly) and refactors /
+rebuilds only when CG slows down: a factorisation or hierarchy setup costs
+far more than a few preconditioned CG iterations.
 """
 from __future__ import annotations
 
@@ -55,15 +56,20 @@ def method_for(n_dofs: int, requested: str, direct_max_dofs: int) -> str:
     return requested
 
 
-def direct_solve(A: sp.csr_matrix, b: np.ndarray) -> LinearSolution:
-    """Solve the SPD system A dx = b by SuperLU (symmetric ordering, no pivoting needed)."""
+def factorisation(A: sp.csr_matrix):
+    """SuperLU factors of the SPD matrix A (symmetric ordering, no pivoting needed)."""
     try:
-        lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                       options=dict(SymmetricMode=True))
+        return spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                         options=dict(SymmetricMode=True))
     except RuntimeError as e:
         raise LinearSolveError(
             f"direct factorisation failed ({e}): the stiffness matrix is singular; a rigid mode "
             f"is probably free — fix more nodes (Dirichlet) or add pin springs") from None
+
+
+def direct_solve(A: sp.csr_matrix, b: np.ndarray, lu=None) -> LinearSolution:
+    """Solve the SPD system A dx = b by SuperLU (``lu``: factors of A, computed when None)."""
+    lu = factorisation(A) if lu is None else lu
     dx = lu.solve(b)
     if not np.isfinite(dx).all():
         raise LinearSolveError("direct solve returned NaN/inf: the stiffness matrix is singular or "
@@ -87,28 +93,35 @@ def _relres(A, dx, b) -> float:
 
 
 class StepSolver:
-    """Linear solves of one Newton solve: direct each time, or AMG-preconditioned CG with a
-    reused hierarchy (rebuilt when CG needs more than ``rebuild_factor`` x the iterations it
-    took right after the last build).
+    """Linear solves of one Newton solve.
+
+    'direct': SuperLU factors of the first Hessian, then CG on later Hessians preconditioned
+    by those factors; refactor when CG needs more than ``lagged_max_iterations``.
+    'amg': AMG-preconditioned CG with a reused hierarchy (rebuilt when CG needs more than
+    ``rebuild_factor`` x the iterations it took right after the last build).
 
     Parameters
     ----------
     method : 'direct' | 'amg'.
-    rebuild_factor : float.
+    rebuild_factor : float; lagged_max_iterations : int; maxiter : CG cap.
     """
 
-    def __init__(self, method: str, rebuild_factor: float = 2.0, maxiter: int = 500):
+    def __init__(self, method: str, rebuild_factor: float = 2.0, lagged_max_iterations: int = 12,
+                 maxiter: int = 500):
         if method not in ("direct", "amg"):
             raise ValueError(f"method must be 'direct' or 'amg', got {method!r}")
         self.method, self.rebuild_factor, self.maxiter = method, rebuild_factor, maxiter
+        self.lagged_max_iterations = lagged_max_iterations
         self._ml = None
+        self._lu = None
         self._base_iterations = 0
         self.builds = 0
 
-    def solve(self, A: sp.csr_matrix, b: np.ndarray, B: np.ndarray, rtol: float) -> LinearSolution:
-        """Solve A dx = b (A SPD (k, k), b (k,)); B (k, 6) near-nullspace for AMG."""
+    def solve(self, A: sp.csr_matrix, b: np.ndarray, B: np.ndarray | None, rtol: float) -> LinearSolution:
+        """Solve A dx = b (A SPD (k, k), b (k,)) to relative residual ``rtol`` (exactly for a
+        fresh factorisation); B (k, 6) near-nullspace for AMG."""
         if self.method == "direct":
-            return direct_solve(A, b)
+            return self._direct(A, b, rtol)
         if self._ml is not None:
             sol = self._pcg(A, b, rtol)
             if sol is not None and sol.iterations <= self.rebuild_factor * max(self._base_iterations, 5):
@@ -123,14 +136,26 @@ class StepSolver:
         self._base_iterations = sol.iterations
         return sol
 
-    def _pcg(self, A, b, rtol):
+    def _direct(self, A, b, rtol):
+        if self._lu is not None:
+            lu = self._lu
+            M = spla.LinearOperator(A.shape, matvec=lambda v: lu.solve(np.ascontiguousarray(v)), dtype=float)
+            sol = self._pcg(A, b, rtol, M, "direct", self.lagged_max_iterations)
+            if sol is not None:
+                return sol
+        self._lu = factorisation(A)
+        self.builds += 1
+        return direct_solve(A, b, self._lu)
+
+    def _pcg(self, A, b, rtol, M=None, method="amg", maxiter=None):
         count = [0]
 
         def step(_):
             count[0] += 1
 
-        dx, info = spla.cg(A, b, rtol=rtol, maxiter=self.maxiter, M=self._ml.aspreconditioner(cycle="V"),
-                           callback=step)
+        if M is None:
+            M = self._ml.aspreconditioner(cycle="V")
+        dx, info = spla.cg(A, b, rtol=rtol, maxiter=maxiter or self.maxiter, M=M, callback=step)
         if info != 0 or not np.isfinite(dx).all():
             return None
-        return LinearSolution(dx, count[0], "amg", _relres(A, dx, b))
+        return LinearSolution(dx, count[0], method, _relres(A, dx, b))

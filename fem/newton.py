@@ -53,7 +53,7 @@ class NewtonSettings:
     max_backtracks: int = 30
     linear: str = "auto"
     line_search: bool = True
-    direct_max_dofs: int = 3000
+    direct_max_dofs: int = 15000
     amg_rtol: float = 1e-4
     raise_on_failure: bool = True
     force_scale: float | None = None

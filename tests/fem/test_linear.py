@@ -35,16 +35,18 @@ def test_auto_choice_and_stats_name_the_solver():
     assert res.stats.linear_solver == "amg" and min(res.stats.linear_iterations) > 0
 
 
-def test_step_solver_reuses_the_hierarchy_and_stays_exact():
+@pytest.mark.parametrize("method", ["amg", "direct"])
+def test_step_solver_reuses_the_hierarchy_and_stays_exact(method):
+    """AMG hierarchy / LU factors of an earlier Hessian precondition CG on later ones."""
     from fem.linear import StepSolver
     p = twisted_bar((10, 3, 3))
     free = ~p.fixed
-    solver = StepSolver("amg")
+    solver = StepSolver(method)
     rng = np.random.default_rng(1)
     for k in range(4):   # a sequence of slowly changing Hessians, as along a Newton solve
         x = p.x0 + 0.01 * k * rng.standard_normal(p.x0.shape) * free
         H = p.potential.hessian(x)[free][:, free]
         b = rng.standard_normal(free.sum())
         sol = solver.solve(H, b, rigid_modes(x)[free], rtol=1e-9)
-        assert sol.relative_residual < 1e-8
+        assert sol.relative_residual < 1e-8 and sol.method == method
     assert solver.builds < 4
