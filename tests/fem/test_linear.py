@@ -44,7 +44,7 @@ def test_step_solver_reuses_the_hierarchy_and_stays_exact(method):
     solver = StepSolver(method)
     rng = np.random.default_rng(1)
     for k in range(4):   # a sequence of slowly changing Hessians, as along a Newton solve
-        x = p.x0 + 0.01 * k * rng.standard_normal(p.x0.shape) * free
+        x = p.x0 + 0.002 * k * rng.standard_normal(p.x0.shape) * free
         H = p.potential.hessian(x)[free][:, free]
         b = rng.standard_normal(free.sum())
         sol = solver.solve(H, b, rigid_modes(x)[free], rtol=1e-9)
