@@ -5,8 +5,8 @@
 Test configuration: the scene's arm/torso contact groups (``tetmesh.build``)
 at the rest pose (min arm-torso gap ~0.22 mean edge lengths) with a comparison
 activation distance of 0.5 mean edge lengths so that there are pairs to find,
-a step towards the armpit pose (upperarm_l -0.4 rad) for CCD, and the
-interpenetrating armpit pose (-0.6 rad) for penetration queries.
+and the interpenetrating armpit pose (upperarm_l -0.6 rad) for CCD (the
+linear path from rest into it) and penetration queries.
 
 Measured (median of 5 runs each, same process):
 - near pairs (vertex of one group, triangle of the other, distance < d): ours
@@ -120,9 +120,8 @@ def problem(scene):
     from tetmesh.build import scene_model
     m = scene_model(scene, ROOT / "out", verbose=False)
     names = m.skeleton.names
-    th = np.zeros((3, len(names), 3))
-    th[1, names.index("upperarm_l"), 2] = -0.4
-    th[2, names.index("upperarm_l"), 2] = -0.6
+    th = np.zeros((2, len(names), 3))
+    th[1, names.index("upperarm_l"), 2] = -0.6
     XS = m.skin(th)
     return m.mesh, m.contact_faces, XS, m.scene.material.youngs
 
@@ -191,7 +190,7 @@ def main(argv=None):
                                      fv=len(col.fv_collisions), ee=len(col.ee_collisions)),
                barrier_pairs_ours=int(B.stats(xx).pairs))
 
-    # CCD towards the armpit
+    # CCD from rest into the interpenetrating armpit pose
     dx = XS[1] - XS[0]
     t_c, a_o = median_time(lambda: S.max_step(x, dx))
     t_ci, a_i = median_time(lambda: ipctk.compute_collision_free_stepsize(cm, x[cv], XS[1][cv], 0.0, ipctk.LBVH()))
@@ -199,7 +198,7 @@ def main(argv=None):
     res.update(ccd_ours=a_o, ccd_ours_s=t_c, ccd_ipctk=a_i, ccd_ipctk_s=t_ci)
 
     # penetration at the interpenetrating armpit pose
-    xp = XS[2]
+    xp = XS[1]
     t_p, (pv, pd) = median_time(lambda: S.penetration(xp, 3 * h))
     import fcl
 
@@ -229,7 +228,7 @@ def main(argv=None):
         ("  ipctk (build + E+g+H)", f"{1e3 * t_i:.1f} ms  E={e_i:.4g}  {res['ipctk_collisions']}  "
                                     f"ratio {t_i / t_b:.2f}x"),
         ("  ipctk, cross-group only (patch filter)", f"{1e3 * t_x:.1f} ms  E={e_x:.4g}  {res['ipctk_cross_collisions']}"),
-        ("CCD step to -0.4 rad: ours (ACCD)", f"alpha={a_o:.4f}  {1e3 * t_c:.1f} ms"),
+        ("CCD step rest -> -0.6 rad: ours (ACCD)", f"alpha={a_o:.4f}  {1e3 * t_c:.1f} ms"),
         ("  ipctk compute_collision_free_stepsize", f"alpha={a_i:.4f}  {1e3 * t_ci:.1f} ms"),
         ("penetration at -0.6 rad: ours", f"{len(pv)} vertices, deepest {pd.max(initial=0) / h:.3f} edge, "
                                           f"{1e3 * t_p:.1f} ms"),

@@ -4,10 +4,10 @@
 
 Motion: the scene model (``tetmesh.build.scene_model``) driven by a procedural
 keyframed swing of ``upperarm_l`` (rotation about z down to -0.6 rad and back
-within the run: at -0.6 rad the skinned armpit interpenetrates by ~0.45 mean
-edge lengths) — labelled ``motion`` in the output. When the scene model cannot
-be built (no ``tetmesh.build``) the bench falls back to a procedural bar bent
-at its middle, labelled ``"fallback": "procedural bar"``.
+within the run: at -0.6 rad the skinned armpit interpenetrates by ~0.24 mean
+edge lengths, 16 vertices) — labelled ``motion`` in the output. When the scene model cannot
+be built (no ``tetmesh.build``) the bench falls back to a procedural bar swung
+at its free end, labelled ``"fallback": "procedural bar"``.
 
 Also writes ``out/fem/stability_dynamics.png``: energy of symplectic Euler
 below / above its step limit (w h = 1.9 / 2.1) and of backward Euler at

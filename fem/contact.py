@@ -27,14 +27,16 @@ the pairs of face groups that may touch, e.g. arm skin against torso skin):
 
 Why own code and not python-fcl or ipctk (``bench/contact_compare.py``, arm
 scene, 1315 group vertices, 2455 triangles): all three find the same 140 near
-vertex-triangle pairs; the k-d tree takes 11 ms, python-fcl BVHs (octahedra
-around vertices vs the other group's triangles, rebuilt per call) 122 ms, ipctk
-16-250 ms to build but over *all* pairs of the surface (59k face-vertex + 145k
-edge-edge candidates) which then need filtering to the named groups. The barrier
-matches ipctk per primitive pair to 1e-10 (tests); energy+gradient+Hessian cost
-about the same (14 vs 12 ms cross-group). ipctk needs an intersection-free
-start and cannot resolve a skinned interpenetration; fcl reports intersecting
-triangles but no depths. Point-triangle pairs only: edge-edge crossings are not
+vertex-triangle pairs; the k-d tree takes ~7 ms, python-fcl BVHs (octahedra
+around vertices vs the other group's triangles, rebuilt per call) ~110 ms,
+ipctk 17-210 ms just to build, over *all* pairs of the surface (59k
+face-vertex + 145k edge-edge candidates) that then need filtering to the named
+groups. The barrier matches ipctk per primitive pair to 1e-10 (tests);
+energy+gradient+Hessian cost about the same (15-20 vs 12-16 ms cross-group).
+ipctk's CCD is faster (27 vs 66 ms) and less conservative (0.76 vs 0.57 of
+the step into the armpit pose). ipctk needs an intersection-free start and
+cannot resolve a skinned interpenetration; fcl reports intersecting triangles
+but no depths. Point-triangle pairs only: edge-edge crossings are not
 seen, the stated limitation against full IPC.
 """
 from __future__ import annotations
