@@ -51,6 +51,23 @@ def _cmd_validate(a):
     return 0 if getattr(rep, "ok", True) else 1
 
 
+def _cmd_train(a):
+    from pipelines.learn import evaluation_scene, train_qnn
+    from tetmesh.scene import load
+    train_qnn(evaluation_scene(load(a.scene), a.out), a.out)
+
+
+def _cmd_springs(a):
+    from pipelines.learn import evaluation_scene, fit_springs
+    from tetmesh.scene import load
+    fit_springs(evaluation_scene(load(a.scene), a.out), a.out)
+
+
+def _cmd_report(a):
+    from pipelines.report import report
+    report(a.scene, a.out)
+
+
 def _cmd_demo(a):
     from pipelines.demo import demo
     demo(a.scene, a.out, workers=a.workers, scheduler=a.scheduler)
@@ -62,6 +79,9 @@ COMMANDS = {
     "dataset": (_cmd_dataset, "quasistatic training pairs -> OUT/<scene>/quasistatic.h5 (only stale samples recomputed)", True),
     "dynamics": (_cmd_dynamics, "backward-Euler sequences with contact -> OUT/<scene>/dynamics.h5", True),
     "validate": (_cmd_validate, "check the scene's datasets: schema, shapes, finiteness, convergence flags", False),
+    "train": (_cmd_train, "QNN (PCA+MLP and CNN, the better on validation kept) -> OUT/<scene>/qnn/", False),
+    "springs": (_cmd_springs, "per-vertex springs fitted on the train motion -> OUT/<scene>/springs.npz", False),
+    "report": (_cmd_report, "evaluation on the test motion -> OUT/<scene>/report.{html,json} + PNGs", False),
     "demo": (_cmd_demo, "the main job end to end on a scene, reusing what is up to date", True),
 }
 

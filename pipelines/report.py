@@ -327,21 +327,80 @@ def motion_errors(model, qnn, params, motion) -> MotionErrors:
                         float(np.median(sims)) if len(sims) else float("nan"))
 
 
+def _polar_kernel():
+    import numba
+
+    @numba.njit(cache=True)
+    def polar(M, out, tol, max_iters):   # per matrix: R <- (R + R^-T) / 2
+        ok = True
+        for k in range(M.shape[0]):
+            R = M[k].copy()
+            C = np.empty((3, 3))
+            for _ in range(max_iters):
+                for i in range(3):
+                    p, q = (i + 1) % 3, (i + 2) % 3
+                    for j in range(3):
+                        u, v = (j + 1) % 3, (j + 2) % 3
+                        C[i, j] = R[p, u] * R[q, v] - R[p, v] * R[q, u]
+                det = R[0, 0] * C[0, 0] + R[0, 1] * C[0, 1] + R[0, 2] * C[0, 2]
+                if det <= 0.0:
+                    ok = False
+                    break
+                change = 0.0
+                for i in range(3):
+                    for j in range(3):
+                        r = 0.5 * (R[i, j] + C[i, j] / det)
+                        change = max(change, abs(r - R[i, j]))
+                        R[i, j] = r
+                if change < tol:
+                    break
+            out[k] = R
+        return ok
+    return polar
+
+
+_POLAR = []
+
+
+def polar_rotations_newton(M: np.ndarray, tol: float = 1e-13, max_iters: int = 30) -> np.ndarray:
+    """(..., 3, 3) rotation factor of the polar decomposition by Newton's iteration
+    R <- (R + R^-T) / 2 (Higham), per matrix in a compiled loop.
+
+    The runtime path: blended skinning transforms are near-rotations, so a few
+    iterations replace a batched SVD. Raises ``ValueError`` for det <= 0.
+    """
+    if not _POLAR:
+        _POLAR.append(_polar_kernel())
+    M = np.asarray(M, np.float64)
+    flat = np.ascontiguousarray(M.reshape(-1, 3, 3))
+    out = np.empty_like(flat)
+    if not _POLAR[0](flat, out, tol, max_iters):
+        raise ValueError("polar_rotations_newton: a transform with det <= 0 has no rotation factor; "
+                         "check the skinning weights")
+    return out.reshape(M.shape)
+
+
 def frame_costs(model, qnn, params, theta: np.ndarray) -> dict:
     """Measured ms per frame: skinning, skinning + QNN, + springs update, on one pose."""
     from qnn.skin import local_frames, world_displacements
     from springs.runtime import FrameStepper
     from tetmesh.rig import forward_kinematics
-    from tetmesh.skinning import lbs
+    from tetmesh.skinning import lbs, lbs_transforms
     n = model.mesh.n_surface
     th = theta[len(theta) // 2][None]
     X, W = model.mesh.X[:n], model.W[:n]
 
     def skin():   # the runtime skins only the region surface
         return lbs(X, W, forward_kinematics(model.skeleton, th))
-    def with_qnn():
-        A = model.skin_transforms(th)[:, :n]
-        return skin() + world_displacements(local_frames(A), qnn.d_local(th))
+    def with_qnn(frames=polar_rotations_newton):   # transforms once: positions and frames from A
+        A = lbs_transforms(W, forward_kinematics(model.skeleton, th))
+        xs = np.einsum("pnij,nj->pni", A[..., :3], X) + A[..., 3]
+        return xs + world_displacements(frames(A[..., :3]), qnn.d_local(th))
+
+    # the timed runtime path gives the evaluated positions (SVD polar frames) to round-off
+    dev = float(np.abs(with_qnn() - with_qnn(local_frames)).max())
+    if dev > 1e-9:
+        raise RuntimeError(f"runtime QNN path deviates {dev:.3g} m from the evaluated one")
 
     st = FrameStepper(params.ks, params.kd, 1.0 / 30.0)
     x, v = np.zeros((n, 3)), np.zeros((n, 3))
@@ -349,9 +408,15 @@ def frame_costs(model, qnn, params, theta: np.ndarray) -> dict:
     def step():
         st.advance(x, v, *w)
 
-    t_skin = median_ms(skin)
-    t_qnn = median_ms(with_qnn)
-    t_spr = median_ms(step, inner=200)
+    import torch
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)          # one core per character at runtime
+    try:
+        t_skin = median_ms(skin)
+        t_qnn = median_ms(with_qnn)
+        t_spr = median_ms(step, inner=200)
+    finally:
+        torch.set_num_threads(threads)
     return {"skinning_ms": t_skin, "qnn_ms": t_qnn, "springs_step_ms": t_spr, "qnn_springs_ms": t_qnn + t_spr}
 
 
@@ -375,7 +440,10 @@ def error_pictures_png(path: Path, model, ev: MotionErrors, frames) -> Path:
     names = ("skinning", "qnn", "springs")
     vmax = max(float(np.percentile(ev.per_vertex_mm["skinning"][frames], 99)), 1e-6)
     norm, cm = Normalize(0.0, vmax), plt.get_cmap("inferno")
-    fig, axs = plt.subplots(len(frames), 4, figsize=(16, 3.6 * len(frames)), squeeze=False)
+    P = ev.x_D[frames] @ basis[:2].T                       # screen extents of the shown frames
+    aspect = float(np.ptp(P[..., 1]) / max(np.ptp(P[..., 0]), 1e-12))
+    fig, axs = plt.subplots(len(frames), 4, figsize=(16, min(4.5, 0.5 + 4 * aspect) * len(frames) + 0.6),
+                            squeeze=False, layout="constrained")
     for r, f in enumerate(frames):
         draw_surface(axs[r, 0], ev.x_D[f], F, np.full((len(F), 3), 0.75), basis)
         axs[r, 0].set_title(f"ground truth, t = {ev.t[f]:.2f} s", fontsize=9)
@@ -404,7 +472,9 @@ def pareto_png(path: Path, points: dict) -> Path:
                     xytext=(6, 6), fontsize=8)
     ms = np.array([p[0] for p in points.values()])
     ax.set_xscale("log")
+    mm = np.array([p[1] for p in points.values()])
     ax.set_xlim(ms.min() / 3, ms.max() * 8)
+    ax.set_ylim(-0.05 * mm.max(), 1.2 * mm.max())
     ax.set_xlabel("cost per frame [ms] (measured, this machine)")
     ax.set_ylabel("mean vertex error vs backward Euler [mm]")
     ax.set_title("test motion (unseen): error against cost per frame")
@@ -578,6 +648,9 @@ def report(scene, out: Path = Path("out"), model=None, with_status: bool = False
         "sim_s_per_frame": sim_s, "speedup_vs_sim": 1000.0 * sim_s / cost["qnn_springs_ms"],
         "qnn": {"kind": qman["kind"], "models": qman["models"], "split": qman["split"]},
         "springs": {k: sman[k] for k in sman if k != "key"},
+        "springs_params": {f"{name}_p{q}": float(np.percentile(v, q)) for name, v in
+                           (("ks", params.ks), ("kd", params.kd), ("disc", params.discriminant))
+                           for q in (5, 50, 95)} | {"underdamped_fraction": float(np.mean(params.discriminant < 0))},
         "stability": [r.__dict__ for r in rows], "scope": sc, "stage_charts": charts, "files": files,
         "picture_frames": frames, "seconds": time.perf_counter() - t0,
     }

@@ -102,3 +102,16 @@ def test_surface_volume_of_a_unit_cube():
                   [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]])
     assert rep.surface_volume(V, F) == pytest.approx(1.0)
     assert rep.surface_volume(2 * V, F) == pytest.approx(8.0)
+
+
+def test_runtime_polar_matches_svd_polar_and_refuses_reflections():
+    from qnn.skin import local_frames
+    rng = np.random.default_rng(0)
+    M = np.eye(3) + 0.3 * rng.normal(size=(2, 50, 3, 3))
+    M = M[np.linalg.det(M) > 0][None]
+    R = rep.polar_rotations_newton(M)
+    ref = local_frames(np.concatenate([M, np.zeros(M.shape[:-1] + (1,))], -1))
+    assert np.abs(R - ref).max() < 1e-10
+    assert np.abs(np.einsum("...ji,...jk->...ik", R, R) - np.eye(3)).max() < 1e-10
+    with pytest.raises(ValueError, match="det <= 0"):
+        rep.polar_rotations_newton(np.diag([1.0, 1.0, -1.0])[None])
