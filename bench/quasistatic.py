@@ -12,7 +12,8 @@ solver). Baseline: scikit-fem's own way of writing hyperelasticity -- BilinearFo
 with ``skfem.helpers`` for the plain neo-Hookean stress and tangent, ``condense`` + ``solve``
 (its default direct solver) per Newton step, 1-point quadrature (exact for P1; a stronger
 baseline than the 4-point default). Both stop at the same force-scaled residual. Timings are
-medians of --repeats solves in this process.
+medians of --repeats solves in this process, wall and CPU time (CPU time is the steadier
+number on a loaded machine).
 
     python3 bench/quasistatic.py [--json] [--scene arm | --mesh file.npz] [--tol 1e-6]
 """
@@ -171,25 +172,29 @@ def main(argv=None) -> int:
     el = Elastic(X, T, mat)
     settings = NewtonSettings(tol=a.tol)
     newton(el, x0.ravel(), fixed, settings)                 # warm-up (numba compile)
-    times, res = [], None
+    times, cpu, res = [], [], None
     for _ in range(a.repeats):
+        c = time.process_time()
         res = newton(el, x0.ravel(), fixed, settings)
+        cpu.append(time.process_time() - c)
         times.append(res.stats.seconds)
-    pose_s = float(np.median(times))
+    pose_s, pose_cpu = float(np.median(times)), float(np.median(cpu))
 
     base = SkfemNeoHookean(X, T, mat.mu, mat.lam)
-    btimes, bx, biters = [], None, 0
+    btimes, bcpu, bx, biters = [], [], None, 0
     for _ in range(a.baseline_repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         bx, biters = base.solve(x0, fixed_nodes, el.force_scale, a.tol)
         btimes.append(time.perf_counter() - t)
-    baseline_s = float(np.median(btimes))
+        bcpu.append(time.process_time() - c)
+    baseline_s, baseline_cpu = float(np.median(btimes)), float(np.median(bcpu))
     x = res.x.reshape(-1, 3)
     rel_diff = float(np.linalg.norm(x - bx) / max(np.linalg.norm(x - X), 1e-300))
     out = dict(tets=int(len(T)), nodes=int(len(X)), fixed_nodes=int(fixed_nodes.sum()),
                pose_s=pose_s, newton_iters=res.stats.iterations, linear_solver=res.stats.linear_solver,
                baseline_s=baseline_s, baseline_iters=int(biters), speedup=baseline_s / pose_s,
-               rel_diff=rel_diff, tol=a.tol, source=str(a.mesh) if a.mesh else a.scene,
+               rel_diff=rel_diff, pose_cpu_s=pose_cpu, baseline_cpu_s=baseline_cpu,
+               speedup_cpu=baseline_cpu / pose_cpu, tol=a.tol, source=str(a.mesh) if a.mesh else a.scene,
                seed=info.get("seed"), pose_scale=info.get("pose_scale"))
     if "x_full" in info:   # the unscaled pose (inverted skinned elements): ours only
         full = newton(el, info["x_full"].ravel(), fixed, settings)
@@ -198,6 +203,8 @@ def main(argv=None) -> int:
     print(f"{'':<26}{'seconds':>9}{'iters':>7}")
     print(f"{'ours (Newton, ' + res.stats.linear_solver + ')':<26}{pose_s:>9.3f}{res.stats.iterations:>7}")
     print(f"{'scikit-fem forms':<26}{baseline_s:>9.3f}{biters:>7}")
+    print(f"CPU seconds: ours {pose_cpu:.3f}, scikit-fem {baseline_cpu:.3f} (speedup {out['speedup_cpu']:.1f}x; "
+          f"wall time is noisy on a shared machine)")
     print(f"speedup {out['speedup']:.1f}x, solutions differ by {rel_diff:.2e} (relative to the displacement)")
     if "full_pose_s" in out:
         print(f"pose angles scaled by {out['pose_scale']:.1f} for the baseline (plain neo-Hookean needs an "
