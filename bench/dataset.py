@@ -7,8 +7,9 @@
    a fresh per-sample store (the scene model is built once and reused):
    ``poses_per_hour`` = solved poses / wall time of the stage (cluster start
    included), ``failed`` = poses whose solve did not converge.
-2. Pairs warm against cold on the same poses: ``--cold`` of the warm-started
-   poses are solved again from the skinned positions (in this process), so
+2. Pairs warm against cold on the same poses: ``--cold`` of the poses that were
+   offered a warm start (the solver keeps it only if its energy is below the
+   skinned start's) are solved again from the skinned positions, so
    ``warm_start_iter_ratio = newton_iters_warm / newton_iters_cold`` compares
    Newton iterations on identical poses (goal <= 0.5).
 3. The same comparison on ``--frames`` consecutive frames (30 fps) of the
@@ -72,8 +73,9 @@ def main(argv=None) -> dict:
     size = stages.chunk_size(len(thetas), a.workers)
     pos = {int(p): k for k, p in enumerate(order)}
     done = {int(s): k for k, s in enumerate(sid)}
-    pairs = [int(s) for s, w in zip(sid, warm) if w and pos[int(s)] % size
-             and int(order[pos[int(s)] - 1]) in done][: a.cold]
+    # every pose offered a warm start (not first in its chunk); the solver keeps it only
+    # when it is better than the skin (pipelines.samples), so this measures the policy
+    pairs = [int(s) for s in sid if pos[int(s)] % size and int(order[pos[int(s)] - 1]) in done][: a.cold]
     cold_it, warm_it = [], []
     for s in pairs:
         _, st = samples.solve_pose(model, thetas[s])
@@ -86,7 +88,8 @@ def main(argv=None) -> dict:
            "newton_iters_warm": float(np.mean(warm_it)) if warm_it else None,
            "paired_poses": len(pairs),
            "run_iters_mean_all": float(it.mean()) if len(it) else None,
-           "run_warm_share": float(warm.mean()) if len(warm) else None}
+           "run_warm_share": float(warm.mean()) if len(warm) else None,
+           "timing": "one run per number (each solve takes seconds to minutes)"}
     with h5py.File(rep.path, "r") as f:
         out["solve_s_median"] = float(np.median(f["stats/seconds"][()])) if len(f["stats/seconds"]) else None
     out["warm_start_iter_ratio"] = (round(out["newton_iters_warm"] / out["newton_iters_cold"], 3)
