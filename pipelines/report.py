@@ -4,8 +4,8 @@ Everything shown is read from files the pipeline wrote (``dynamics.h5``,
 ``quasistatic.h5``, ``qnn/``, ``springs.npz``) or measured live here (cost
 per frame, the stability cases); nothing is typed in by hand.
 
-- evaluation on the scene's TEST motion (unseen by the QNN's dynamic targets and
-  by the spring fit): per-frame mean vertex error (mm) against the
+- evaluation on the scene's TEST motion (the springs are fitted on the TRAIN
+  motion; the QNN only ever sees quasistatic poses): per-frame mean vertex error (mm) against the
   backward-Euler ground truth of skinning, skinning + QNN, skinning + QNN +
   springs (closed-form update from rest, paper Eq. 7-13);
 - cost per frame (ms, median of repeated runs in this process) of each, and the
@@ -514,7 +514,7 @@ def scope(model, out: Path, sim_s_per_frame: float) -> dict:
 # --- stage charts -------------------------------------------------------------
 
 STAGE_CHARTS = (
-    ("quasistatic: resolution x tolerance", ("fem/quasistatic_chart.png", "quasistatic/chart.png"),
+    ("quasistatic: resolution x tolerance", ("fem/qs_time_vs_accuracy.png",),
      "python3 bench/quasistatic_chart.py"),
     ("integrators: error vs cost", ("springs/error_vs_cost.png",), "python3 bench/springs.py"),
     ("integrators: large-step stability", ("springs/stability.png",), "python3 bench/springs.py"),
@@ -523,11 +523,21 @@ STAGE_CHARTS = (
 )
 
 
+def _chart_path(out: Path, rels) -> Path | None:
+    return next((r / rel for r in (Path(out), REPO / "out") for rel in rels if (r / rel).exists()), None)
+
+
+def _charts_found(out: Path) -> list:
+    """(path, mtime) of each stage chart found: a new or redrawn chart refreshes the report."""
+    found = [_chart_path(out, rels) for _, rels, _ in STAGE_CHARTS]
+    return [(str(p), p.stat().st_mtime_ns) if p else None for p in found]
+
+
 def stage_charts(out: Path, dest: Path) -> list[dict]:
     """Copy the stage charts found in ``out/`` (or the repo's ``out/``) next to the report."""
     rows = []
     for title, rels, cmd in STAGE_CHARTS:
-        found = next((r / rel for r in (Path(out), REPO / "out") for rel in rels if (r / rel).exists()), None)
+        found = _chart_path(out, rels)
         if found is None:
             rows.append({"title": title, "file": None, "note": f"not generated (run `{cmd}`)"})
             continue
@@ -546,7 +556,7 @@ def _inputs_key(scene, out: Path) -> str:
     s = _read_json(d / "springs.json") or {}
     h = hashlib.sha256()
     for part in (REPORT_VERSION, _scene_hash(d / "quasistatic.h5"), _scene_hash(d / "dynamics.h5"),
-                 q.get("key", ""), s.get("key", ""), scene.dynamics.test_motion,
+                 q.get("key", ""), s.get("key", ""), scene.dynamics.test_motion, _charts_found(out),
                  hashlib.sha256(Path(__file__).read_bytes()).hexdigest()):
         h.update(str(part).encode())
         h.update(b"\0")
@@ -620,12 +630,13 @@ def report(scene, out: Path = Path("out"), model=None, with_status: bool = False
     files["error_pictures"] = error_pictures_png(pics / "error_pictures.png", model, ev, frames).name
     n = model.mesh.n_surface
     V, F = model.mesh.X[:n], np.asarray(model.mesh.F)
-    for name, vals, title in (("ks", np.log10(params.ks), "log10 ks [1/s²]"),
-                              ("kd", np.log10(np.maximum(params.kd, 1e-12)), "log10 kd [1/s]"),
-                              ("disc", np.sign(params.discriminant) * np.log10(1 + np.abs(params.discriminant)),
-                               "kd² − 4ks (sign · log10(1+|·|)): < 0 underdamped")):
+    for name, vals, title, div in (
+            ("ks", np.log10(params.ks), "log10 ks [1/s²]", False),
+            ("kd", np.log10(np.maximum(params.kd, 1e-12)), "log10 kd [1/s]", False),
+            ("disc", np.sign(params.discriminant) * np.log10(1 + np.abs(params.discriminant)),
+             "kd² − 4ks (sign · log10(1+|·|)): < 0 underdamped", True)):
         files[f"heat_{name}"] = param_heatmap_png(pics / f"heat_{name}.png", V, F, vals, title, up=up,
-                                                  front=front).name
+                                                  front=front, diverging=div).name
     for k in qman["models"]:
         p = qnn_dir(scene.name, out) / f"loss_{k}.png"
         if p.exists():

@@ -2,8 +2,6 @@
 solve), for the learn / report / demo tests: real quasistatic.h5 and dynamics.h5 files."""
 from __future__ import annotations
 
-import numpy as np
-
 import pipeline_fakes as fakes
 from pipelines import stages
 from pipelines.learn import QNNSettings
