@@ -6,7 +6,7 @@ Sources
 - keyframed motions in the text format below (``motions/<name>.txt``);
 - the anny walk cycle(s) (``<anny>/data/mpfb2/walkcycles/*.json``, Blender
   fcurves on the ``default`` rig's bones, mapped to the scene rig by name);
-- BVH files (``motions/``, ``$FLESHFORGE_MOTIONS``, ``/work/shared/motions``),
+- BVH files (``motions/``, ``$FLESHFORGE_MOTIONS``, ``../shared/motions``),
   retargeted by joint name (``pipelines.retarget``);
 - ``sweep``: every posed joint swinging through half its range (a motion for
   rigs that have no authored ones, e.g. the procedural bar).
@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 MOTION_DIR = Path(__file__).resolve().parent.parent / "motions"
-SHARED_MOTIONS = Path("/work/shared/motions")
+SHARED_MOTIONS = Path(__file__).resolve().parent.parent.parent / "shared" / "motions"  # ../shared beside the checkout
 ROOT_TRACK = "@root"
 
 
