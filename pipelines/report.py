@@ -237,52 +237,61 @@ def newton_line_search_case(twist_deg: float = 150.0) -> StabilityCase:
 
 
 def skinning_case(model, qnn, qs_path: Path, test_idx: np.ndarray) -> StabilityCase:
-    """Skinning vs skinning + QNN at the most bent held-out quasistatic pose.
+    """Skinning vs skinning + QNN on a held-out quasistatic pose.
 
-    Reported: the enclosed-volume change against the quasistatic FEM shape of
-    the same pose, and, when the scene declares contact regions (the armpit),
-    the skinned vertices of one region inside the other (``qnn.train``'s
-    interpenetration count).
+    With contact regions (the armpit) the pose is the held-out one where
+    skinning interpenetrates most, and the row counts the surface vertices of
+    one region inside the other (``fem.contact.ContactSurface.penetration``,
+    search depth 2 mean edge lengths) for skinning, skinning + QNN and the
+    FEM solution; without, the most bent held-out pose. Both report the
+    enclosed-volume change against the quasistatic FEM shape of the pose.
     """
     from qnn.data import load_quasistatic
     from qnn.skin import local_frames, world_displacements
-    from qnn.train import closed_surface_inside, interpenetration_counts
     data = load_quasistatic(qs_path)
-    idx = np.asarray(test_idx) if len(test_idx) else np.arange(data.n_poses)
-    bend = np.abs(data.theta[idx]).sum(axis=(1, 2))
-    i = int(idx[np.argmax(bend)])
-    th = data.theta[i:i + 1]
+    idx = np.asarray(test_idx, np.int64) if len(test_idx) else np.arange(data.n_poses)
     n = model.mesh.n_surface
+    F = np.asarray(model.mesh.F)
+    contact = tuple(getattr(model, "contact_faces", ()) or ())
+    pen = None
+    if contact:
+        from fem.contact import ContactSurface
+        cs = ContactSurface(F, contact)
+        X0 = model.mesh.X[:n]
+        depth = 2.0 * float(np.linalg.norm(X0[F[:, 0]] - X0[F[:, 1]], axis=1).mean())
+
+        def pen(x):
+            v, d = cs.penetration(np.asarray(x, np.float64), depth)
+            return len(np.unique(v)), float(d.max()) if len(d) else 0.0
+        i = int(idx[np.argmax([pen(data.x_skin[k])[0] for k in idx])])
+    else:
+        i = int(idx[np.argmax(np.abs(data.theta[idx]).sum(axis=(1, 2)))])
+    th = data.theta[i:i + 1]
     A = model.skin_transforms(th)[:, :n]
     x_lbs = data.x_skin[i].astype(np.float64)
     x_net = x_lbs + world_displacements(local_frames(A), qnn.d_local(th))[0]
     x_qs = data.x_qs[i].astype(np.float64)
-    F = np.asarray(model.mesh.F)
     v_lbs, v_net, v_qs = (float(surface_volume(x, F)) for x in (x_lbs, x_net, x_qs))
-    v0 = float(surface_volume(model.mesh.X[:n], F))
-    nums = {"pose": i, "volume_rest_m3": v0, "volume_lbs_m3": v_lbs, "volume_qnn_m3": v_net,
-            "volume_fem_m3": v_qs, "lbs_volume_error": v_lbs / v_qs - 1.0,
+    nums = {"pose": i, "volume_rest_m3": float(surface_volume(model.mesh.X[:n], F)), "volume_lbs_m3": v_lbs,
+            "volume_qnn_m3": v_net, "volume_fem_m3": v_qs, "lbs_volume_error": v_lbs / v_qs - 1.0,
             "qnn_volume_error": v_net / v_qs - 1.0}
-    pen = ""
-    contact = tuple(getattr(model, "contact_faces", ()) or ())
-    if contact:
-        fa, fb = contact[0]
-        Fa, Fb = F[fa], F[fb]
-        verts = np.unique(Fa)
-        counts = {}
+    better_volume = abs(nums["qnn_volume_error"]) < abs(nums["lbs_volume_error"])
+    if pen is not None:
         for name, x in (("lbs", x_lbs), ("qnn", x_net), ("fem", x_qs)):
-            counts[name] = int(interpenetration_counts(x[None], verts, closed_surface_inside(Fb))[0])
-        nums.update({f"{k}_interpenetrating": v for k, v in counts.items()})
-        pen = f"; {counts['lbs']} vertices inside the other contact region"
-    region = "armpit (contact regions)" if contact else "elbow bend (the scene has no contact regions)"
-    ok = abs(nums["qnn_volume_error"]) < abs(nums["lbs_volume_error"]) and (
-        not pen or nums["qnn_interpenetrating"] <= nums["lbs_interpenetrating"])
-    return StabilityCase(
-        f"skinning at the {region}, held-out pose {i}", "linear blend skinning",
-        f"volume {100 * nums['lbs_volume_error']:+.2f} % vs FEM{pen}",
-        abs(nums["lbs_volume_error"]) > abs(nums["qnn_volume_error"]) or bool(pen and nums["lbs_interpenetrating"]),
-        "skinning + QNN", f"volume {100 * nums['qnn_volume_error']:+.2f} % vs FEM"
-        + (f"; {nums['qnn_interpenetrating']} vertices inside" if pen else ""), bool(ok), nums)
+            nums[f"{name}_interpenetrating"], nums[f"{name}_max_depth_m"] = pen(x)
+        std = (f"{nums['lbs_interpenetrating']} vertices inside the other region (max "
+               f"{1000 * nums['lbs_max_depth_m']:.3g} mm); volume {100 * nums['lbs_volume_error']:+.2f} % vs FEM")
+        ours = (f"{nums['qnn_interpenetrating']} vertices inside (max {1000 * nums['qnn_max_depth_m']:.3g} mm; "
+                f"FEM {nums['fem_interpenetrating']}); volume {100 * nums['qnn_volume_error']:+.2f} % vs FEM")
+        failed = nums["lbs_interpenetrating"] > 0
+        ok = nums["qnn_interpenetrating"] < nums["lbs_interpenetrating"] or (not failed and better_volume)
+        where = "armpit (contact regions)"
+    else:
+        std = f"volume {100 * nums['lbs_volume_error']:+.2f} % vs FEM"
+        ours = f"volume {100 * nums['qnn_volume_error']:+.2f} % vs FEM"
+        failed, ok, where = not better_volume, better_volume, "elbow bend (the scene has no contact regions)"
+    return StabilityCase(f"skinning at the {where}, held-out pose {i}", "linear blend skinning", std,
+                         bool(failed), "skinning + QNN", ours, bool(ok), nums)
 
 
 def stability_cases(model=None, qnn=None, qs_path: Path | None = None, test_idx=()) -> list[StabilityCase]:
