@@ -72,3 +72,26 @@ def test_step_motion_holds_and_stays_in_limits():
     assert np.all(np.abs(v) <= np.degrees(np.abs(skel.limits[1, :, 1])) + 1e-9)
     assert np.allclose(v[1::2], v[2::2])          # every move is followed by a hold
     assert not np.allclose(learn.step_motion(skel, 2.0, seed=2).tracks["lower"][1][1], v[1])
+
+
+def test_evaluation_scene_adds_distinct_train_and_test_motions(tmp_path, monkeypatch):
+    import dataclasses
+    import os
+    import pipeline_fakes as fakes
+    import tetmesh.build
+    from pipelines import poses
+    from learn_fixtures import tiny_scene
+    sc = tiny_scene("nomotions")
+    sc = dataclasses.replace(sc, dynamics=dataclasses.replace(sc.dynamics, train_motion="", test_motion=""))
+    monkeypatch.setattr(tetmesh.build, "scene_model", lambda s, out, verbose=True: fakes.model(s, out))
+    monkeypatch.setenv("FLESHFORGE_MOTIONS", "")
+    ev = learn.evaluation_scene(sc, tmp_path)
+    tr, te = ev.dynamics.train_motion, ev.dynamics.test_motion
+    assert tr and te and tr != te
+    assert str((tmp_path / "nomotions" / "motions").resolve()) in os.environ["FLESHFORGE_MOTIONS"]
+    skel = fakes.skeleton()
+    a = poses.motion(tr, skel, fps=30.0, seconds=1.0).theta
+    b = poses.motion(te, skel, fps=30.0, seconds=1.0).theta
+    assert a.shape == b.shape == (30, 2, 3) and np.abs(a - b).max() > 0.05
+    # a scene that names both is returned unchanged
+    assert learn.evaluation_scene(ev, tmp_path) is ev
