@@ -30,6 +30,7 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from fem.linear import direct_backend  # noqa: E402
 from fem.materials import InvertibleNeoHookean  # noqa: E402
 from fem.newton import NewtonSettings, newton  # noqa: E402
 from fem.potentials import Elastic  # noqa: E402
@@ -189,9 +190,13 @@ def main(argv=None) -> int:
         bcpu.append(time.process_time() - c)
     baseline_s, baseline_cpu = float(np.median(btimes)), float(np.median(bcpu))
     x = res.x.reshape(-1, 3)
+    # 'direct' names the method; the factorisation library behind it (PARDISO or SuperLU)
+    solver_name = res.stats.linear_solver
+    if solver_name == "direct":
+        solver_name = f"direct/{direct_backend()}"
     rel_diff = float(np.linalg.norm(x - bx) / max(np.linalg.norm(x - X), 1e-300))
     out = dict(tets=int(len(T)), nodes=int(len(X)), fixed_nodes=int(fixed_nodes.sum()),
-               pose_s=pose_s, newton_iters=res.stats.iterations, linear_solver=res.stats.linear_solver,
+               pose_s=pose_s, newton_iters=res.stats.iterations, linear_solver=solver_name,
                baseline_s=baseline_s, baseline_iters=int(biters), speedup=baseline_s / pose_s,
                rel_diff=rel_diff, pose_cpu_s=pose_cpu, baseline_cpu_s=baseline_cpu,
                speedup_cpu=baseline_cpu / pose_cpu, tol=a.tol, source=str(a.mesh) if a.mesh else a.scene,
@@ -201,7 +206,7 @@ def main(argv=None) -> int:
         out.update(full_pose_s=full.stats.seconds, full_pose_iters=full.stats.iterations)
     print(f"{out['source']}: {out['tets']} tets, {out['nodes']} nodes, {out['fixed_nodes']} Dirichlet nodes")
     print(f"{'':<26}{'seconds':>9}{'iters':>7}")
-    print(f"{'ours (Newton, ' + res.stats.linear_solver + ')':<26}{pose_s:>9.3f}{res.stats.iterations:>7}")
+    print(f"{'ours (Newton, ' + solver_name + ')':<26}{pose_s:>9.3f}{res.stats.iterations:>7}")
     print(f"{'scikit-fem forms':<26}{baseline_s:>9.3f}{biters:>7}")
     print(f"CPU seconds: ours {pose_cpu:.3f}, scikit-fem {baseline_cpu:.3f} (speedup {out['speedup_cpu']:.1f}x; "
           f"wall time is noisy on a shared machine)")

@@ -1,4 +1,4 @@
-"""Linear solves for Newton steps: sparse direct (SuperLU) or pyamg SA-CG.
+"""Linear solves for Newton steps: sparse direct (MKL PARDISO, else SuperLU) or pyamg SA-CG.
 
 Elasticity needs the six rigid-body modes as the near-nullspace ``B`` of
 smoothed aggregation (NOTES §8). ``auto`` picks the direct solver up to
@@ -8,9 +8,23 @@ AMG hierarchy of an earlier Hessian as the CG preconditioner for later ones
 (their sparsity is identical and the values change slowly) and refactors /
 rebuilds only when CG slows down: a factorisation or hierarchy setup costs
 far more than a few preconditioned CG iterations.
+
+The direct factorisation is MKL PARDISO (symmetric indefinite LDL^T with Bunch-Kaufman
+pivoting on the upper triangle) when the ``mkl`` wheel (PyPI; a pyproject dependency) is
+installed: on the arm-scene Newton matrix (9,939 free dofs) it factors ~3-4x faster than
+SuperLU. MKL runs its sequential layer: one core per solve, so it never oversubscribes the
+single-threaded Dask workers (the parallelism is across poses), and one thread factored faster than
+two on this 2-core box (0.060 s vs 0.080 s). Without MKL it falls back to SuperLU; the solution's
+``method`` stays 'direct'; ``direct_backend()`` and ``factorisation(A).name`` say which was used.
 """
 from __future__ import annotations
 
+import ctypes
+import functools
+import glob
+import os
+import site
+import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,19 +70,137 @@ def method_for(n_dofs: int, requested: str, direct_max_dofs: int) -> str:
     return requested
 
 
-def factorisation(A: sp.csr_matrix):
+_SINGULAR = ("the stiffness matrix is singular; a rigid mode is probably free — fix more nodes "
+             "(Dirichlet) or add pin springs")
+
+
+class SuperLUFactor:
     """SuperLU factors of the SPD matrix A (symmetric ordering, no pivoting needed)."""
-    try:
-        return spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                         options=dict(SymmetricMode=True))
-    except RuntimeError as e:
-        raise LinearSolveError(
-            f"direct factorisation failed ({e}): the stiffness matrix is singular; a rigid mode "
-            f"is probably free — fix more nodes (Dirichlet) or add pin springs") from None
+    name = "superlu"
+
+    def __init__(self, A: sp.spmatrix):
+        try:
+            self._lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                                 options=dict(SymmetricMode=True))
+        except RuntimeError as e:
+            raise LinearSolveError(f"direct factorisation failed ({e}): {_SINGULAR}") from None
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """x (k,) with A x = b (k,)."""
+        return self._lu.solve(b)
+
+
+@functools.cache
+def _mkl_pardiso():
+    """MKL's ``pardiso`` C entry point, sequential layer, or None when MKL is not installed."""
+    names = ["libmkl_rt.so.3", "libmkl_rt.so.2", "libmkl_rt.so"]
+    for root in (sys.prefix, site.getuserbase()):
+        names += sorted(glob.glob(os.path.join(root, "lib", "libmkl_rt.so*")), key=len)
+    for name in names:
+        try:
+            lib = ctypes.CDLL(name)
+        except OSError:
+            continue
+        # before any other MKL call: no OpenMP runtime, one thread (see the module docstring)
+        lib.MKL_Set_Threading_Layer(ctypes.c_int(1))           # MKL_THREADING_SEQUENTIAL
+        f = lib.pardiso
+        i32 = ctypes.POINTER(ctypes.c_int32)
+        f.argtypes = [ctypes.c_void_p, i32, i32, i32, i32, i32, ctypes.c_void_p, i32, i32, i32, i32,
+                      i32, i32, ctypes.c_void_p, ctypes.c_void_p, i32]
+        f.restype = None
+        return f
+    return None
+
+
+class PardisoFactor:
+    """MKL PARDISO LDL^T factors of the symmetric matrix A (k, k) (mtype -2: symmetric
+    indefinite, like SuperLU's factorisation accepts the exact, possibly indefinite Hessian).
+
+    Raises LinearSolveError when A is singular (PARDISO perturbs zero pivots instead of
+    failing; a perturbed pivot on these matrices means a free rigid mode)."""
+    name = "pardiso"
+    _MTYPE = -2
+
+    def __init__(self, A: sp.spmatrix):
+        self._f = _mkl_pardiso()
+        if self._f is None:
+            raise RuntimeError("MKL is not installed: pip install pypardiso (or mkl)")
+        U = sp.triu(A, format="csr")
+        U.sort_indices()
+        self._n = U.shape[0]
+        self._data = np.ascontiguousarray(U.data, dtype=np.float64)
+        self._ia = U.indptr.astype(np.int32)
+        self._ja = U.indices.astype(np.int32)
+        self._pt = np.zeros(64, dtype=np.int64)
+        self._iparm = np.zeros(64, dtype=np.int32)
+        ip = self._iparm
+        ip[0] = 1        # explicit parameters below, the rest 0
+        ip[1] = 2        # METIS nested-dissection ordering
+        ip[9] = 8        # pivot perturbation 1e-8 (symmetric default)
+        ip[34] = 1       # zero-based indices (scipy's)
+        self._call(12, np.zeros(self._n))
+        if ip[13] > 0:   # perturbed pivots: numerically singular
+            self.free()
+            raise LinearSolveError(f"direct factorisation found {ip[13]} zero pivots: {_SINGULAR}")
+
+    def _call(self, phase: int, b: np.ndarray) -> np.ndarray:
+        i32 = ctypes.c_int32
+        b = np.ascontiguousarray(b, dtype=np.float64)
+        x = np.zeros_like(b)
+        err = i32(0)
+        ptr = ctypes.POINTER(i32)
+        self._f(self._pt.ctypes.data, ctypes.byref(i32(1)), ctypes.byref(i32(1)),
+                ctypes.byref(i32(self._MTYPE)), ctypes.byref(i32(phase)), ctypes.byref(i32(self._n)),
+                self._data.ctypes.data, self._ia.ctypes.data_as(ptr), self._ja.ctypes.data_as(ptr),
+                None, ctypes.byref(i32(1)), self._iparm.ctypes.data_as(ptr), ctypes.byref(i32(0)),
+                b.ctypes.data, x.ctypes.data, ctypes.byref(err))
+        if err.value != 0:
+            if phase != -1:
+                self.free()
+            raise LinearSolveError(f"PARDISO phase {phase} failed with error {err.value}: "
+                                   + (_SINGULAR if err.value == -4 else "out of memory or bad input; "
+                                      "use linear='amg' or uninstall mkl to use SuperLU"))
+        return x
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """x (k,) with A x = b (k,)."""
+        if not self._pt.any():
+            raise LinearSolveError("PARDISO factors were already released")
+        return self._call(33, b)
+
+    def free(self) -> None:
+        """Release PARDISO's internal memory (also on garbage collection)."""
+        if self._pt.any():
+            self._call(-1, np.zeros(self._n))
+            self._pt[:] = 0
+
+    def __getstate__(self):
+        # the handle points into this process's PARDISO memory: a copy would free it twice
+        raise TypeError("PARDISO factors cannot be pickled or copied; refactor in the other process")
+
+    def __del__(self):
+        try:
+            self.free()
+        except Exception:   # interpreter shutdown: MKL may already be unloaded
+            pass
+
+
+def direct_backend() -> str:
+    """'pardiso' when MKL is installed, else 'superlu': the library behind ``factorisation``."""
+    return "pardiso" if _mkl_pardiso() is not None else "superlu"
+
+
+def factorisation(A: sp.csr_matrix):
+    """Factors of the SPD (k, k) matrix A with ``.solve(b)`` and ``.name``: PARDISO when MKL is
+    installed and every diagonal entry is nonzero (PARDISO needs stored diagonals; a zero one
+    means a dof with no stiffness, which SuperLU reports as singular), else SuperLU."""
+    if _mkl_pardiso() is not None and A.shape[0] > 0 and np.all(A.diagonal() != 0):
+        return PardisoFactor(A)
+    return SuperLUFactor(A)
 
 
 def direct_solve(A: sp.csr_matrix, b: np.ndarray, lu=None) -> LinearSolution:
-    """Solve the SPD system A dx = b by SuperLU (``lu``: factors of A, computed when None)."""
+    """Solve the SPD system A dx = b by ``factorisation`` (``lu``: factors of A, computed when None)."""
     lu = factorisation(A) if lu is None else lu
     dx = lu.solve(b)
     if not np.isfinite(dx).all():
@@ -95,7 +227,7 @@ def _relres(A, dx, b) -> float:
 class StepSolver:
     """Linear solves of one Newton solve.
 
-    'direct': SuperLU factors of the first Hessian, then CG on later Hessians preconditioned
+    'direct': factors (``factorisation``) of the first Hessian, then CG on later Hessians preconditioned
     by those factors; refactor when CG needs more than ``lagged_max_iterations``.
     'amg': AMG-preconditioned CG with a reused hierarchy (rebuilt when CG needs more than
     ``rebuild_factor`` x the iterations it took right after the last build).

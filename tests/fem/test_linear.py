@@ -50,3 +50,34 @@ def test_step_solver_reuses_the_hierarchy_and_stays_exact(method):
         sol = solver.solve(H, b, rigid_modes(x)[free], rtol=1e-9)
         assert sol.relative_residual < 1e-8 and sol.method == method
     assert solver.builds < 4
+
+
+def test_pardiso_agrees_with_superlu():
+    """MKL PARDISO (the preferred direct factorisation) solves the Newton Hessian like SuperLU."""
+    from fem.linear import PardisoFactor, SuperLUFactor, direct_backend, factorisation
+    assert direct_backend() == "pardiso", "MKL is not installed: pip install mkl (pyproject dependency)"
+    p = twisted_bar((10, 3, 3), angle=0.8)
+    free = ~p.fixed
+    H = p.potential.hessian(p.x0)[free][:, free].tocsr()
+    b = np.random.default_rng(2).standard_normal(free.sum())
+    ref = SuperLUFactor(H).solve(b)
+    f = factorisation(H)
+    x = f.solve(b)
+    assert f.name == "pardiso" and isinstance(f, PardisoFactor)
+    assert np.linalg.norm(ref) > 1e-8
+    assert np.linalg.norm(x - ref) <= 1e-8 * np.linalg.norm(ref)
+    assert np.linalg.norm(H @ x - b) <= 1e-10 * np.linalg.norm(b)
+    # the factors are reusable: a second right-hand side without refactoring
+    b2 = b[::-1].copy()
+    assert np.linalg.norm(f.solve(b2) - SuperLUFactor(H).solve(b2)) <= 1e-8 * np.linalg.norm(ref)
+
+
+def test_pardiso_names_singular_matrices_and_zero_diagonals_fall_back():
+    import scipy.sparse as sp
+    from fem.linear import LinearSolveError, PardisoFactor, factorisation
+    with pytest.raises(LinearSolveError, match="singular"):
+        PardisoFactor(sp.csr_matrix(np.array([[1.0, 1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, 2.0]])))
+    # a stored-less diagonal (a dof without stiffness) goes to SuperLU, which can say 'singular'
+    A = sp.csr_matrix(np.array([[2.0, 1.0], [1.0, 0.0]]))
+    f = factorisation(A)
+    assert f.name == "superlu" and np.allclose(A @ f.solve(np.array([1.0, 2.0])), [1.0, 2.0])
