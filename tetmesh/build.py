@@ -86,9 +86,25 @@ def _poses(theta, b):
     return theta
 
 
+_CODE = ("build", "character", "procedural", "rig", "surface", "tetgen", "weights", "bones")
+
+
+def code_version() -> str:
+    """Hash of the syntax trees of the modules a model is built by: editing a
+    comment keeps stored models valid, changing the cut or the mesher does not."""
+    import ast
+    h = hashlib.sha256()
+    here = Path(__file__).resolve().parent
+    for name in _CODE:
+        h.update(ast.dump(ast.parse((here / f"{name}.py").read_text())).encode())
+    return h.hexdigest()[:16]
+
+
 def scene_key(scene: Scene) -> str:
+    """Content key of a scene's model: scene tables it depends on + code."""
     h = hashlib.sha256()
     h.update(BUILD_VERSION.encode())
+    h.update(code_version().encode())
     h.update(scene.digest(*_KEY_TABLES).encode())
     return h.hexdigest()[:16]
 
