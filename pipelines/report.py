@@ -449,7 +449,8 @@ def error_pictures_png(path: Path, model, ev: MotionErrors, frames) -> Path:
     up, _ = _up_front(model)
     basis = view_basis(up, azimuth_deg=20.0)
     names = ("skinning", "qnn", "springs")
-    vmax = max(float(np.percentile(ev.per_vertex_mm["skinning"][frames], 99)), 1e-6)
+    # one scale for all methods, set by the QNN so QNN vs QNN + springs differences show (skinning saturates)
+    vmax = max(float(np.percentile(ev.per_vertex_mm["qnn"][frames], 99)), 1e-6)
     norm, cm = Normalize(0.0, vmax), plt.get_cmap("inferno")
     P = ev.x_D[frames] @ basis[:2].T                       # screen extents of the shown frames
     aspect = float(np.ptp(P[..., 1]) / max(np.ptp(P[..., 0]), 1e-12))
@@ -463,7 +464,7 @@ def error_pictures_png(path: Path, model, ev: MotionErrors, frames) -> Path:
             draw_surface(axs[r, c], ev.x[k][f], F, col, basis)
             axs[r, c].set_title(f"{'skinning + QNN + springs' if k == 'springs' else 'skinning + QNN' if k == 'qnn' else k}"
                                 f": mean {ev.per_frame_mm[k][f]:.2f} mm", fontsize=9)
-    fig.colorbar(plt.cm.ScalarMappable(norm=norm, cmap=cm), ax=axs, shrink=0.6, label="vertex error [mm]")
+    fig.colorbar(plt.cm.ScalarMappable(norm=norm, cmap=cm), ax=axs, shrink=0.6, label="vertex error [mm] (clipped at the QNN's 99th percentile)", extend="max")
     fig.suptitle(f"test motion '{ev.motion}': per-vertex error vs backward Euler")
     fig.savefig(path, dpi=90)
     plt.close(fig)
