@@ -83,11 +83,16 @@ def _physics(model) -> ModelPhysics:
     return _CACHE[key]
 
 
-def _internal(ph: ModelPhysics, x_skin: np.ndarray, spring_nodes: np.ndarray):
-    from fem.potentials import Sum
+def _internal(ph: ModelPhysics, x_skin: np.ndarray, spring_nodes: np.ndarray, gravity: float = 0.0):
+    """Elastic + pin springs (+ gravity along -z for the quasistatic solve:
+    the dynamics add it through the incremental potential instead, and both
+    ground truths must sag under the same load)."""
+    from fem.potentials import Gravity, Sum
     terms = [ph.elastic]
     if ph.pins is not None:
         terms.append(ph.pins.with_targets(x_skin[spring_nodes]))
+    if gravity:
+        terms.append(Gravity(ph.mass, (0.0, 0.0, -float(gravity))))
     return Sum(terms)
 
 
@@ -124,7 +129,7 @@ def solve_pose(model, theta: np.ndarray, x0: np.ndarray | None = None, settings=
     ph = _physics(model)
     settings = settings or NewtonSettings(**SOLVER, raise_on_failure=False)
     xs = model.skin(np.asarray(theta, np.float64)[None])[0]
-    pot = _internal(ph, xs, model.spring_nodes)
+    pot = _internal(ph, xs, model.spring_nodes, model.scene.dynamics.gravity)
     x, warm = xs.copy(), False
     if x0 is not None:
         # a safeguarded warm start: keep it only if its energy is below the skinned start's

@@ -30,3 +30,19 @@ def test_bent_pose_converges_and_warm_start_from_solution_is_free(bar):
     x2, st2 = samples.solve_pose(bar, th, warm_start(bar, th, th, x))
     assert st2["warm_used"] and st2["iterations"] <= 1
     np.testing.assert_allclose(x2, x, atol=1e-8)
+
+
+def test_quasistatic_and_dynamic_ground_truth_sag_under_the_same_gravity(tmp_path):
+    """blob has gravity: its rest-pose equilibrium sags, and a dynamic run
+    held at the rest pose stays at that equilibrium (the two stages agree)."""
+    from tetmesh.build import scene_model
+    model = scene_model("blob", tmp_path, verbose=False)
+    assert model.scene.dynamics.gravity > 0
+    rest = np.zeros((len(model.skeleton.names), 3))
+    x, st = samples.solve_pose(model, rest)
+    assert st["converged"]
+    sag = (x - model.mesh.X)[:, 2]
+    assert sag.mean() < -1e-4                       # flesh hangs down
+    X, dst, _ = samples.simulate_segment(model, np.repeat(rest[None], 6, axis=0), fps=30.0)
+    drift = np.abs(X - x[None]).max()
+    assert drift < 0.02 * np.abs(sag).max(), (drift, np.abs(sag).max())
