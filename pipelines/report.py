@@ -480,8 +480,10 @@ def pareto_png(path: Path, points: dict) -> Path:
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for i, (name, (ms, mm)) in enumerate(points.items()):
         ax.scatter([ms], [mm], s=60, color=f"C{i}", zorder=3)
+        # alternate label sides: QNN and QNN+springs sit at nearly the same cost
         ax.annotate(f"{name}\n{ms:.3g} ms, {mm:.3g} mm", (ms, mm), textcoords="offset points",
-                    xytext=(6, 6), fontsize=8)
+                    xytext=(8, 6) if i % 2 == 0 else (-8, 6), ha="left" if i % 2 == 0 else "right",
+                    fontsize=8)
     ms = np.array([p[0] for p in points.values()])
     ax.set_xscale("log")
     mm = np.array([p[1] for p in points.values()])
