@@ -14,24 +14,13 @@ import numpy as np
 
 
 def euler_matrices(theta: np.ndarray) -> np.ndarray:
-    """Rotation matrices of Euler XYZ angles (X applied first: R = Rz Ry Rx).
+    """Rotation matrices of Euler XYZ angles (X applied first: R = Rz Ry Rx),
+    the rig's own convention (``tetmesh.rig.euler_xyz``).
 
     theta : (..., 3) float radians -> (..., 3, 3) float64
     """
-    t = np.asarray(theta, np.float64)
-    cx, cy, cz = np.cos(t[..., 0]), np.cos(t[..., 1]), np.cos(t[..., 2])
-    sx, sy, sz = np.sin(t[..., 0]), np.sin(t[..., 1]), np.sin(t[..., 2])
-    R = np.empty(t.shape[:-1] + (3, 3))
-    R[..., 0, 0] = cy * cz
-    R[..., 0, 1] = sx * sy * cz - cx * sz
-    R[..., 0, 2] = cx * sy * cz + sx * sz
-    R[..., 1, 0] = cy * sz
-    R[..., 1, 1] = sx * sy * sz + cx * cz
-    R[..., 1, 2] = cx * sy * sz - sx * cz
-    R[..., 2, 0] = -sy
-    R[..., 2, 1] = sx * cy
-    R[..., 2, 2] = cx * cy
-    return R
+    from tetmesh.rig import euler_xyz
+    return euler_xyz(theta)
 
 
 def rotation_features(theta: np.ndarray, joint_index: np.ndarray) -> np.ndarray:
