@@ -11,7 +11,11 @@ OUT     ?= out
 SUDO    := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 FF      := $(PY) -m pipelines
 
-.PHONY: help install test convergence demo mesh weights dataset dynamics validate bench clean
+.PHONY: help install test convergence demo charts mesh weights dataset dynamics validate bench clean
+
+# Stage charts the report embeds: file targets, redrawn only when their producer changes.
+CHARTS := out/fem/qs_time_vs_accuracy.png out/springs/error_vs_cost.png out/fem/stability_dynamics.png \
+          out/qnn/error_vs_time.png
 
 help:  ## list targets
 	@grep -E '^[a-z]+:.*## ' $(MAKEFILE_LIST) | sed 's/:.*## /\t/'
@@ -45,8 +49,22 @@ dynamics:  ## backward-Euler sequences with contact
 validate:  ## check every dataset file: schema, shapes, finiteness, convergence flags
 	$(FF) validate --scene $(SCENE) --out $(OUT)
 
-demo:  ## the main job on the default scene, end to end
+demo: charts  ## the main job on the default scene, end to end
 	$(FF) demo --scene $(SCENE) --out $(OUT) --workers $(WORKERS)
+
+charts: $(CHARTS)  ## the stage charts (quick sweeps), redrawn when their code changes
+
+out/fem/qs_time_vs_accuracy.png: bench/quasistatic_chart.py
+	$(PY) bench/quasistatic_chart.py --quick
+
+out/springs/error_vs_cost.png: bench/springs.py springs/plots.py
+	$(PY) bench/springs.py --quick
+
+out/fem/stability_dynamics.png: bench/dynamics.py
+	$(PY) bench/dynamics.py --scene bar --seconds 0.5
+
+out/qnn/error_vs_time.png: bench/qnn.py
+	$(PY) bench/qnn.py --quick
 
 bench:  ## every benchmark, JSON last line each
 	for b in bench/*.py; do echo "== $$b"; $(PY) $$b; done

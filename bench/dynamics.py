@@ -52,12 +52,14 @@ def arm_problem(scene: str, frames: int, fps: float):
     t = np.arange(frames) / fps
     period = (frames - 1) / fps
     theta = np.zeros((frames, len(names), 3))
-    theta[:, names.index("upperarm_l"), 2] = -0.3 * (1 - np.cos(2 * np.pi * t / period))
+    # the armpit swing on body scenes; any other scene swings its last (distal) bone
+    bone = "upperarm_l" if "upperarm_l" in names else names[-1]
+    theta[:, names.index(bone), 2] = -0.3 * (1 - np.cos(2 * np.pi * t / period))
     XS = m.skin(theta)
     mat = m.scene.material
     return dict(X=m.mesh.X, T=m.mesh.T, F=m.mesh.F, pairs=m.contact_faces, kinematic=np.flatnonzero(m.kinematic),
                 XS=XS, youngs=mat.youngs, poisson=mat.poisson, density=mat.density,
-                motion="upperarm_l z-rotation 0 -> -0.6 rad -> 0 (keyframed cosine)", fallback=None)
+                motion=f"{bone} z-rotation 0 -> -0.6 rad -> 0 (keyframed cosine)", fallback=None)
 
 
 def bar_problem(frames: int, fps: float):
@@ -106,10 +108,10 @@ def run(problem, fps: float) -> dict:
     E = problem["youngs"]
     psi = Elastic(X, T, InvertibleNeoHookean.from_youngs(E, problem["poisson"]))
     mass = lumped_mass(X, T, problem["density"])
-    contact = contact_for(problem["F"], problem["pairs"], E, h)
+    contact = contact_for(problem["F"], problem["pairs"], E, h) if len(problem["pairs"]) else None
     kin = problem["kinematic"]
     XS = problem["XS"]
-    skin_pen = max(contact.stats(x.ravel()).max_penetration for x in XS)
+    skin_pen = max(contact.stats(x.ravel()).max_penetration for x in XS) if contact else 0.0
     settings = DynamicsSettings(dt=1.0 / fps)          # Newton tol 1e-5 (force-scaled residual)
     t0 = time.perf_counter()
     tr = simulate(psi, mass, XS[0], kin, XS[:, kin], settings, contact, mean_edge=h,
