@@ -291,8 +291,8 @@ def skinning_case(model, qnn, qs_path: Path, test_idx: np.ndarray) -> StabilityC
         ours = f"volume {100 * nums['qnn_volume_error']:+.2f} % vs FEM"
         # skinning "fails" here: it loses more than 1 % of the FEM volume and more than the QNN
         failed = abs(nums["lbs_volume_error"]) > 0.01 and better_volume
-        ok, where = better_volume, "elbow bend (the scene has no contact regions)"
-    return StabilityCase(f"skinning at the {where}, held-out pose {i}", "linear blend skinning", std,
+        ok, where = better_volume, "most bent held-out pose (the scene has no contact regions)"
+    return StabilityCase(f"skinning: {where}, pose {i}", "linear blend skinning", std,
                          bool(failed), "skinning + QNN", ours, bool(ok), nums)
 
 
