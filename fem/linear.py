@@ -16,6 +16,9 @@ SuperLU. MKL runs its sequential layer: one core per solve, so it never oversubs
 single-threaded Dask workers (the parallelism is across poses), and one thread factored faster than
 two on this 2-core box (0.060 s vs 0.080 s). Without MKL it falls back to SuperLU; the solution's
 ``method`` stays 'direct'; ``direct_backend()`` and ``factorisation(A).name`` say which was used.
+A refactorisation (``PardisoFactor.refactor``, used by ``StepSolver``) of a matrix with the stored
+pattern of the last one keeps PARDISO's symbolic analysis (METIS ordering + symbolic factorisation)
+and redoes only the numeric phase: 0.058 s instead of ~0.10 s on the arm-scene matrix above.
 """
 from __future__ import annotations
 
@@ -125,28 +128,66 @@ class PardisoFactor:
         self._f = _mkl_pardiso()
         if self._f is None:
             raise RuntimeError("MKL is not installed: pip install pypardiso (or mkl)")
-        U = sp.triu(A, format="csr")
-        U.sort_indices()
-        self._n = U.shape[0]
-        self._data = np.ascontiguousarray(U.data, dtype=np.float64)
-        self._ia = U.indptr.astype(np.int32)
-        self._ja = U.indices.astype(np.int32)
         self._pt = np.zeros(64, dtype=np.int64)
         self._iparm = np.zeros(64, dtype=np.int32)
-        ip = self._iparm
-        ip[0] = 1        # explicit parameters below, the rest 0
-        ip[1] = 2        # METIS nested-dissection ordering
-        ip[9] = 8        # pivot perturbation 1e-8 (symmetric default)
-        ip[34] = 1       # zero-based indices (scipy's)
-        self._call(12, np.zeros(self._n))
-        if ip[13] > 0:   # perturbed pivots: numerically singular
+        self._pattern = None     # (indptr, indices) of the A whose pattern PARDISO analysed
+        self._valid = False
+        self.analyses = 0        # symbolic analyses (phase 11) done by this handle
+        self.refactor(A)
+
+    @property
+    def valid(self) -> bool:
+        """True when the handle holds usable numeric factors (False after a singular refactor)."""
+        return self._valid
+
+    def refactor(self, A: sp.spmatrix) -> "PardisoFactor":
+        """Factor the new matrix A (k, k) in place; returns self.
+
+        When A has the stored sparsity pattern of the matrix analysed last (same indptr and
+        indices arrays: every Hessian of one Newton solve), PARDISO's symbolic analysis (the
+        METIS ordering and the symbolic factorisation, phase 11: about half the cost of a
+        factorisation) is kept and only the numeric factorisation (phase 22) runs; any other
+        pattern gets a fresh analysis. Raises LinearSolveError when A is singular (the
+        analysis is kept for the next refactor; ``solve`` raises until then)."""
+        A = sp.csr_matrix(A)
+        if not A.has_canonical_format:    # sorted, no duplicates: comparable patterns
+            A = A.copy()
+            A.sum_duplicates()
+        n = A.shape[0]
+        same = (self._pattern is not None and self._pt.any() and n == self._n
+                and np.array_equal(A.indptr, self._pattern[0]) and np.array_equal(A.indices, self._pattern[1]))
+        if same:
+            self._data = np.ascontiguousarray(A.data[self._upper], dtype=np.float64)
+            phase = 22
+        else:
             self.free()
-            raise LinearSolveError(f"direct factorisation found {ip[13]} zero pivots: {_SINGULAR}")
+            self._n = n
+            rows = np.repeat(np.arange(n, dtype=np.int64), np.diff(A.indptr))
+            # upper triangle (PARDISO's symmetric input) in A's canonical (row, column) order
+            self._upper = np.flatnonzero(A.indices >= rows)
+            self._data = np.ascontiguousarray(A.data[self._upper], dtype=np.float64)
+            self._ia = np.concatenate([[0], np.cumsum(np.bincount(rows[self._upper], minlength=n))]).astype(np.int32)
+            self._ja = A.indices[self._upper].astype(np.int32)
+            self._pattern = (A.indptr.copy(), A.indices.copy())
+            ip = self._iparm
+            ip[:] = 0
+            ip[0] = 1        # explicit parameters below, the rest 0
+            ip[1] = 2        # METIS nested-dissection ordering
+            ip[9] = 8        # pivot perturbation 1e-8 (symmetric default)
+            ip[34] = 1       # zero-based indices (scipy's)
+            phase = 12
+            self.analyses += 1
+        self._valid = False
+        self._call(phase, np.zeros(n))
+        if self._iparm[13] > 0:   # perturbed pivots: numerically singular
+            raise LinearSolveError(f"direct factorisation found {self._iparm[13]} zero pivots: {_SINGULAR}")
+        self._valid = True
+        return self
 
     def _call(self, phase: int, b: np.ndarray) -> np.ndarray:
         i32 = ctypes.c_int32
         b = np.ascontiguousarray(b, dtype=np.float64)
-        x = np.zeros_like(b)
+        x = np.empty_like(b)
         err = i32(0)
         ptr = ctypes.POINTER(i32)
         self._f(self._pt.ctypes.data, ctypes.byref(i32(1)), ctypes.byref(i32(1)),
@@ -164,12 +205,14 @@ class PardisoFactor:
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         """x (k,) with A x = b (k,)."""
-        if not self._pt.any():
-            raise LinearSolveError("PARDISO factors were already released")
+        if not self._valid:
+            raise LinearSolveError("PARDISO factors were released or the last refactor was singular; "
+                                   "refactor a nonsingular matrix first")
         return self._call(33, b)
 
     def free(self) -> None:
         """Release PARDISO's internal memory (also on garbage collection)."""
+        self._valid = False
         if self._pt.any():
             self._call(-1, np.zeros(self._n))
             self._pt[:] = 0
@@ -190,11 +233,16 @@ def direct_backend() -> str:
     return "pardiso" if _mkl_pardiso() is not None else "superlu"
 
 
-def factorisation(A: sp.csr_matrix):
+def factorisation(A: sp.csr_matrix, reuse=None):
     """Factors of the SPD (k, k) matrix A with ``.solve(b)`` and ``.name``: PARDISO when MKL is
     installed and every diagonal entry is nonzero (PARDISO needs stored diagonals; a zero one
-    means a dof with no stiffness, which SuperLU reports as singular), else SuperLU."""
+    means a dof with no stiffness, which SuperLU reports as singular), else SuperLU.
+
+    ``reuse``: earlier factors (of any matrix) to overwrite; a ``PardisoFactor`` is refactored
+    in place, keeping its symbolic analysis when A has the same sparsity pattern."""
     if _mkl_pardiso() is not None and A.shape[0] > 0 and np.all(A.diagonal() != 0):
+        if isinstance(reuse, PardisoFactor):
+            return reuse.refactor(A)
         return PardisoFactor(A)
     return SuperLUFactor(A)
 
@@ -269,13 +317,15 @@ class StepSolver:
         return sol
 
     def _direct(self, A, b, rtol):
-        if self._lu is not None:
-            lu = self._lu
+        lu = self._lu
+        if lu is not None and getattr(lu, "valid", True):
             M = spla.LinearOperator(A.shape, matvec=lambda v: lu.solve(np.ascontiguousarray(v)), dtype=float)
             sol = self._pcg(A, b, rtol, M, "direct", self.lagged_max_iterations)
             if sol is not None:
                 return sol
-        self._lu = factorisation(A)
+        # PARDISO factors are refactored in place: the Hessians of one Newton solve share their
+        # sparsity pattern, so the symbolic analysis of the first one is reused
+        self._lu = factorisation(A, reuse=self._lu)
         self.builds += 1
         return direct_solve(A, b, self._lu)
 

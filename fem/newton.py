@@ -17,6 +17,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
 
 from .linear import LinearSolveError, StepSolver, method_for, rigid_modes
 
@@ -140,10 +141,35 @@ def _check_rigid_modes(potential, x, free):
             f"unfixed axis); fix or pin at least three non-collinear nodes in all axes")
 
 
-def _restricted(H, free):
-    """H[free][:, free] (the Hessian on the free dofs)."""
-    H = H.tocsr()
-    return H if free.all() else H[free][:, free]
+class _Restriction:
+    """H[free][:, free] (the Hessian on the free dofs) for a sequence of Hessians.
+
+    The Hessians of one solve share their sparsity pattern: the positions of the free-free
+    entries in H.data are found once (fancy indexing of the entry numbers) and later
+    restrictions gather the values only, reusing the same index arrays (so the factorisation
+    sees an identical pattern). A Hessian with another pattern is restricted afresh."""
+
+    def __init__(self, free):
+        self.free = free
+        self._key = None
+
+    def __call__(self, H):
+        H = H.tocsr()
+        if self.free.all():
+            return H
+        if not H.has_canonical_format:   # duplicates would break the entry numbering
+            H = H.copy()
+            H.sum_duplicates()
+        if not (self._key is not None and np.array_equal(H.indptr, self._key[0])
+                and np.array_equal(H.indices, self._key[1])):
+            entry = sp.csr_matrix((np.arange(1, H.nnz + 1, dtype=np.float64), H.indices, H.indptr),
+                                  shape=H.shape)[self.free][:, self.free]
+            entry.sort_indices()    # canonical once, so nothing sorts the shared index arrays later
+            self._pos = entry.data.astype(np.int64) - 1
+            self._pattern = (entry.indices, entry.indptr, entry.shape)
+            self._key = (H.indptr.copy(), H.indices.copy())
+        indices, indptr, shape = self._pattern
+        return sp.csr_matrix((H.data[self._pos], indices, indptr), shape=shape)
 
 
 def _solve_step(solver, H_ff, rhs, x, free, settings, r, stats):
@@ -204,6 +230,7 @@ def newton(potential, x0, fixed=None, settings: NewtonSettings = NewtonSettings(
     if settings.check_rigid_modes:
         _check_rigid_modes(potential, x.reshape(-1, 3), free)
     solver = StepSolver(method_for(int(free.sum()), settings.linear, settings.direct_max_dofs))
+    restricted = _Restriction(free)
     exact_allowed = settings.exact_below > 0 and bool(getattr(potential, "has_exact_hessian", False))
     while True:
         r = float(np.abs(g[free]).max()) / fscale
@@ -219,7 +246,7 @@ def newton(potential, x0, fixed=None, settings: NewtonSettings = NewtonSettings(
         exact = (exact_allowed and r < settings.exact_below)
         dx_f = None
         if exact:
-            H_ff = _restricted(potential.hessian(x, project=False), free)
+            H_ff = restricted(potential.hessian(x, project=False))
             try:
                 dx_f = _solve_step(solver, H_ff, -g_f, x, free, settings, r, stats)
                 slope = float(g_f @ dx_f)
@@ -230,7 +257,7 @@ def newton(potential, x0, fixed=None, settings: NewtonSettings = NewtonSettings(
             else:  # exact Hessian indefinite here: projected from now on
                 exact_allowed, dx_f = False, None
         if dx_f is None:
-            H_ff = _restricted(potential.hessian(x), free)
+            H_ff = restricted(potential.hessian(x))
             try:
                 dx_f = _solve_step(solver, H_ff, -g_f, x, free, settings, r, stats)
             except LinearSolveError as e:

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from fem.linear import amg_solve, direct_solve, method_for, rigid_modes
+from fem.linear import LinearSolveError, amg_solve, direct_solve, method_for, rigid_modes
 from fem.newton import NewtonSettings, newton
 from fem.potentials import Elastic
 from fem.problem import box_mesh, default_material, twisted_bar
@@ -81,3 +81,62 @@ def test_pardiso_names_singular_matrices_and_zero_diagonals_fall_back():
     A = sp.csr_matrix(np.array([[2.0, 1.0], [1.0, 0.0]]))
     f = factorisation(A)
     assert f.name == "superlu" and np.allclose(A @ f.solve(np.array([1.0, 2.0])), [1.0, 2.0])
+
+
+def test_pardiso_refactor_reuses_the_analysis_for_the_same_pattern():
+    """New values on the analysed pattern: only the numeric factorisation is redone, and the
+    solution equals a fresh factorisation's; another pattern gets a fresh analysis."""
+    import scipy.sparse as sp
+    from fem.linear import PardisoFactor, factorisation
+    p = twisted_bar((10, 3, 3), angle=0.8)
+    free = ~p.fixed
+    rng = np.random.default_rng(3)
+    H0 = p.potential.hessian(p.x0)[free][:, free].tocsr()
+    x1 = p.x0 + 0.01 * rng.standard_normal(p.x0.shape) * free
+    H1 = p.potential.hessian(x1)[free][:, free].tocsr()
+    assert np.array_equal(H0.indptr, H1.indptr) and np.array_equal(H0.indices, H1.indices)
+    assert abs(H1 - H0).max() > 1e-3 * abs(H0).max()        # the values really changed
+    b = rng.standard_normal(free.sum())
+    f = PardisoFactor(H0)
+    x0 = f.solve(b)
+    assert factorisation(H1, reuse=f) is f and f.analyses == 1
+    x_reused, x_fresh = f.solve(b), PardisoFactor(H1).solve(b)
+    assert np.linalg.norm(x_reused - x0) > 1e-3 * np.linalg.norm(x0)   # new factors, not the old
+    assert np.linalg.norm(x_reused - x_fresh) <= 1e-10 * np.linalg.norm(x_fresh)
+    assert np.linalg.norm(H1 @ x_reused - b) <= 1e-10 * np.linalg.norm(b)
+    # a different pattern (an extra coupling) and a different size: fresh analyses, exact solves
+    n = H1.shape[0]
+    E = sp.csr_matrix(([1e-3, 1e-3], ([0, n - 1], [n - 1, 0])), shape=(n, n))
+    H2 = (H1 + E).tocsr()
+    assert H2.nnz > H1.nnz
+    f.refactor(H2)
+    assert f.analyses == 2 and np.linalg.norm(H2 @ f.solve(b) - b) <= 1e-10 * np.linalg.norm(b)
+    H3 = H1[:-3][:, :-3].tocsr()
+    f.refactor(H3)
+    assert f.analyses == 3 and np.linalg.norm(H3 @ f.solve(b[:-3]) - b[:-3]) <= 1e-10 * np.linalg.norm(b)
+    # a singular matrix on the kept pattern: raises, the handle stays usable for the next one
+    S = sp.csr_matrix(np.array([[1.0, 1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, 2.0]]))
+    f.refactor(2 * S + sp.eye(3, format="csr"))
+    with pytest.raises(LinearSolveError, match="zero pivots"):
+        f.refactor(S)
+    with pytest.raises(LinearSolveError, match="refactor"):
+        f.solve(np.ones(3))
+    A = S + sp.eye(3, format="csr")
+    f.refactor(A)
+    assert f.analyses == 4 and np.allclose(A @ f.solve(np.ones(3)), 1.0, atol=1e-12)
+
+
+def test_restriction_reuses_the_pattern_and_matches_fancy_indexing():
+    from fem.newton import _Restriction
+    p = twisted_bar((6, 2, 2), angle=0.5)
+    free = ~p.fixed
+    restrict = _Restriction(free)
+    rng = np.random.default_rng(4)
+    first = None
+    for k in range(3):
+        H = p.potential.hessian(p.x0 + 0.01 * k * rng.standard_normal(p.x0.shape) * free).tocsr()
+        R = restrict(H)
+        ref = H[free][:, free]
+        assert R.shape == ref.shape and abs(R - ref).max() == 0.0 and abs(ref).max() > 0
+        first = R if first is None else first
+        assert np.shares_memory(R.indices, first.indices)   # one pattern, gathered values only
