@@ -209,6 +209,35 @@ def _chunks(m):
     return n, (m + n - 1) // n
 
 
+@numba.njit(cache=True, inline="always")
+def _element_block(e, F, G, vol, mu, h1, h2, project, U, V, s, A, B, Qe, w, lam, D, GV, M, g, He):
+    """Upper triangle of element ``e``'s (12, 12) Hessian into ``He`` (the rest are scratch):
+    He = vol_e sum_k lam_k g_k g_k^T over the nine diagonal-space modes (clamped if ``project``)."""
+    _rotation_svd(F[e], U, s, V, A)
+    _diagonal_modes(s, mu, h1[e], h2[e], project, lam, D, A, B, w, Qe)
+    for a in range(4):
+        for c in range(3):
+            GV[a, c] = G[e, a, 0] * V[0, c] + G[e, a, 1] * V[1, c] + G[e, a, 2] * V[2, c]
+    for r in range(12):
+        for q in range(12):
+            He[r, q] = 0.0
+    for k in range(9):
+        if lam[k] == 0.0:
+            continue
+        # g = G Q^T with Q = U D V^T:  g[a, i] = sum_c GV[a, c] M[c, i],  M = D^T U^T
+        for c in range(3):
+            for i in range(3):
+                M[c, i] = D[k, 0, c] * U[i, 0] + D[k, 1, c] * U[i, 1] + D[k, 2, c] * U[i, 2]
+        for a in range(4):
+            for i in range(3):
+                g[3 * a + i] = GV[a, 0] * M[0, i] + GV[a, 1] * M[1, i] + GV[a, 2] * M[2, i]
+        wk = vol[e] * lam[k]
+        for r in range(12):
+            wr = wk * g[r]
+            for q in range(r, 12):
+                He[r, q] += wr * g[q]
+
+
 @numba.njit(cache=True, parallel=True)
 def rotation_svd(F):
     """Batched rotation SVD.
@@ -294,29 +323,7 @@ def element_hessians(F, G, vol, mu, h1, h2, project):
         g = np.empty(12)
         He = np.empty((12, 12))
         for e in range(chunk * size, min(m, (chunk + 1) * size)):
-            _rotation_svd(F[e], U, s, V, A)
-            _diagonal_modes(s, mu, h1[e], h2[e], project, lam, D, A, B, w, Qe)
-            for a in range(4):
-                for c in range(3):
-                    GV[a, c] = G[e, a, 0] * V[0, c] + G[e, a, 1] * V[1, c] + G[e, a, 2] * V[2, c]
-            for r in range(12):
-                for q in range(12):
-                    He[r, q] = 0.0
-            for k in range(9):
-                if lam[k] == 0.0:
-                    continue
-                # g = G Q^T with Q = U D V^T:  g[a, i] = sum_c GV[a, c] M[c, i],  M = D^T U^T
-                for c in range(3):
-                    for i in range(3):
-                        M[c, i] = D[k, 0, c] * U[i, 0] + D[k, 1, c] * U[i, 1] + D[k, 2, c] * U[i, 2]
-                for a in range(4):
-                    for i in range(3):
-                        g[3 * a + i] = GV[a, 0] * M[0, i] + GV[a, 1] * M[1, i] + GV[a, 2] * M[2, i]
-                wk = vol[e] * lam[k]
-                for r in range(12):
-                    wr = wk * g[r]
-                    for q in range(r, 12):
-                        He[r, q] += wr * g[q]
+            _element_block(e, F, G, vol, mu, h1, h2, project, U, V, s, A, B, Qe, w, lam, D, GV, M, g, He)
             for r in range(12):
                 for q in range(r, 12):
                     H[e, r, q] = He[r, q]
@@ -347,28 +354,7 @@ def assemble_hessian(F, G, vol, mu, h1, h2, project, T, indptr, block_slot, nnz)
     g = np.empty(12)
     He = np.empty((12, 12))
     for e in range(F.shape[0]):
-        _rotation_svd(F[e], U, s, V, A)
-        _diagonal_modes(s, mu, h1[e], h2[e], project, lam, D, A, B, w, Qe)
-        for a in range(4):
-            for c in range(3):
-                GV[a, c] = G[e, a, 0] * V[0, c] + G[e, a, 1] * V[1, c] + G[e, a, 2] * V[2, c]
-        for r in range(12):
-            for q in range(12):
-                He[r, q] = 0.0
-        for k in range(9):
-            if lam[k] == 0.0:
-                continue
-            for c in range(3):
-                for i in range(3):
-                    M[c, i] = D[k, 0, c] * U[i, 0] + D[k, 1, c] * U[i, 1] + D[k, 2, c] * U[i, 2]
-            for a in range(4):
-                for i in range(3):
-                    g[3 * a + i] = GV[a, 0] * M[0, i] + GV[a, 1] * M[1, i] + GV[a, 2] * M[2, i]
-            wk = vol[e] * lam[k]
-            for r in range(12):
-                wr = wk * g[r]
-                for q in range(r, 12):
-                    He[r, q] += wr * g[q]
+        _element_block(e, F, G, vol, mu, h1, h2, project, U, V, s, A, B, Qe, w, lam, D, GV, M, g, He)
         for r in range(12):
             for q in range(r):
                 He[r, q] = He[q, r]
