@@ -34,6 +34,7 @@ from fem.dynamics import DynamicsSettings, backward_euler, lumped_mass, simulate
 from fem.materials import InvertibleNeoHookean
 from fem.newton import NewtonSettings
 from fem.potentials import Elastic
+from fem.problem import grid_bar
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -139,18 +140,7 @@ def stability_chart(path: Path) -> dict:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import scipy.linalg as sla
-    n = 3
-    g = np.array([[i, j, k] for k in range(2) for j in range(2) for i in range(n + 1)], float)
-    X = g * [0.1, 0.1, 0.1]
-    idx = {tuple(p.astype(int)): q for q, p in enumerate(g)}
-    T = []
-    for i in range(n):
-        c = [idx[(i + a, b, d)] for d in (0, 1) for b in (0, 1) for a in (0, 1)]
-        for tet in ([0, 1, 3, 7], [0, 3, 2, 7], [0, 2, 6, 7], [0, 6, 4, 7], [0, 4, 5, 7], [0, 5, 1, 7]):
-            T.append([c[q] for q in tet])
-    T = np.array(T)
-    v = np.linalg.det(X[T[:, 1:]] - X[T[:, :1]])
-    T[v < 0] = T[v < 0][:, [0, 2, 1, 3]]
+    X, T = grid_bar(3, 0.1)
     psi = Elastic(X, T, InvertibleNeoHookean.from_youngs(1e4, 0.3))
     m = lumped_mass(X, T, 1000.0)
     fixed = np.flatnonzero(X[:, 0] == 0)

@@ -138,3 +138,19 @@ def bending_bar(cells=(16, 4, 4), load=0.02, material=None) -> ReferenceProblem:
     pot = Sum([Elastic(X, mesh.T, material), Traction(X, end, (0.0, 0.0, -load))])
     return ReferenceProblem("bending_bar", mesh, pot, X.ravel().copy(),
                             _fixed_nodes(len(X), left), X.ravel().copy())
+
+
+def grid_bar(n: int = 3, h: float = 0.1):
+    """A (n x 1 x 1)-cell bar of 6n positively oriented tets: X (.., 3), T (6n, 4)."""
+    g = np.array([[i, j, k] for k in range(2) for j in range(2) for i in range(n + 1)], float)
+    X = g * h
+    idx = {tuple(p.astype(int)): q for q, p in enumerate(g)}
+    T = []
+    for i in range(n):
+        c = [idx[(i + a, b, d)] for d in (0, 1) for b in (0, 1) for a in (0, 1)]
+        for tet in ([0, 1, 3, 7], [0, 3, 2, 7], [0, 2, 6, 7], [0, 6, 4, 7], [0, 4, 5, 7], [0, 5, 1, 7]):
+            T.append([c[q] for q in tet])
+    T = np.array(T)
+    v = np.linalg.det(X[T[:, 1:]] - X[T[:, :1]])
+    T[v < 0] = T[v < 0][:, [0, 2, 1, 3]]
+    return X, T

@@ -30,6 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fem.problem import grid_bar
+
 REPORT_VERSION = "fleshforge-report/1"
 REPO = Path(__file__).resolve().parents[1]
 #: test-motion frames drawn coloured by error
@@ -88,22 +90,6 @@ class StabilityCase:
     numbers: dict
 
 
-def _grid_bar(n: int = 3, h: float = 0.1):
-    """A (n x 1 x 1)-cell bar of 6n positively oriented tets: X (.., 3), T (6n, 4)."""
-    g = np.array([[i, j, k] for k in range(2) for j in range(2) for i in range(n + 1)], float)
-    X = g * h
-    idx = {tuple(p.astype(int)): q for q, p in enumerate(g)}
-    T = []
-    for i in range(n):
-        c = [idx[(i + a, b, d)] for d in (0, 1) for b in (0, 1) for a in (0, 1)]
-        for tet in ([0, 1, 3, 7], [0, 3, 2, 7], [0, 2, 6, 7], [0, 6, 4, 7], [0, 4, 5, 7], [0, 5, 1, 7]):
-            T.append([c[q] for q in tet])
-    T = np.array(T)
-    v = np.linalg.det(X[T[:, 1:]] - X[T[:, :1]])
-    T[v < 0] = T[v < 0][:, [0, 2, 1, 3]]
-    return X, T
-
-
 def inverted_element_case() -> StabilityCase:
     """A tet whose free apex was pushed through its base (J < 0), three nodes held.
 
@@ -155,7 +141,7 @@ def explicit_step_case(omega_h: float = 2.5, steps: int = 150) -> StabilityCase:
     from fem.potentials import Elastic
     from springs.closed_form import simulate
     from springs.cubic import cubic_target
-    X, T = _grid_bar()
+    X, T = grid_bar()
     psi = Elastic(X, T, InvertibleNeoHookean.from_youngs(1e4, 0.3))
     m = lumped_mass(X, T, 1000.0)
     fixed = np.flatnonzero(X[:, 0] == 0)
@@ -201,7 +187,7 @@ def newton_line_search_case(twist_deg: float = 150.0) -> StabilityCase:
     from fem.materials import InvertibleNeoHookean
     from fem.newton import NewtonSettings, newton
     from fem.potentials import Elastic
-    X, T = _grid_bar()
+    X, T = grid_bar()
     psi = Elastic(X, T, InvertibleNeoHookean.from_youngs(1e4, 0.45))
     end = np.flatnonzero(np.isclose(X[:, 0], X[:, 0].max()))
     base = np.flatnonzero(X[:, 0] == 0)
