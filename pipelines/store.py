@@ -82,14 +82,15 @@ def _fsync_dir(d: Path) -> None:
         os.close(fd)
 
 
-def atomic_savez(path: Path, **arrays) -> Path:
-    """Write ``arrays`` to ``path`` (.npz) so that it appears whole or not at all."""
+def _atomic(path: Path, mode: str, write) -> Path:
+    """Write ``path`` through ``write(file)`` so that it appears whole or not at all:
+    a temporary file in the same directory, fsynced, then ``os.replace``d."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
+        with os.fdopen(fd, mode) as f:
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -100,21 +101,14 @@ def atomic_savez(path: Path, **arrays) -> Path:
     return path
 
 
+def atomic_savez(path: Path, **arrays) -> Path:
+    """Write ``arrays`` to ``path`` (.npz) so that it appears whole or not at all."""
+    return _atomic(path, "wb", lambda f: np.savez(f, **arrays))
+
+
 def atomic_write_text(path: Path, text: str) -> Path:
     """Write text atomically (temp file + fsync + rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return _atomic(path, "w", lambda f: f.write(text))
 
 
 class SampleStore:
