@@ -68,7 +68,7 @@ def main(argv=None) -> dict:
         it, warm, sid = f["stats/iterations"][()], f["stats/warm"][()], f["sample_id"][()]
     # pairing: re-solve cold some poses the run solved from a warm start (from the pose
     # just before them in their chunk); same pose, same solver, only the start differs
-    thetas = poses.training_poses(sc, model.skeleton)
+    thetas = poses.training_poses(sc, model.skeleton, accept=stages.pose_filter(sc, model))
     order = warm_start_order(thetas)
     size = stages.chunk_size(len(thetas), a.workers)
     pos = {int(p): k for k, p in enumerate(order)}

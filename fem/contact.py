@@ -558,15 +558,18 @@ class PenetrationPenalty:
         Target separation (use the barrier's d_hat so the barrier takes over smoothly).
     x_ref : (3n,) or (n, 3) float64
         Configuration that fixes the pairs.
+    ccd : cap steps by CCD for the vertices not inside at ``x_ref`` (``max_step``).
     """
 
-    def __init__(self, surface: ContactSurface, stiffness: float, depth: float, offset: float, x_ref):
+    def __init__(self, surface: ContactSurface, stiffness: float, depth: float, offset: float, x_ref,
+                 ccd: bool = True):
         for name, val in (("stiffness", stiffness), ("depth", depth)):
             if not (np.isfinite(val) and val > 0):
                 raise ValueError(f"penalty {name} must be finite and > 0, got {val}")
         if not (np.isfinite(offset) and 0 <= offset < depth):
             raise ValueError(f"penalty offset must be in [0, depth), got {offset} (depth {depth})")
         self.surface, self.k, self.depth, self.offset = surface, float(stiffness), float(depth), float(offset)
+        self.ccd = bool(ccd)
         c, phi, _ = surface.signed_distances(np.asarray(x_ref, dtype=np.float64).reshape(-1, 3), depth)
         self.nodes = c.nodes[phi < 0]                  # (q, 4) vertex, t0, t1, t2
         self._cache = _Cached()
@@ -587,7 +590,10 @@ class PenetrationPenalty:
         return self._cache.get(x, make)
 
     def max_step(self, x, dx) -> float:
-        """CCD for every vertex not already inside: the penalty phase never makes new intersections."""
+        """CCD for every vertex not already inside: the penalty phase never makes new intersections
+        (1.0 when built with ``ccd=False``)."""
+        if not self.ccd:
+            return 1.0
         return self.surface.max_step(np.asarray(x, float).reshape(-1, 3), np.asarray(dx, float).reshape(-1, 3),
                                      exclude=self.nodes[:, 0])
 
@@ -623,12 +629,18 @@ class ContactSettings:
     penalty_stiffness : k (N/m) of the interpenetration penalty.
     depth : how deep below the other part a vertex still counts as inside (m).
     max_rounds : penalty stiffening rounds (x4 each) before giving up.
+    penalty_ccd : cap the penalty phase's steps by CCD for the vertices not yet inside, so it
+        makes no new intersection. Off, a vertex pushed through a face is caught (and pushed
+        back) by the next round instead; on skinned armpit poses of the ``arm`` scene, where the
+        capped steps shrank to ~1e-4 for dozens of iterations, off solved a pose in 8.9 s where
+        on took 26 s, and failed fewer poses (see ``pipelines.samples.contact_settings``).
     """
     dhat: float
     stiffness: float
     penalty_stiffness: float
     depth: float
     max_rounds: int = 6
+    penalty_ccd: bool = True
 
     def __post_init__(self):
         for name in ("dhat", "stiffness", "penalty_stiffness", "depth"):
@@ -656,7 +668,8 @@ class SelfContact:
     def penalty_at(self, x, stiffness: float | None = None) -> PenetrationPenalty:
         """The penetration penalty with pairs frozen at x (3n,)."""
         s = self.settings
-        return PenetrationPenalty(self.surface, stiffness or s.penalty_stiffness, s.depth, s.dhat, x)
+        return PenetrationPenalty(self.surface, stiffness or s.penalty_stiffness, s.depth, s.dhat, x,
+                                  ccd=s.penalty_ccd)
 
     def penetrating(self, x) -> bool:
         """True when some vertex of a group is inside the other part."""

@@ -100,14 +100,36 @@ def random_poses(skel, n: int, joints=(), amplitude: float = 1.0, seed: int = 0)
     return rp(skel, n, joints=joints, amplitude=amplitude, seed=seed)
 
 
-def training_poses(scene, skel) -> np.ndarray:
+def training_poses(scene, skel, accept=None) -> np.ndarray:
     """(P, b, 3) quasistatic training poses: ``random`` seeded poses, then every frame of
-    the scene's ``poses.motions`` (clamped into the limits, root translation dropped)."""
+    the scene's ``poses.motions`` (clamped into the limits, root translation dropped).
+
+    accept : optional ``(m, b, 3) -> (m,) bool``; random draws it rejects are replaced by
+        the next draws of the same seed (the draw sequence is prefix-stable, so the kept
+        poses do not depend on how many were drawn). Raises ValueError when fewer than
+        one draw in 50 is accepted.
+    """
     p = scene.poses
     parts = [random_poses(skel, p.random, p.joints, p.amplitude, p.seed)]
+    if accept is not None and p.random:
+        parts[0] = _accepted(lambda m: random_poses(skel, m, p.joints, p.amplitude, p.seed), p.random, accept)
     for name in p.motions:
         parts.append(motion(name, skel, fps=scene.dynamics.fps, seconds=None, joints=p.joints).theta)
     return np.concatenate(parts, axis=0) if parts else np.zeros((0, skel.n_bones, 3))
+
+
+def _accepted(draw, n: int, accept, max_ratio: int = 50) -> np.ndarray:
+    """The first ``n`` accepted rows of ``draw(m)`` (a prefix-stable draw), growing m."""
+    m = n
+    while True:
+        pool = draw(m)
+        ok = np.flatnonzero(np.asarray(accept(pool), bool))
+        if len(ok) >= n:
+            return pool[ok[:n]]
+        if m >= max_ratio * n:
+            raise ValueError(f"only {len(ok)} of {m} random poses were accepted (need {n}): loosen "
+                             "[poses] max_skin_penetration or narrow [poses] joints / amplitude")
+        m = min(max_ratio * n, 2 * m if not len(ok) else int(np.ceil(1.2 * m * n / len(ok))))
 
 
 # --- keyframes -------------------------------------------------------------

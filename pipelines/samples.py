@@ -56,8 +56,10 @@ def contact_settings(scene, mesh, mean_edge: float):
     dhat = c.dhat or 0.01 * mean_edge
     # an element-scale force E h^2 at a quarter of d_hat (fem.contact.barrier_stiffness)
     kappa = c.stiffness or barrier_stiffness(E * mean_edge**2, dhat)
+    # no CCD in the penalty phase: on skinned armpit poses it held the steps near zero
+    # (fem.contact.ContactSettings.penalty_ccd)
     return ContactSettings(dhat=dhat, stiffness=kappa, penalty_stiffness=E * mean_edge,
-                           depth=3.0 * mean_edge)
+                           depth=3.0 * mean_edge, penalty_ccd=False)
 
 
 def _physics(model) -> ModelPhysics:
@@ -81,6 +83,22 @@ def _physics(model) -> ModelPhysics:
     _CACHE[key] = ModelPhysics(elastic, pins, contact, lumped_mass(mesh.X, mesh.T, scene.material.density),
                                h, fixed)
     return _CACHE[key]
+
+
+def skin_penetration(model, thetas: np.ndarray, batch: int = 256) -> np.ndarray:
+    """(P,) deepest interpenetration (m) of the contact parts in the skinned pose, per pose
+    (0 where they are apart or the model has no contact regions)."""
+    thetas = np.asarray(thetas, np.float64)
+    out = np.zeros(len(thetas))
+    ph = _physics(model)
+    if ph.contact is None:
+        return out
+    surf, depth = ph.contact.surface, ph.contact.settings.depth
+    for s in range(0, len(thetas), batch):      # a loop over poses; each pose is vectorised
+        for i, x in enumerate(model.skin(thetas[s:s + batch]), start=s):
+            _, d = surf.penetration(x, depth)
+            out[i] = d.max() if len(d) else 0.0
+    return out
 
 
 def _internal(ph: ModelPhysics, x_skin: np.ndarray, spring_nodes: np.ndarray, gravity: float = 0.0):

@@ -161,6 +161,16 @@ def chunk_size(n_missing: int, workers: int) -> int:
     return int(min(16, max(4, math.ceil(n_missing / max(1, 3 * max(workers, 1))))))
 
 
+def pose_filter(scene, model):
+    """The ``accept`` test of ``poses.training_poses`` for a scene: skinned interpenetration
+    at most ``[poses] max_skin_penetration`` (None when the scene sets none or has no contact)."""
+    limit = scene.poses.max_skin_penetration
+    if not limit or not len(getattr(model, "contact_faces", ())):
+        return None
+    from pipelines.samples import skin_penetration
+    return lambda th: skin_penetration(model, th) <= limit
+
+
 def dataset(scene, out: Path, workers: int = 2, scheduler: str | None = None, progress: bool = True,
             limit: int | None = None, *, physics: Physics | None = None,
             chunk: int | None = None) -> StageReport:
@@ -183,7 +193,7 @@ def dataset(scene, out: Path, workers: int = 2, scheduler: str | None = None, pr
     d = out / scene.name
     path = d / "quasistatic.h5"
     model = model_of(physics, scene, out)
-    thetas = poses.training_poses(scene, model.skeleton)
+    thetas = poses.training_poses(scene, model.skeleton, accept=pose_filter(scene, model))
     if limit is not None:
         thetas = thetas[: int(limit)]
     P = len(thetas)

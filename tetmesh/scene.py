@@ -143,16 +143,25 @@ class ContactSpec:
 @dataclass(frozen=True)
 class PoseSpec:
     """Quasistatic training poses: ``random`` poses sampled within joint limits
-    (seeded) over ``joints``, plus frames of the named ``motions``."""
+    (seeded) over ``joints``, plus frames of the named ``motions``.
+
+    ``max_skin_penetration`` (metres, 0 = keep all) rejects random poses whose
+    skinned surface puts one contact part deeper than this inside the other:
+    joint limits are per joint, so uniform sampling also draws arms driven
+    centimetres through the torso — poses no body takes and no contact solve
+    can separate. Rejected draws are replaced by later draws of the same seed."""
     random: int = 64
     seed: int = 0
     joints: tuple[str, ...] = ()
     amplitude: float = 1.0
     motions: tuple[str, ...] = ()
+    max_skin_penetration: float = 0.0
 
     def _validate(self):
         yield self.random >= 0, "random must be >= 0"
         yield 0.0 < self.amplitude <= 1.0, "amplitude must be in (0, 1] (fraction of the joint range)"
+        yield (math.isfinite(self.max_skin_penetration) and self.max_skin_penetration >= 0,
+               "max_skin_penetration must be a finite depth in metres >= 0 (0 = keep every pose)")
 
 
 @dataclass(frozen=True)

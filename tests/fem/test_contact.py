@@ -272,3 +272,5 @@ def test_penalty_phase_never_makes_a_new_intersection():
     assert pen.max_step(X.ravel(), dx.ravel()) == 1.0
     dx[12, 2] = -1.0                                   # an outside top vertex would cross the big cube's top
     assert pen.max_step(X.ravel(), dx.ravel()) < 0.5
+    free = PenetrationPenalty(S, 1e3, depth=0.3, offset=0.01, x_ref=X, ccd=False)
+    assert free.max_step(X.ravel(), dx.ravel()) == 1.0      # without CCD the next round catches it

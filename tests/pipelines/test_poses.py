@@ -96,6 +96,21 @@ def test_sweep_and_training_poses():
     assert poses.training_poses(sc, sk).shape == (5 + 20, 2, 3)
 
 
+def test_rejected_random_poses_are_replaced_by_later_draws_of_the_seed():
+    sk = fakes.skeleton()
+    from tetmesh.scene import parse
+    sc = parse({"name": "s", "poses": {"random": 6, "joints": ["lower"]}})
+    plain = poses.training_poses(sc, sk)
+    pool = poses.random_poses(sk, 60, ["lower"], 1.0, 0)
+    assert np.array_equal(pool[:6], plain)                       # the draws are prefix-stable
+    accept = lambda th: th[:, 1, 0] > 0.0                        # keep one sign of one angle
+    kept = poses.training_poses(sc, sk, accept=accept)
+    assert kept.shape == plain.shape and accept(kept).all()
+    assert np.array_equal(kept, pool[accept(pool)][:6])          # the first accepted draws, in order
+    with pytest.raises(ValueError, match="max_skin_penetration"):
+        poses.training_poses(sc, sk, accept=lambda th: np.zeros(len(th), bool))
+
+
 def test_unknown_motion_lists_available(rig):
     with pytest.raises(MotionError, match="jumping_jacks"):
         poses.motion("no_such_motion", rig, fps=30)

@@ -37,6 +37,7 @@ def test_unknown_table_is_named():
     ("pins", "mode", "glue", "mode must be"),
     ("character", "rig", "mixamo2", "rig must be"),
     ("poses", "random", 2.5, "must be an integer"),
+    ("poses", "max_skin_penetration", -0.01, "max_skin_penetration"),
 ])
 def test_bad_values_name_the_key(table, key, value, needle):
     with pytest.raises(SceneError, match=needle):
@@ -70,4 +71,4 @@ def test_digest_tracks_material_only_when_asked():
 
 def test_bones_named_collects_every_table():
     s = scene.load("arm")
-    assert {"upperarm_l", "spine_02", "lowerarm_l"} <= s.bones_named()
+    assert {"upperarm_l", "spine_02", "clavicle_l", "spine_03"} <= s.bones_named()
