@@ -28,6 +28,7 @@ import glob
 import os
 import site
 import sys
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -276,7 +277,12 @@ class StepSolver:
     """Linear solves of one Newton solve.
 
     'direct': factors (``factorisation``) of the first Hessian, then CG on later Hessians preconditioned
-    by those factors; refactor when CG needs more than ``lagged_max_iterations``.
+    by those factors, but only while that is cheaper than refactoring: CG gets at most as many
+    iterations as a refactorisation costs in preconditioned iterations (both timed in this
+    solve), capped by ``lagged_max_iterations``; past that it refactors, and every later step of
+    the solve refactors directly. PARDISO's numeric
+    refactorisation costs ~5 of its solves on the arm-scene Newton matrix, SuperLU's ~20, so
+    PARDISO refactors almost every step and SuperLU mostly iterates.
     'amg': AMG-preconditioned CG with a reused hierarchy (rebuilt when CG needs more than
     ``rebuild_factor`` x the iterations it took right after the last build).
 
@@ -296,6 +302,9 @@ class StepSolver:
         self._lu = None
         self._base_iterations = 0
         self.builds = 0
+        self._factor_s = None     # seconds of the last (re)factorisation
+        self._apply_s = None      # seconds of one preconditioned CG iteration (solve + matvec)
+        self._lagged_failed = False
 
     def solve(self, A: sp.csr_matrix, b: np.ndarray, B: np.ndarray | None, rtol: float) -> LinearSolution:
         """Solve A dx = b (A SPD (k, k), b (k,)) to relative residual ``rtol`` (exactly for a
@@ -316,18 +325,35 @@ class StepSolver:
         self._base_iterations = sol.iterations
         return sol
 
+    def lagged_budget(self) -> int:
+        """CG iterations with lagged factors that cost no more than a refactorisation + solve."""
+        if self._factor_s is None or not self._apply_s:
+            return self.lagged_max_iterations
+        return int(min(self.lagged_max_iterations, self._factor_s / self._apply_s))
+
     def _direct(self, A, b, rtol):
         lu = self._lu
-        if lu is not None and getattr(lu, "valid", True):
+        budget = self.lagged_budget()
+        if lu is not None and getattr(lu, "valid", True) and budget >= 1 and not self._lagged_failed:
             M = spla.LinearOperator(A.shape, matvec=lambda v: lu.solve(np.ascontiguousarray(v)), dtype=float)
-            sol = self._pcg(A, b, rtol, M, "direct", self.lagged_max_iterations)
+            sol = self._pcg(A, b, rtol, M, "direct", budget)
             if sol is not None:
                 return sol
+            # the Hessians drift further from the factors as Newton proceeds: once lagged CG
+            # runs over budget, refactor every later step of this solve instead of trying again
+            self._lagged_failed = True
         # PARDISO factors are refactored in place: the Hessians of one Newton solve share their
         # sparsity pattern, so the symbolic analysis of the first one is reused
+        t0 = time.perf_counter()
         self._lu = factorisation(A, reuse=self._lu)
+        t1 = time.perf_counter()
         self.builds += 1
-        return direct_solve(A, b, self._lu)
+        sol = direct_solve(A, b, self._lu)
+        t2 = time.perf_counter()
+        # a first factorisation includes the symbolic analysis (about half of it): count half
+        self._factor_s = (t1 - t0) * (0.5 if self.builds == 1 else 1.0)
+        self._apply_s = t2 - t1       # one solve + one residual matvec ~ one PCG iteration
+        return sol
 
     def _pcg(self, A, b, rtol, M=None, method="amg", maxiter=None):
         count = [0]

@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
 from fem.linear import LinearSolveError, amg_solve, direct_solve, method_for, rigid_modes
 from fem.newton import NewtonSettings, newton
@@ -37,19 +38,47 @@ def test_auto_choice_and_stats_name_the_solver():
 
 @pytest.mark.parametrize("method", ["amg", "direct"])
 def test_step_solver_reuses_the_hierarchy_and_stays_exact(method):
-    """AMG hierarchy / LU factors of an earlier Hessian precondition CG on later ones."""
+    """AMG hierarchy / LU factors of an earlier Hessian precondition CG on later ones; the
+    direct solver iterates only while that costs less than refactoring (timed budget)."""
     from fem.linear import StepSolver
     p = twisted_bar((10, 3, 3))
     free = ~p.fixed
     solver = StepSolver(method)
     rng = np.random.default_rng(1)
+    lagged = 0
     for k in range(4):   # a sequence of slowly changing Hessians, as along a Newton solve
         x = p.x0 + 0.002 * k * rng.standard_normal(p.x0.shape) * free
         H = p.potential.hessian(x)[free][:, free]
         b = rng.standard_normal(free.sum())
+        budget = solver.lagged_budget() if method == "direct" else None
+        builds = solver.builds
         sol = solver.solve(H, b, rigid_modes(x)[free], rtol=1e-9)
         assert sol.relative_residual < 1e-8 and sol.method == method
-    assert solver.builds < 4
+        if method == "direct" and solver.builds == builds:        # reused the factors
+            lagged += 1
+            assert 1 <= sol.iterations <= budget
+    if method == "amg":
+        assert solver.builds < 4
+    else:
+        assert solver.builds + lagged == 4 and solver.builds >= 1
+        assert 1 <= solver.lagged_budget() <= solver.lagged_max_iterations
+
+
+def test_direct_step_solver_refactors_when_lagged_cg_costs_more():
+    """Factors of a very different Hessian: lagged CG runs over its budget, so the solver
+    refactors and does not try lagged CG again in this solve."""
+    from fem.linear import StepSolver
+    p = twisted_bar((10, 3, 3))
+    free = ~p.fixed
+    solver = StepSolver("direct", lagged_max_iterations=2)
+    H0 = p.potential.hessian(p.x0)[free][:, free]
+    b = np.ones(free.sum())
+    solver.solve(H0, b, None, rtol=1e-10)
+    H1 = H0 + sp.diags(np.linspace(0.0, 50.0, H0.shape[0]) * H0.diagonal().mean())
+    sol = solver.solve(H1, b, None, rtol=1e-10)
+    assert solver.builds == 2 and sol.iterations == 0 and sol.relative_residual < 1e-10
+    solver.solve(H0, b, None, rtol=1e-10)               # no lagged attempt after the overrun
+    assert solver.builds == 3
 
 
 def test_pardiso_agrees_with_superlu():
