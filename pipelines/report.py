@@ -502,7 +502,17 @@ def scope(model, out: Path, sim_s_per_frame: float) -> dict:
         body_tets, how = int(round(body_volume / float(vol.mean()))), \
             "estimate: character surface volume / the region's mean tet volume"
     contacts = [[list(a), list(b)] for a, b in getattr(scene.contact, "pairs", ())]
-    return {"region_bones": list(getattr(scene.region, "bones", ()) or ()), "character": scene.character.source,
+    truncated = {}
+    dyn = Path(out) / scene.name / "dynamics.h5"
+    if dyn.exists():
+        from pipelines.store import h5_attr
+        truncated = json.loads(h5_attr(dyn, "truncated_motions") or "{}")
+    left_out = ([f"{n}: frames {t['frames']}-{t['of'] - 1} (did not converge: {t['reason'][:200]})"
+                 for n, t in truncated.items()]
+                + ([f"random poses whose skinning puts a contact part more than "
+                    f"{1000 * scene.poses.max_skin_penetration:g} mm inside the other (redrawn)"]
+                   if scene.poses.max_skin_penetration else []))
+    return {"sampled_joints": list(scene.poses.joints), "left_out": left_out, "region_bones": list(getattr(scene.region, "bones", ()) or ()), "character": scene.character.source,
             "tets": int(mesh.n_tets), "nodes": int(mesh.n_nodes), "surface_vertices": int(mesh.n_surface),
             "kinematic_nodes": int(np.sum(model.kinematic)), "region_volume_m3": float(vol.sum()),
             "mean_tet_volume_m3": float(vol.mean()), "body_volume_m3": body_volume,
@@ -732,6 +742,8 @@ runtime (QNN + springs) {r['runtime_ms_per_frame']:.3g} ms/frame vs {r['sim_s_pe
 <tr><td>tets / nodes / surface</td><td>{sc['tets']} / {sc['nodes']} / {sc['surface_vertices']}</td></tr>
 <tr><td>kinematic nodes</td><td>{sc['kinematic_nodes']}</td></tr>
 <tr><td>contact regions</td><td>{e(json.dumps(sc['contact_pairs'])) if sc['contact_pairs'] else 'none'}</td></tr>
+<tr><td>sampled joints</td><td>{e(', '.join(sc.get('sampled_joints', ())) or 'every joint')}</td></tr>
+<tr><td>left out</td><td>{'<br>'.join(e(x) for x in sc.get('left_out', ())) or 'nothing'}</td></tr>
 <tr><td>whole body at the same resolution</td><td>{sc['whole_body_tets']} tets ({e(sc['whole_body_tets_how'])}),
 × {sc['tet_ratio']:.3g} the region; simulated ≈ {sc['whole_body_sim_s_per_frame_estimate']:.3g} s/frame (linear in tets, estimate)</td></tr></table>
 <h2>Stage charts</h2>

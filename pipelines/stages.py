@@ -385,12 +385,24 @@ def dynamics(scene, out: Path, workers: int = 2, scheduler: str | None = None, p
     seg_failed = sum(store.has(k) == "failed" for k in keys)
     attrs = common_attrs(scene, model, DYNAMICS_SCHEMA, code, content)
     attrs.update(fps=float(dyn.fps), substeps=int(dyn.substeps), motions=json.dumps(list(motions)))
-    groups, incomplete = {"surface": _surface(model)}, []
+    groups, incomplete, truncated = {"surface": _surface(model)}, [], {}
     for name, (m, segs) in motions.items():
-        parts = [store.load(k) for _, k in segs]
-        if any(p is None for p in parts):
-            incomplete.append(name)
-            continue
+        parts = []
+        for _, k in segs:
+            p = store.load(k)
+            if p is None:
+                break
+            parts.append(p)
+        if len(parts) < len(segs):
+            s_bad, k_bad = segs[len(parts)]
+            bad = store.load(k_bad, failed=True) if store.has(k_bad) == "failed" else None
+            if bad is None or not parts:
+                incomplete.append(name)
+                continue
+            # a segment that did not converge ends the motion: publish the converged frames
+            # before it (ground truth), never the failed ones, and say so
+            truncated[name] = {"frames": int(s_bad.start), "of": int(len(m.theta)),
+                               "reason": str(bad["stats"].get("message", "a frame did not converge"))}
         cat = {k: np.concatenate([p[k] for p in parts]) for k in
                ("theta", "root_translation", "x_D", "x_skin", "iterations", "residual", "frame_seconds",
                 "converged")}
@@ -404,6 +416,8 @@ def dynamics(scene, out: Path, workers: int = 2, scheduler: str | None = None, p
     if incomplete:
         attrs["scene_hash"] = "incomplete:" + content
         attrs["incomplete_motions"] = json.dumps(incomplete)
+    if truncated:
+        attrs["truncated_motions"] = json.dumps(truncated)
     write_h5(path, attrs, groups)
     if not failures and not incomplete:
         atomic_write_text(manifest, json.dumps({"inputs": inputs, "mesh_key": model.key, "code": code},
@@ -413,6 +427,8 @@ def dynamics(scene, out: Path, workers: int = 2, scheduler: str | None = None, p
            + (f", {len(store.corrupted)} corrupted segment file(s) recomputed" if store.corrupted else "")
            + (f", {len(failures)} task(s) failed after retries: {failures[0].error}" if failures else "")
            + (f"; incomplete: {', '.join(incomplete)} (rerun to resume)" if incomplete else "")
+           + "".join(f"; {n}: published frames 0-{t['frames'] - 1} of {t['of']} (the segment from frame "
+                     f"{t['frames']} did not converge: {t['reason'][:160]})" for n, t in truncated.items())
            + _changes_note(changed if computed else []) + f" -> {path}")
     return StageReport(computed, reused, seg_failed, time.perf_counter() - t0, path, msg,
                        corrupted=len(store.corrupted), changes=tuple(changed), task_failures=tuple(failures))

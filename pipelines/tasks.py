@@ -206,14 +206,19 @@ def simulate(task: Segment, previous: dict | None) -> dict:
 
     ``previous`` is the result of the segment before (None for the first); its
     ``state`` (positions, velocities) starts this one. A stored segment is
-    reused without touching the solver.
+    reused without touching the solver; a segment recorded as failed is not
+    retried (status "failed-reused"), and the segments after a failed one are
+    skipped.
     """
     store = SampleStore(Path(task.root))
     s = store.load(task.key)
     if s is not None:
         return {"key": task.key, "status": "reused", "state": {"x": s["state_x"], "v": s["state_v"]}}
-    if previous is not None and previous.get("status") == "failed":
+    if previous is not None and previous.get("state") is None:
         return {"key": task.key, "status": "skipped", "state": None}
+    if store.has(task.key) == "failed":
+        # deterministic physics: the same inputs fail the same way (a change of them is a new key)
+        return {"key": task.key, "status": "failed-reused", "state": None}
     model = model_of(task.physics, task.scene, task.out)
     sim = resolve(task.physics.simulate)
     state = None if previous is None else previous["state"]
@@ -232,8 +237,9 @@ def simulate(task: Segment, previous: dict | None) -> dict:
               "frame_seconds": np.asarray(stats.get("seconds", np.zeros(len(X))), np.float64),
               "converged": conv, "state_x": new_state["x"], "state_v": new_state["v"]}
     if not ok:
+        why = "; ".join(str(m) for m in stats.get("message", [])) or "a frame did not converge"
         store.save(task.key, {k: arrays[k] for k in ("theta", "iterations", "residual", "converged")},
-                   dict(meta, converged=False), failed=True)
+                   dict(meta, converged=False, message=why), failed=True)
         return {"key": task.key, "status": "failed", "state": None}
     store.save(task.key, arrays, dict(meta, converged=True))
     return {"key": task.key, "status": "computed", "state": new_state,

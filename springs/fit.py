@@ -275,10 +275,14 @@ def grid_guess(problem: FitProblem, ks_grid=None, kd_grid=None) -> SpringParams:
 
 
 def _solve2x2(H: np.ndarray, g: np.ndarray) -> np.ndarray:
-    """δ = −H⁻¹ g for (n, 2, 2) symmetric positive definite H, (n, 2) g."""
+    """δ = −H⁻¹ g for (n, 2, 2) symmetric positive semi-definite H, (n, 2) g (0 where H is singular)."""
     a, b, d = H[:, 0, 0], H[:, 0, 1], H[:, 1, 1]
     det = a * d - b * b
-    return -np.stack([d * g[:, 0] - b * g[:, 1], a * g[:, 1] - b * g[:, 0]], 1) / det[:, None]
+    num = np.stack([d * g[:, 0] - b * g[:, 1], a * g[:, 1] - b * g[:, 0]], 1)
+    # a vertex whose loss does not depend on (ks, kd) (zero sensitivities, e.g. one that never
+    # moves relative to its target) has a singular H: it takes no step
+    ok = det > 1e-300
+    return -np.divide(num, det[:, None], out=np.zeros_like(num), where=ok[:, None])
 
 
 def fit_lm(x_net, x_D, dt, init: SpringParams | None = None,

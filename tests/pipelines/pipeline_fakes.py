@@ -9,7 +9,8 @@ change results, and everything runs in milliseconds.
 Behaviour switches live in ``OUT/fake.json`` (read by every worker):
 ``sleep`` seconds per solve, ``fail_above`` (poses with θ[1, 2] above it do not
 converge), ``crash_dir`` (kill the worker process the first time each sample is
-solved), ``raise_dir`` (raise the first time).
+solved), ``raise_dir`` (raise the first time), ``dyn_fail_above`` (dynamics frames with
+θ[1, 2] above it do not converge).
 """
 from __future__ import annotations
 
@@ -171,8 +172,15 @@ def simulate(m: FakeModel, thetas, fps, state=None, root_translation=None):
         x[m.kinematic] = xs[f][m.kinematic]
         X[f] = x
     n = len(xs)
-    return X, {"iterations": [1] * n, "residual": [0.0] * n, "seconds": [0.0] * n,
-               "converged": [True] * n}, {"x": x, "v": v}
+    conv = [True] * n
+    bad = m.config.get("dyn_fail_above")
+    stats = {"iterations": [1] * n, "residual": [0.0] * n, "seconds": [0.0] * n, "converged": conv}
+    if bad is not None and (np.asarray(thetas)[:, 1, 2] > bad).any():
+        f = int(np.argmax(np.asarray(thetas)[:, 1, 2] > bad))
+        X[f:] = np.nan
+        stats["converged"] = [i < f for i in range(n)]
+        stats["message"] = [f"frame {f}: fake: no convergence"]
+    return X, stats, {"x": x, "v": v}
 
 
 def crash_once(marker: str) -> int:

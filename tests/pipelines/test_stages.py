@@ -150,6 +150,28 @@ def test_dask_run_equals_serial_run(tmp_path, client):
     np.testing.assert_array_equal(fa["x_qs_volume"][()], fb["x_qs_volume"][()])
 
 
+def test_a_segment_that_fails_ends_its_motion_and_the_converged_frames_are_published(tmp_path):
+    sc = scene()
+    th = stages.poses.motion("sweep", fakes.skeleton(), fps=30.0, seconds=2.0, joints=sc.poses.joints).theta
+    thr = float(th[:, 1, 2].max()) * 0.9
+    first = int(np.argmax(th[:, 1, 2] > thr))
+    assert first >= 10                                        # not in the first segment
+    (tmp_path / "fake.json").write_text(json.dumps({"dyn_fail_above": thr}))
+    run = lambda: stages.dynamics(sc, tmp_path, workers=0, physics=fakes.PHYSICS, progress=False,
+                                  segment_frames=10)
+    r = run()
+    ok = 10 * (first // 10)                                   # frames of the segments before it
+    assert r.failed == 1 and f"published frames 0-{ok - 1} of 60" in r.message
+    assert "fake: no convergence" in r.message                # the reason is kept and said
+    with h5py.File(r.path, "r") as f:
+        assert f["sweep/x_D"].shape == (ok, 42, 3) and f["sweep/stats/converged"][()].all()
+        assert json.loads(f.attrs["truncated_motions"])["sweep"]["frames"] == ok
+        assert not str(f.attrs["scene_hash"]).startswith("incomplete")
+    assert not [p for p in stages.validate(sc, tmp_path).problems if "dynamics" in p]
+    r2 = run()                                                # not retried, nothing recomputed
+    assert r2.computed == 0 and "nothing to do" in r2.message
+
+
 def test_dynamics_segments_resume_and_reuse(tmp_path, client):
     sc = scene()
     r = stages.dynamics(sc, tmp_path, workers=0, physics=fakes.PHYSICS, progress=False, segment_frames=10)

@@ -145,3 +145,15 @@ def test_bad_inputs(tmp_path):
     np.savez(tmp_path / "x.npz", ks=np.ones(2))
     with pytest.raises(ValueError, match="lacks"):
         SpringParams.load(tmp_path / "x.npz")
+
+
+def test_lm_step_is_zero_where_the_2x2_system_is_singular():
+    import warnings
+    from springs.fit import _solve2x2
+    H = np.array([[[2.0, 0.5], [0.5, 1.0]], [[0.0, 0.0], [0.0, 0.0]], [[1.0, 1.0], [1.0, 1.0]]])
+    g = np.array([[1.0, -2.0], [3.0, 4.0], [1.0, 1.0]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")                      # no divide-by-zero warning either
+        d = _solve2x2(H, g)
+    np.testing.assert_allclose(d[0], -np.linalg.solve(H[0], g[0]), rtol=1e-14)
+    assert np.array_equal(d[1:], np.zeros((2, 2)))
