@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 #: bumped when what the stages compute changes (invalidates every cache)
-LEARN_VERSION = "fleshforge-learn/2"   # 2: springs start moving with the skin
+LEARN_VERSION = "fleshforge-learn/1"
 
 
 @dataclass(frozen=True)
@@ -278,9 +278,8 @@ def fit_springs(scene, out: Path, motion: str | None = None, model=None,
     q = QNN.load(qnn_dir(scene.name, out) / "qnn.pt")
     x_net = qnn_positions(q, model, m)
     dt = 1.0 / m.fps
-    from pipelines.samples import start_velocity
     r = robust_fit(x_net, m.x_D, dt, drop=settings.drop, settings=LMSettings(max_iter=settings.max_iter),
-                   x0=m.x_D[0], v0=start_velocity(m.x_skin, m.fps))   # as the simulation starts
+                   x0=m.x_D[0], v0=np.zeros_like(m.x_D[0]))
     p = r.refit.params
     tmp = path.with_name(path.stem + ".tmp.npz")
     np.savez(tmp, ks=p.ks, kd=p.kd, key=np.array(key), motion=np.array(name))

@@ -309,16 +309,14 @@ class MotionErrors:
 
 
 def motion_errors(model, qnn, params, motion) -> MotionErrors:
-    """Skinning / QNN / QNN + springs against ``motion.x_D`` (springs start where and as the
-    simulation does: x_D[0], moving with the skin)."""
+    """Skinning / QNN / QNN + springs against ``motion.x_D`` (springs from rest: x_D[0], v = 0)."""
     from pipelines.learn import qnn_positions
     from springs.closed_form import simulate
     from springs.cubic import cubic_target
     x_net = qnn_positions(qnn, model, motion)
     dt = 1.0 / motion.fps
-    from pipelines.samples import start_velocity
     x_spr = simulate(params.ks, params.kd, cubic_target(x_net, dt), motion.x_D[0],
-                     start_velocity(motion.x_skin, motion.fps)).x
+                     np.zeros_like(motion.x_D[0])).x
     x = {"skinning": motion.x_skin, "qnn": x_net, "springs": x_spr}
     pv = {k: 1000.0 * np.linalg.norm(v - motion.x_D, axis=-1) for k, v in x.items()}
     sims = motion.seconds[motion.seconds > 0]

@@ -183,8 +183,7 @@ def simulate_segment(model, thetas: np.ndarray, fps: float, state: dict | None =
     thetas : (F, b, 3) float64 poses of the segment's frames.
     fps : frame rate; ``scene.dynamics.substeps`` steps per frame.
     state : {"x": (N, 3), "v": (N, 3)} at the frame before the segment, or None
-        to start at the quasistatic equilibrium of frame 0 moving with the skin
-        (``start_velocity``).
+        to start at the quasistatic equilibrium of frame 0, at rest.
     root_translation : (F, 3) float64 world translation per frame, or None.
 
     Returns
@@ -218,9 +217,7 @@ def simulate_segment(model, thetas: np.ndarray, fps: float, state: dict | None =
         t0 = time.perf_counter()
         x, s0 = solve_pose(model, thetas[0])
         x = x + tr[0]
-        # clips start mid-motion: the flesh starts moving with the skin (the body has been
-        # moving like this), not at rest under moving bones (a start-up shock of centimetres)
-        v = start_velocity(XS, fps)
+        v = np.zeros_like(x)
         X[0] = x
         record(s0["iterations"], time.perf_counter() - t0, s0["converged"])
         st["residual"][-1] = s0["residual"]
@@ -246,13 +243,6 @@ def simulate_segment(model, thetas: np.ndarray, fps: float, state: dict | None =
         record(int(sum(s.newton_iterations for s in fs)), time.perf_counter() - t0, True,
                int(sum(s.substeps for s in fs)), int(fs[-1].contact_pairs), float(fs[-1].max_penetration))
     return X, _pad(st, F), {"x": x, "v": v}
-
-
-def start_velocity(XS: np.ndarray, fps: float) -> np.ndarray:
-    """(N, 3) velocity of the skinned positions XS (F, N, 3) at frame 0 (forward difference;
-    zero for a single frame): the initial velocity of the simulation and of the springs."""
-    XS = np.asarray(XS, np.float64)
-    return (XS[1] - XS[0]) * float(fps) if len(XS) > 1 else np.zeros_like(XS[0])
 
 
 def _pad(st: dict, F: int) -> dict:

@@ -46,20 +46,3 @@ def test_quasistatic_and_dynamic_ground_truth_sag_under_the_same_gravity(tmp_pat
     X, dst, _ = samples.simulate_segment(model, np.repeat(rest[None], 6, axis=0), fps=30.0)
     drift = np.abs(X - x[None]).max()
     assert drift < 0.02 * np.abs(sag).max(), (drift, np.abs(sag).max())
-
-
-def test_a_clip_that_starts_in_motion_starts_the_flesh_moving_with_the_skin(tmp_path):
-    """A rigid glide of the whole character at 0.6 m/s from frame 0: started with the skin's
-    velocity the flesh glides along (no start-up shock); started at rest it would lag."""
-    from tetmesh.build import scene_model
-    model = scene_model("blob", tmp_path, verbose=False)
-    rest = np.zeros((6, len(model.skeleton.names), 3))
-    tr = np.outer(np.arange(6) / 30.0, [0.6, 0.0, 0.0])
-    XS = model.skin(rest) + tr[:, None]
-    v0 = samples.start_velocity(XS, 30.0)
-    np.testing.assert_allclose(v0, np.tile([0.6, 0.0, 0.0], (len(v0), 1)), atol=1e-12)
-    x, _ = samples.solve_pose(model, rest[0])
-    X, st, _ = samples.simulate_segment(model, rest, fps=30.0, root_translation=tr)
-    assert all(st["converged"])
-    lag = np.abs(X - (x[None] + tr[:, None])).max()
-    assert lag < 0.05 * 0.6 / 30.0, lag             # under 5 % of one frame's travel
