@@ -1,6 +1,6 @@
 """Quasistatic dataset generation throughput and the value of warm starts.
 
-    python3 bench/dataset.py [--scene bar] [--poses 16] [--workers 2] [--cold 6] [--frames 4] [--json]
+    python3 bench/dataset.py [--scene arm] [--poses 24] [--workers 2] [--cold 8] [--frames 4] [--json]
 
 1. Runs ``pipelines.stages.dataset`` on ``--poses`` seeded random poses of the
    scene (its own joints and limits) with ``--workers`` local Dask workers, in
@@ -46,11 +46,11 @@ def _scene(name: str, n: int):
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    # arm is the target scene; its contact solves do not converge yet (see the report), so bar
-    ap.add_argument("--scene", default="bar")
-    ap.add_argument("--poses", type=int, default=16)
+    # arm: ~2 s a pose with contact, so 24 poses + the pairings take ~2 min on 2 cores
+    ap.add_argument("--scene", default="arm")
+    ap.add_argument("--poses", type=int, default=24)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--cold", type=int, default=6, help="warm-started poses re-solved cold for the pairing")
+    ap.add_argument("--cold", type=int, default=8, help="warm-started poses re-solved cold for the pairing")
     ap.add_argument("--frames", type=int, default=4, help="jumping_jacks frames for the motion pairing (0: skip)")
     ap.add_argument("--out", type=Path, default=Path("out/bench_dataset"))
     ap.add_argument("--json", action="store_true")
