@@ -29,7 +29,7 @@ import numpy as np
 
 from pipelines import cache, cluster, poses
 from pipelines.store import (DYNAMICS_SCHEMA, QUASISTATIC_SCHEMA, SampleStore, StoreError,
-                             atomic_write_text, common_attrs, h5_attr, open_h5, write_h5)
+                             atomic_savez, atomic_write_text, common_attrs, h5_attr, open_h5, write_h5)
 from pipelines.tasks import (Physics, PoseChunk, Segment, default_physics, model_of, simulate,
                              solve_chunk, warm_start_order)
 
@@ -171,6 +171,32 @@ def pose_filter(scene, model):
     return lambda th: skin_penetration(model, th) <= limit
 
 
+def training_thetas(scene, model, d: Path) -> np.ndarray:
+    """(P, b, 3) the scene's training poses (``poses.training_poses`` with ``pose_filter``).
+
+    With a pose filter the accepted draws are kept in ``d/poses.npz`` under a key of what
+    decides them (the poses and contact tables, the mesh, the filter's code), so a re-run
+    does not skin and test the draws again (~14 s for the arm's 200 poses)."""
+    accept = pose_filter(scene, model)
+    if accept is None:
+        return poses.training_poses(scene, model.skeleton)
+    sampler = hashlib.sha256(cache._code_text(Path(poses.__file__).read_text()).encode()).hexdigest()[:16]
+    key = cache.sample_key(cache.inputs_digest({"poses": scene.digest("poses", "contact")}), model.key,
+                           np.zeros(0), cache.code_version("quasistatic"), f"training_thetas|{sampler}")
+    path = Path(d) / "poses.npz"
+    if path.exists():
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if str(z["key"]) == key:
+                    return z["theta"]
+        except (OSError, ValueError, KeyError, EOFError):
+            pass                                  # unreadable: recompute and overwrite
+    thetas = poses.training_poses(scene, model.skeleton, accept=accept)
+    Path(d).mkdir(parents=True, exist_ok=True)
+    atomic_savez(path, theta=thetas, key=np.array(key))
+    return thetas
+
+
 def dataset(scene, out: Path, workers: int = 2, scheduler: str | None = None, progress: bool = True,
             limit: int | None = None, *, physics: Physics | None = None,
             chunk: int | None = None) -> StageReport:
@@ -193,7 +219,7 @@ def dataset(scene, out: Path, workers: int = 2, scheduler: str | None = None, pr
     d = out / scene.name
     path = d / "quasistatic.h5"
     model = model_of(physics, scene, out)
-    thetas = poses.training_poses(scene, model.skeleton, accept=pose_filter(scene, model))
+    thetas = training_thetas(scene, model, d)
     if limit is not None:
         thetas = thetas[: int(limit)]
     P = len(thetas)

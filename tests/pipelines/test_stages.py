@@ -193,3 +193,25 @@ def test_dynamics_segments_resume_and_reuse(tmp_path, client):
         np.testing.assert_allclose(f["sweep/x_D"][()], full, atol=1e-6)
     assert stages.dynamics(sc, tmp_path, workers=0, physics=fakes.PHYSICS, progress=False,
                            segment_frames=10).computed == 0
+
+
+def test_filtered_training_poses_are_kept_and_redrawn_only_when_their_inputs_change(tmp_path, monkeypatch):
+    import dataclasses
+    sc = scene()
+    sc = dataclasses.replace(sc, poses=dataclasses.replace(sc.poses, random=6, max_skin_penetration=0.01))
+    model = fakes.model(sc, tmp_path)
+    calls = []
+
+    def accept(th):
+        calls.append(len(th))
+        return th[:, 1, 2] > 0.0
+    monkeypatch.setattr(stages, "pose_filter", lambda scene, model: accept)
+    a = stages.training_thetas(sc, model, tmp_path)
+    assert len(calls) >= 1 and (a[:, 1, 2] > 0).all() and a.shape == (6, 2, 3)
+    n = len(calls)
+    assert np.array_equal(stages.training_thetas(sc, model, tmp_path), a) and len(calls) == n   # kept
+    sc2 = dataclasses.replace(sc, poses=dataclasses.replace(sc.poses, seed=5))
+    b = stages.training_thetas(sc2, model, tmp_path)                 # another seed: redrawn
+    assert len(calls) > n and not np.array_equal(a, b)
+    (tmp_path / "poses.npz").write_bytes(b"not an npz")               # unreadable: redrawn, no error
+    assert np.array_equal(stages.training_thetas(sc2, model, tmp_path), b)
