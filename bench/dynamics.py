@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import numpy as np
 
 from fem.contact import ContactSettings, ContactSurface, SelfContact, barrier_stiffness
-from fem.dynamics import DynamicsSettings, backward_euler, lumped_mass, simulate, symplectic_euler
+from fem.dynamics import DynamicsSettings, backward_euler, highest_frequency, lumped_mass, simulate, symplectic_euler
 from fem.materials import InvertibleNeoHookean
 from fem.newton import NewtonSettings
 from fem.potentials import Elastic
@@ -139,15 +139,11 @@ def stability_chart(path: Path) -> dict:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import scipy.linalg as sla
     X, T = grid_bar(3, 0.1)
     psi = Elastic(X, T, InvertibleNeoHookean.from_youngs(1e4, 0.3))
     m = lumped_mass(X, T, 1000.0)
     fixed = np.flatnonzero(X[:, 0] == 0)
-    free = np.setdiff1d(np.arange(len(X)), fixed)
-    dof = (3 * free[:, None] + np.arange(3)).ravel()
-    K = psi.hessian(X.ravel()).toarray()[np.ix_(dof, dof)]
-    w = float(np.sqrt(sla.eigh(K, np.diag(np.repeat(m[free], 3)), eigvals_only=True).max()))
+    w = highest_frequency(psi, m, X, fixed)
     v0 = np.zeros_like(X)
     v0[X[:, 0] > 0.25, 2] = 0.01
     steps = 150

@@ -55,6 +55,22 @@ def lumped_mass(X: np.ndarray, T: np.ndarray, density: float) -> np.ndarray:
     return lumped_masses(X, T, density)
 
 
+def highest_frequency(potential, mass: np.ndarray, x: np.ndarray, fixed_nodes=()) -> float:
+    """omega_max (rad/s): the largest natural frequency of ``potential`` linearised at x, with
+    the ``fixed_nodes`` held and lumped ``mass`` (n,) — the step limit of explicit integrators
+    is omega_max h = 2. Dense generalised eigenproblem: small meshes only (a few thousand dofs).
+
+    x : (n, 3) or (3n,) float64; fixed_nodes : node ids held fixed.
+    """
+    import scipy.linalg as sla
+    x = np.asarray(x, np.float64).reshape(-1, 3)
+    free = np.setdiff1d(np.arange(len(x)), np.asarray(fixed_nodes, np.int64))
+    dof = (3 * free[:, None] + np.arange(3)).ravel()
+    K = potential.hessian(x.ravel()).toarray()[np.ix_(dof, dof)]
+    M = np.diag(np.repeat(np.asarray(mass, np.float64)[free], 3))
+    return float(np.sqrt(sla.eigh(K, M, eigvals_only=True).max()))
+
+
 class Inertia:
     """Inertial term of backward Euler, ``1/(2 h^2) sum_i m_i |x_i - x~_i|^2``.
 

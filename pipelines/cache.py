@@ -57,6 +57,11 @@ def code_version(stage: str, root: Path = ROOT) -> str:
     return h.hexdigest()[:16]
 
 
+def source_digest(path: Path) -> str:
+    """Hash of one module's code (its AST, as ``code_version`` reads it)."""
+    return hashlib.sha256(_code_text(Path(path).read_text()).encode()).hexdigest()[:16]
+
+
 def _code_text(source: str) -> str:
     """The code of a module without comments, docstrings or layout (its AST), so that
     editing documentation does not invalidate a dataset; unparsable text is kept as is."""

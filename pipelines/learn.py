@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pipelines.store import atomic_savez, atomic_write_text
+
 #: bumped when what the stages compute changes (invalidates every cache)
 LEARN_VERSION = "fleshforge-learn/1"
 
@@ -82,9 +84,7 @@ def _read_json(p: Path) -> dict | None:
 
 
 def _write_json(p: Path, d: dict) -> None:
-    tmp = p.with_suffix(p.suffix + ".tmp")
-    tmp.write_text(json.dumps(d, indent=1, sort_keys=True, default=float))
-    tmp.replace(p)
+    atomic_write_text(p, json.dumps(d, indent=1, sort_keys=True, default=float))
 
 
 def _scene_hash(path: Path) -> str:
@@ -281,9 +281,7 @@ def fit_springs(scene, out: Path, motion: str | None = None, model=None,
     r = robust_fit(x_net, m.x_D, dt, drop=settings.drop, settings=LMSettings(max_iter=settings.max_iter),
                    x0=m.x_D[0], v0=np.zeros_like(m.x_D[0]))
     p = r.refit.params
-    tmp = path.with_name(path.stem + ".tmp.npz")
-    np.savez(tmp, ks=p.ks, kd=p.kd, key=np.array(key), motion=np.array(name))
-    tmp.replace(path)
+    atomic_savez(path, ks=p.ks, kd=p.kd, key=np.array(key), motion=np.array(name))
     info = {"key": key, "motion": name, "n": int(len(p.ks)), "frames": int(len(m.t)), "dt": dt,
             "loss_first": float(r.first.loss), "loss_refit": float(r.refit.loss),
             "iterations": int(r.first.iterations + r.refit.iterations), "converged": bool(r.refit.converged),

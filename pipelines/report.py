@@ -134,8 +134,7 @@ def explicit_step_case(omega_h: float = 2.5, steps: int = 150) -> StabilityCase:
     (the ground truth) at the same step and the closed-form spring update
     (exact for any Δt, paper Eq. 7-13) stay bounded.
     """
-    import scipy.linalg as sla
-    from fem.dynamics import backward_euler, lumped_mass, symplectic_euler
+    from fem.dynamics import backward_euler, highest_frequency, lumped_mass, symplectic_euler
     from fem.materials import InvertibleNeoHookean
     from fem.newton import NewtonSettings
     from fem.potentials import Elastic
@@ -145,10 +144,7 @@ def explicit_step_case(omega_h: float = 2.5, steps: int = 150) -> StabilityCase:
     psi = Elastic(X, T, InvertibleNeoHookean.from_youngs(1e4, 0.3))
     m = lumped_mass(X, T, 1000.0)
     fixed = np.flatnonzero(X[:, 0] == 0)
-    free = np.setdiff1d(np.arange(len(X)), fixed)
-    dof = (3 * free[:, None] + np.arange(3)).ravel()
-    K = psi.hessian(X.ravel()).toarray()[np.ix_(dof, dof)]
-    w = float(np.sqrt(sla.eigh(K, np.diag(np.repeat(m[free], 3)), eigvals_only=True).max()))
+    w = highest_frequency(psi, m, X, fixed)
     h = omega_h / w
     v0 = np.zeros_like(X)
     v0[X[:, 0] > 0.25, 2] = 0.01

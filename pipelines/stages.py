@@ -22,7 +22,7 @@ import hashlib
 import json
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -180,9 +180,9 @@ def training_thetas(scene, model, d: Path) -> np.ndarray:
     accept = pose_filter(scene, model)
     if accept is None:
         return poses.training_poses(scene, model.skeleton)
-    sampler = hashlib.sha256(cache._code_text(Path(poses.__file__).read_text()).encode()).hexdigest()[:16]
     key = cache.sample_key(cache.inputs_digest({"poses": scene.digest("poses", "contact")}), model.key,
-                           np.zeros(0), cache.code_version("quasistatic"), f"training_thetas|{sampler}")
+                           np.zeros(0), cache.code_version("quasistatic"),
+                           f"training_thetas|{cache.source_digest(Path(poses.__file__))}")
     path = Path(d) / "poses.npz"
     if path.exists():
         try:
@@ -258,7 +258,6 @@ def dataset(scene, out: Path, workers: int = 2, scheduler: str | None = None, pr
                 res, failures = cluster.run(c, solve_chunk, tasks, retries=2, progress=progress, desc=desc)
         summaries = [s for r in res if r for s in r]
     computed = sum(s["status"] == "computed" for s in summaries)
-    n_failed_now = sum(s["status"] == "failed" for s in summaries)
     rep = _assemble_quasistatic(scene, model, store, keys, thetas, content, code, path)
     if not failures:
         atomic_write_text(manifest, json.dumps({"inputs": inputs, "mesh_key": model.key, "code": code},

@@ -57,11 +57,12 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
 import zipfile
 from pathlib import Path
 
 import numpy as np
+
+from tetmesh.io import atomic_savez, atomic_write_text  # noqa: F401 (the store's writers)
 
 QUASISTATIC_SCHEMA = "fleshforge.quasistatic/1"
 DYNAMICS_SCHEMA = "fleshforge.dynamics/1"
@@ -69,46 +70,6 @@ DYNAMICS_SCHEMA = "fleshforge.dynamics/1"
 
 class StoreError(ValueError):
     """A stored file that cannot be used; the message says how to recover."""
-
-
-def _fsync_dir(d: Path) -> None:
-    try:
-        fd = os.open(d, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _atomic(path: Path, mode: str, write) -> Path:
-    """Write ``path`` through ``write(file)`` so that it appears whole or not at all:
-    a temporary file in the same directory, fsynced, then ``os.replace``d."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, mode) as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    _fsync_dir(path.parent)
-    return path
-
-
-def atomic_savez(path: Path, **arrays) -> Path:
-    """Write ``arrays`` to ``path`` (.npz) so that it appears whole or not at all."""
-    return _atomic(path, "wb", lambda f: np.savez(f, **arrays))
-
-
-def atomic_write_text(path: Path, text: str) -> Path:
-    """Write text atomically (temp file + fsync + rename)."""
-    return _atomic(path, "w", lambda f: f.write(text))
 
 
 class SampleStore:

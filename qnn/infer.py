@@ -126,10 +126,8 @@ class QNN:
             "skin": None if self.skin is None else {k: torch.as_tensor(v) for k, v in self.skin.to_arrays().items()},
             "metrics": self.metrics,
         }
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        torch.save(blob, tmp)
-        tmp.replace(path)
-        return path
+        from tetmesh.io import atomic_write
+        return atomic_write(path, "wb", lambda f: torch.save(blob, f))
 
     @classmethod
     def load(cls, path) -> "QNN":

@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from tetmesh.io import atomic_savez, atomic_write_text
 from tetmesh.mesh import TetMesh
 from tetmesh.scene import Scene, SceneError, load
 
@@ -124,18 +124,6 @@ def check_bones(scene: Scene, skeleton) -> None:
             + "; ".join(f"{m} (close: {', '.join(h) or 'none'})" for m, h in hints.items()))
 
 
-def _atomic_save_npz(path: Path, **arrays) -> None:
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, path)
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def _region_surface(scene: Scene, character):
     from tetmesh.surface import region_surface
     return region_surface(character, scene.region.bones, scene.region.threshold)
@@ -171,8 +159,8 @@ def mesh_stage(scene, out: Path = Path("out"), verbose: bool = True):
     mesh = _tetrahedralize(scene, surf)
     q = quality(mesh)
     q["tetgen_s"] = time.perf_counter() - t0
-    _atomic_save_npz(d / "mesh.npz", X=mesh.X, T=mesh.T, F=mesh.F, n_surface=mesh.n_surface)
-    _atomic_write_text(d / "quality.json", json.dumps(q, indent=2))
+    atomic_savez(d / "mesh.npz", compressed=True, X=mesh.X, T=mesh.T, F=mesh.F, n_surface=mesh.n_surface)
+    atomic_write_text(d / "quality.json", json.dumps(q, indent=2))
     if verbose:
         print(f"[mesh] {scene.name}: {mesh.n_tets} tets, {mesh.n_nodes} nodes "
               f"({mesh.n_surface} on the surface) -> {d / 'mesh.npz'}")
@@ -248,7 +236,7 @@ def build(scene, out: Path = Path("out"), verbose: bool = True) -> SceneModel:
     model = SceneModel(scene, character, mesh, W, kinematic, spring_nodes, pinned_bone,
                        np.asarray(surf.source, np.int64), cap, contact, key)
     _write_views(model, d, verbose)
-    _atomic_save_npz(d / "model.npz", **arrays)   # last: its presence means "complete"
+    atomic_savez(d / "model.npz", compressed=True, **arrays)   # last: its presence means "complete"
     return model
 
 

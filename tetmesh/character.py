@@ -22,17 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
-from tetmesh.rig import Skeleton, bone_frames, default_limits
+from tetmesh.rig import Skeleton, bone_frames, default_limits, readonly
 
 RIGS = ("default", "game_engine", "cmu_mb")
 OBJ_TO_WORLD = 0.1 * np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 INSTALL_HINT = "pip install --no-deps anny==0.6.2"
-
-
-def _readonly(a, dtype) -> np.ndarray:
-    a = np.array(a, dtype=dtype, copy=True, order="C")
-    a.setflags(write=False)
-    return a
 
 
 @dataclass(frozen=True, eq=False)
@@ -75,7 +69,7 @@ class Character:
             raise ValueError(f"Character.face_uv must be {F.shape} indices into uv's {len(uv)} rows")
         for key, a, dt in (("V", V, np.float64), ("F", F, np.int64), ("W", W, np.float64),
                            ("uv", uv, np.float64), ("face_uv", fuv, np.int64)):
-            object.__setattr__(self, key, _readonly(a, dt))
+            object.__setattr__(self, key, readonly(a, dt))
 
     @property
     def n_vertices(self) -> int:

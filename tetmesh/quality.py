@@ -87,8 +87,5 @@ def format_quality(q: dict) -> str:
 
 def write_quality(path, q: dict) -> Path:
     """Write ``q`` as JSON to ``path`` (conventionally ``quality.json`` beside the mesh)."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(q, indent=2))
-    tmp.replace(path)
-    return path
+    from tetmesh.io import atomic_write_text
+    return atomic_write_text(Path(path), json.dumps(q, indent=2))

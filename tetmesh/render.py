@@ -93,7 +93,6 @@ def model_picture(model, path: Path, theta: np.ndarray | None = None) -> Path:
     dominant bone), the rest surface, and a cut-away of the tet mesh with
     kinematic nodes highlighted. Returns ``path``."""
     mesh, W = model.mesh, model.W
-    b = W.shape[1]
     if theta is None:
         from tetmesh.rig import random_poses
         joints = model.scene.poses.joints or tuple(

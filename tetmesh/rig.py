@@ -21,7 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 
 
-def _readonly(a, dtype) -> np.ndarray:
+def readonly(a, dtype) -> np.ndarray:
+    """A C-contiguous, write-protected copy of ``a`` as ``dtype`` (frozen dataclass fields)."""
     a = np.array(a, dtype=dtype, copy=True, order="C")
     a.setflags(write=False)
     return a
@@ -64,7 +65,7 @@ class Skeleton:
             a = np.asarray(getattr(self, key))
             if a.shape != shape:
                 raise ValueError(f"Skeleton.{key} must have shape {shape} for {b} bones, got {a.shape}")
-            object.__setattr__(self, key, _readonly(a, dtype))
+            object.__setattr__(self, key, readonly(a, dtype))
         p = self.parents
         if np.any(p >= np.arange(b)) or np.any(p < -1):
             bad = int(np.flatnonzero((p >= np.arange(b)) | (p < -1))[0])

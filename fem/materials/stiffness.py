@@ -293,6 +293,15 @@ def stiffness_tensors(F, mu, h1, h2, project):
     return C
 
 
+@numba.njit(cache=True)
+def _block_scratch():
+    """Scratch buffers of ``_element_block`` (allocated once per thread chunk, not per element):
+    U, V, s, A, B, Qe, w, lam, D, GV, M, g, He."""
+    return (np.empty((3, 3)), np.empty((3, 3)), np.empty(3), np.empty((3, 3)), np.empty((3, 3)),
+            np.empty((3, 3)), np.empty(3), np.empty(9), np.empty((9, 3, 3)), np.empty((4, 3)),
+            np.empty((3, 3)), np.empty(12), np.empty((12, 12)))
+
+
 @numba.njit(cache=True, parallel=True)
 def element_hessians(F, G, vol, mu, h1, h2, project):
     """(m, 12, 12) element Hessian blocks vol * B^T (dP/dF) B of P1 tets, node-major dofs.
@@ -309,19 +318,7 @@ def element_hessians(F, G, vol, mu, h1, h2, project):
     H = np.empty((m, 12, 12))
     n, size = _chunks(m)
     for chunk in numba.prange(n):
-        U = np.empty((3, 3))
-        V = np.empty((3, 3))
-        s = np.empty(3)
-        A = np.empty((3, 3))
-        B = np.empty((3, 3))
-        Qe = np.empty((3, 3))
-        w = np.empty(3)
-        lam = np.empty(9)
-        D = np.empty((9, 3, 3))
-        GV = np.empty((4, 3))
-        M = np.empty((3, 3))
-        g = np.empty(12)
-        He = np.empty((12, 12))
+        U, V, s, A, B, Qe, w, lam, D, GV, M, g, He = _block_scratch()
         for e in range(chunk * size, min(m, (chunk + 1) * size)):
             _element_block(e, F, G, vol, mu, h1, h2, project, U, V, s, A, B, Qe, w, lam, D, GV, M, g, He)
             for r in range(12):
@@ -340,19 +337,7 @@ def assemble_hessian(F, G, vol, mu, h1, h2, project, T, indptr, block_slot, nnz)
     rows 3 T[e, a] + r starts at indptr[3 T[e, a] + r] + (block_slot - indptr[3 T[e, a]]).
     """
     data = np.zeros(nnz)
-    U = np.empty((3, 3))
-    V = np.empty((3, 3))
-    s = np.empty(3)
-    A = np.empty((3, 3))
-    B = np.empty((3, 3))
-    Qe = np.empty((3, 3))
-    w = np.empty(3)
-    lam = np.empty(9)
-    D = np.empty((9, 3, 3))
-    GV = np.empty((4, 3))
-    M = np.empty((3, 3))
-    g = np.empty(12)
-    He = np.empty((12, 12))
+    U, V, s, A, B, Qe, w, lam, D, GV, M, g, He = _block_scratch()
     for e in range(F.shape[0]):
         _element_block(e, F, G, vol, mu, h1, h2, project, U, V, s, A, B, Qe, w, lam, D, GV, M, g, He)
         for r in range(12):

@@ -3,12 +3,11 @@ import itertools
 
 import numpy as np
 import pytest
-import scipy.linalg as sla
 from scipy.integrate import solve_ivp
 
 from fem.contact import ContactSettings, ContactSurface, SelfContact, barrier_stiffness
-from fem.dynamics import (DynamicsSettings, Inertia, MotionError, backward_euler, lumped_mass, simulate,
-                          symplectic_euler)
+from fem.dynamics import (DynamicsSettings, Inertia, MotionError, backward_euler, highest_frequency,
+                          lumped_mass, simulate, symplectic_euler)
 from fem.materials import InvertibleNeoHookean, NeoHookean
 from fem.newton import NewtonSettings
 from fem.potentials import Elastic, PinSprings
@@ -83,16 +82,22 @@ def test_linear_oscillator_energy_decays_by_one_over_one_plus_w2h2(wh):
     np.testing.assert_allclose(E[1:] / E[:-1], 1.0 / (1.0 + wh ** 2), rtol=1e-9)
 
 
+def test_highest_frequency_of_a_mass_on_a_spring():
+    from fem.potentials import PinSprings
+    x = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    springs = PinSprings(np.array([0, 1]), x.copy(), 400.0, 2)       # k = 400 N/m per node
+    m = np.array([1.0, 4.0])
+    assert abs(highest_frequency(springs, m, x) - 20.0) < 1e-9      # sqrt(k / m_min)
+    assert abs(highest_frequency(springs, m, x, fixed_nodes=[0]) - 10.0) < 1e-9
+
+
 def _stability_scene():
     X, T, _ = _block(np.zeros(3), [0.3, 0.1, 0.1], nx=3)
     mat = InvertibleNeoHookean.from_youngs(1e4, 0.3)
     psi = Elastic(X, T, mat)
     m = lumped_mass(X, T, 1000.0)
     fixed = np.flatnonzero(X[:, 0] == 0)
-    free = np.setdiff1d(np.arange(len(X)), fixed)
-    dof = (3 * free[:, None] + np.arange(3)).ravel()
-    K = psi.hessian(X.ravel()).toarray()[np.ix_(dof, dof)]
-    w_max = np.sqrt(sla.eigh(K, np.diag(np.repeat(m[free], 3)), eigvals_only=True).max())
+    w_max = highest_frequency(psi, m, X, fixed)
     return X, psi, m, fixed, w_max
 
 
