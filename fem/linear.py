@@ -9,8 +9,9 @@ AMG hierarchy of an earlier Hessian as the CG preconditioner for later ones
 rebuilds only when CG slows down: a factorisation or hierarchy setup costs
 far more than a few preconditioned CG iterations.
 
-The direct factorisation is MKL PARDISO (symmetric indefinite LDL^T with Bunch-Kaufman
-pivoting on the upper triangle) when the ``mkl`` wheel (PyPI; a pyproject dependency) is
+The direct factorisation is MKL PARDISO (Cholesky for the PSD-projected Hessians, symmetric
+indefinite LDL^T with Bunch-Kaufman pivoting where a matrix may be indefinite or Cholesky fails by
+round-off; the upper triangle) when the ``mkl`` wheel (PyPI; a pyproject dependency) is
 installed: on the arm-scene Newton matrix (9,939 free dofs) it factors ~3-4x faster than
 SuperLU. MKL runs its sequential layer: one core per solve, so it never oversubscribes the
 single-threaded Dask workers (the parallelism is across poses), and one thread factored faster than
@@ -18,7 +19,10 @@ two on this 2-core box (0.060 s vs 0.080 s). Without MKL it falls back to SuperL
 ``method`` stays 'direct'; ``direct_backend()`` and ``factorisation(A).name`` say which was used.
 A refactorisation (``PardisoFactor.refactor``, used by ``StepSolver``) of a matrix with the stored
 pattern of the last one keeps PARDISO's symbolic analysis (METIS ordering + symbolic factorisation)
-and redoes only the numeric phase: 0.058 s instead of ~0.10 s on the arm-scene matrix above.
+and redoes only the numeric phase: 0.04-0.06 s instead of ~0.10 s on the arm-scene matrix above.
+Between Newton solves the handles wait in ``PARDISO_POOL``, so the next solve on the same mesh
+(the next pose) skips the analysis too. Cholesky + pool against LDL^T without, the same arm pose
+solved 20 times each, interleaved, one process: median 0.572 s vs 0.619 s.
 """
 from __future__ import annotations
 
@@ -28,6 +32,7 @@ import glob
 import os
 import site
 import sys
+import threading
 import time
 from dataclasses import dataclass
 
@@ -39,6 +44,11 @@ import scipy.sparse.linalg as spla
 
 class LinearSolveError(RuntimeError):
     """A linear solve that failed (singular matrix, non-finite result)."""
+
+
+class NotPositiveDefiniteError(LinearSolveError):
+    """A Cholesky factorisation of a matrix that is not positive definite (an exact Hessian
+    away from a stable equilibrium)."""
 
 
 @dataclass(frozen=True)
@@ -117,18 +127,22 @@ def _mkl_pardiso():
 
 
 class PardisoFactor:
-    """MKL PARDISO LDL^T factors of the symmetric matrix A (k, k) (mtype -2: symmetric
-    indefinite, like SuperLU's factorisation accepts the exact, possibly indefinite Hessian).
+    """MKL PARDISO factors of the symmetric matrix A (k, k): Cholesky LL^T (mtype 2) when
+    ``spd``, else LDL^T with Bunch-Kaufman pivoting (mtype -2, symmetric indefinite).
 
-    Raises LinearSolveError when A is singular (PARDISO perturbs zero pivots instead of
-    failing; a perturbed pivot on these matrices means a free rigid mode)."""
+    Cholesky is ~1.5x faster on the arm-scene Newton matrix (0.036 vs 0.054 s a numeric
+    factorisation) and is what every PSD-projected Hessian gets; it raises
+    NotPositiveDefiniteError on an indefinite matrix (the handle keeps its analysis). Raises
+    LinearSolveError when A is singular (LDL^T perturbs zero pivots instead of failing; a
+    perturbed pivot on these matrices means a free rigid mode)."""
     name = "pardiso"
-    _MTYPE = -2
 
-    def __init__(self, A: sp.spmatrix):
+    def __init__(self, A: sp.spmatrix, spd: bool = False):
         self._f = _mkl_pardiso()
         if self._f is None:
             raise RuntimeError("MKL is not installed: pip install pypardiso (or mkl)")
+        self.spd = bool(spd)
+        self._MTYPE = 2 if self.spd else -2
         self._pt = np.zeros(64, dtype=np.int64)
         self._iparm = np.zeros(64, dtype=np.int32)
         self._pattern = None     # (indptr, indices) of the A whose pattern PARDISO analysed
@@ -150,14 +164,9 @@ class PardisoFactor:
         factorisation) is kept and only the numeric factorisation (phase 22) runs; any other
         pattern gets a fresh analysis. Raises LinearSolveError when A is singular (the
         analysis is kept for the next refactor; ``solve`` raises until then)."""
-        A = sp.csr_matrix(A)
-        if not A.has_canonical_format:    # sorted, no duplicates: comparable patterns
-            A = A.copy()
-            A.sum_duplicates()
+        A = _canonical(A)
         n = A.shape[0]
-        same = (self._pattern is not None and self._pt.any() and n == self._n
-                and np.array_equal(A.indptr, self._pattern[0]) and np.array_equal(A.indices, self._pattern[1]))
-        if same:
+        if self.has_pattern(A):
             self._data = np.ascontiguousarray(A.data[self._upper], dtype=np.float64)
             phase = 22
         else:
@@ -179,11 +188,22 @@ class PardisoFactor:
             phase = 12
             self.analyses += 1
         self._valid = False
-        self._call(phase, np.zeros(n))
+        try:
+            self._call(phase, np.zeros(n))
+        except LinearSolveError as e:
+            if self.spd and getattr(self, "_err", 0) == -4:
+                raise NotPositiveDefiniteError(f"Cholesky factorisation failed: the matrix is not positive "
+                                               f"definite (PARDISO error -4, pivot {self._iparm[29]})") from e
+            raise
         if self._iparm[13] > 0:   # perturbed pivots: numerically singular
             raise LinearSolveError(f"direct factorisation found {self._iparm[13]} zero pivots: {_SINGULAR}")
         self._valid = True
         return self
+
+    def has_pattern(self, A: sp.csr_matrix) -> bool:
+        """True when the handle holds an analysis of A's sparsity pattern (canonical CSR)."""
+        return (self._pattern is not None and bool(self._pt.any()) and A.shape[0] == self._n
+                and np.array_equal(A.indptr, self._pattern[0]) and np.array_equal(A.indices, self._pattern[1]))
 
     def _call(self, phase: int, b: np.ndarray) -> np.ndarray:
         i32 = ctypes.c_int32
@@ -197,8 +217,10 @@ class PardisoFactor:
                 None, ctypes.byref(i32(1)), self._iparm.ctypes.data_as(ptr), ctypes.byref(i32(0)),
                 b.ctypes.data, x.ctypes.data, ctypes.byref(err))
         if err.value != 0:
-            if phase != -1:
+            # a numeric factorisation (22) that fails keeps the analysis for the next refactor
+            if phase not in (-1, 22):
                 self.free()
+            self._err = err.value
             raise LinearSolveError(f"PARDISO phase {phase} failed with error {err.value}: "
                                    + (_SINGULAR if err.value == -4 else "out of memory or bad input; "
                                       "use linear='amg' or uninstall mkl to use SuperLU"))
@@ -234,18 +256,73 @@ def direct_backend() -> str:
     return "pardiso" if _mkl_pardiso() is not None else "superlu"
 
 
-def factorisation(A: sp.csr_matrix, reuse=None):
-    """Factors of the SPD (k, k) matrix A with ``.solve(b)`` and ``.name``: PARDISO when MKL is
-    installed and every diagonal entry is nonzero (PARDISO needs stored diagonals; a zero one
+class _PardisoPool:
+    """Idle PARDISO handles kept between Newton solves, so that a solve whose Hessians have the
+    sparsity pattern of an earlier solve's (every pose of one mesh) skips the symbolic analysis
+    (~0.045 s of METIS + symbolic factorisation on the arm-scene matrix). A handle is owned by
+    one ``StepSolver`` at a time (taken here, given back by ``StepSolver.close``); at most
+    ``size`` idle handles are kept, the oldest freed first."""
+
+    def __init__(self, size: int = 4):
+        self.size = size
+        self._idle: list[PardisoFactor] = []
+        self._lock = threading.Lock()
+
+    def take(self, A: sp.csr_matrix, spd: bool):
+        """An idle handle of kind ``spd`` whose analysed pattern is A's, removed from the pool, or None."""
+        with self._lock:
+            for k in range(len(self._idle) - 1, -1, -1):
+                f = self._idle[k]
+                if f.spd == spd and f.has_pattern(A):
+                    return self._idle.pop(k)
+        return None
+
+    def give(self, f) -> None:
+        if not isinstance(f, PardisoFactor) or f._pattern is None or not f._pt.any():
+            return
+        with self._lock:
+            self._idle.append(f)
+            while len(self._idle) > self.size:
+                self._idle.pop(0).free()
+
+    def clear(self) -> None:
+        with self._lock:
+            for f in self._idle:
+                f.free()
+            self._idle.clear()
+
+
+PARDISO_POOL = _PardisoPool()
+
+
+def factorisation(A: sp.csr_matrix, reuse=None, spd: bool = False):
+    """Factors of the symmetric (k, k) matrix A with ``.solve(b)`` and ``.name``: PARDISO when MKL
+    is installed and every diagonal entry is nonzero (PARDISO needs stored diagonals; a zero one
     means a dof with no stiffness, which SuperLU reports as singular), else SuperLU.
 
-    ``reuse``: earlier factors (of any matrix) to overwrite; a ``PardisoFactor`` is refactored
-    in place, keeping its symbolic analysis when A has the same sparsity pattern."""
+    ``spd``: A is expected positive definite: PARDISO's Cholesky (NotPositiveDefiniteError if it
+    is not); else LDL^T. ``reuse``: earlier factors (of any matrix) to overwrite; a
+    ``PardisoFactor`` of the same kind is refactored in place, keeping its symbolic analysis when
+    A has the same sparsity pattern (else an idle pooled handle with A's pattern is used)."""
     if _mkl_pardiso() is not None and A.shape[0] > 0 and np.all(A.diagonal() != 0):
-        if isinstance(reuse, PardisoFactor):
+        A = _canonical(A)
+        if isinstance(reuse, PardisoFactor) and reuse.spd == spd:
             return reuse.refactor(A)
-        return PardisoFactor(A)
+        pooled = PARDISO_POOL.take(A, spd)
+        if pooled is not None:
+            PARDISO_POOL.give(reuse)
+            return pooled.refactor(A)
+        PARDISO_POOL.give(reuse)
+        return PardisoFactor(A, spd=spd)
     return SuperLUFactor(A)
+
+
+def _canonical(A) -> sp.csr_matrix:
+    A = sp.csr_matrix(A)
+    if not A.has_canonical_format:    # sorted, no duplicates: comparable patterns
+        A = A.copy()
+        A.sum_duplicates()
+    return A
 
 
 def direct_solve(A: sp.csr_matrix, b: np.ndarray, lu=None) -> LinearSolution:
@@ -306,11 +383,17 @@ class StepSolver:
         self._apply_s = None      # seconds of one preconditioned CG iteration (solve + matvec)
         self._lagged_failed = False
 
-    def solve(self, A: sp.csr_matrix, b: np.ndarray, B: np.ndarray | None, rtol: float) -> LinearSolution:
-        """Solve A dx = b (A SPD (k, k), b (k,)) to relative residual ``rtol`` (exactly for a
-        fresh factorisation); B (k, 6) near-nullspace for AMG."""
+    def solve(self, A: sp.csr_matrix, b: np.ndarray, B: np.ndarray | None, rtol: float,
+              definite: bool = True) -> LinearSolution:
+        """Solve A dx = b (A symmetric (k, k), b (k,)) to relative residual ``rtol`` (exactly for a
+        fresh factorisation); B (k, 6) near-nullspace for AMG.
+
+        ``definite``: A is positive definite by construction (a PSD-projected Hessian with the
+        rigid modes held): it is factored by Cholesky, and by LDL^T only if round-off makes
+        Cholesky fail. Otherwise (an exact Hessian) Cholesky failing raises
+        NotPositiveDefiniteError: the caller takes the projected step instead."""
         if self.method == "direct":
-            return self._direct(A, b, rtol)
+            return self._direct(A, b, rtol, definite)
         if self._ml is not None:
             sol = self._pcg(A, b, rtol)
             if sol is not None and sol.iterations <= self.rebuild_factor * max(self._base_iterations, 5):
@@ -331,7 +414,12 @@ class StepSolver:
             return self.lagged_max_iterations
         return int(min(self.lagged_max_iterations, self._factor_s / self._apply_s))
 
-    def _direct(self, A, b, rtol):
+    def close(self) -> None:
+        """Give the factors back to the pool for the next solve with this pattern (``PARDISO_POOL``)."""
+        PARDISO_POOL.give(self._lu)
+        self._lu = None
+
+    def _direct(self, A, b, rtol, definite=True):
         lu = self._lu
         budget = self.lagged_budget()
         if lu is not None and getattr(lu, "valid", True) and budget >= 1 and not self._lagged_failed:
@@ -345,7 +433,12 @@ class StepSolver:
         # PARDISO factors are refactored in place: the Hessians of one Newton solve share their
         # sparsity pattern, so the symbolic analysis of the first one is reused
         t0 = time.perf_counter()
-        self._lu = factorisation(A, reuse=self._lu)
+        try:
+            self._lu = factorisation(A, reuse=self._lu, spd=True)
+        except NotPositiveDefiniteError:
+            if not definite:
+                raise
+            self._lu = factorisation(A, reuse=self._lu, spd=False)
         t1 = time.perf_counter()
         self.builds += 1
         sol = direct_solve(A, b, self._lu)

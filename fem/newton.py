@@ -172,11 +172,11 @@ class _Restriction:
         return sp.csr_matrix((H.data[self._pos], indices, indptr), shape=shape)
 
 
-def _solve_step(solver, H_ff, rhs, x, free, settings, r, stats):
+def _solve_step(solver, H_ff, rhs, x, free, settings, r, stats, definite=True):
     # forcing term ~ residual keeps the quadratic tail of inexact Newton
     rtol = float(np.clip(0.1 * r, 1e-10, settings.amg_rtol))
     B = rigid_modes(x)[free] if solver.method == "amg" else None
-    sol = solver.solve(H_ff, rhs, B, rtol)
+    sol = solver.solve(H_ff, rhs, B, rtol, definite)
     stats.linear_iterations.append(sol.iterations)
     stats.linear_solver = sol.method if stats.linear_solver in ("", sol.method) else "mixed"
     return sol.dx
@@ -232,69 +232,72 @@ def newton(potential, x0, fixed=None, settings: NewtonSettings = NewtonSettings(
     solver = StepSolver(method_for(int(free.sum()), settings.linear, settings.direct_max_dofs))
     restricted = _Restriction(free)
     exact_allowed = settings.exact_below > 0 and bool(getattr(potential, "has_exact_hessian", False))
-    while True:
-        r = float(np.abs(g[free]).max()) / fscale
-        stats.residuals.append(r)
-        stats.energies.append(E)
-        if not np.isfinite(r):
-            return finish(False, "residual is NaN/inf")
-        if r <= settings.tol:
-            return finish(True, "converged")
-        if stats.iterations >= settings.max_iters:
-            return finish(False, f"iteration cap max_iters={settings.max_iters} reached")
-        g_f = g[free]
-        exact = (exact_allowed and r < settings.exact_below)
-        dx_f = None
-        if exact:
-            H_ff = restricted(potential.hessian(x, project=False))
-            try:
-                dx_f = _solve_step(solver, H_ff, -g_f, x, free, settings, r, stats)
-                slope = float(g_f @ dx_f)
-            except LinearSolveError:
-                slope = np.nan
-            if np.isfinite(slope) and slope < 0:
-                stats.exact_hessian_steps += 1
-            else:  # exact Hessian indefinite here: projected from now on
-                exact_allowed, dx_f = False, None
-        if dx_f is None:
-            H_ff = restricted(potential.hessian(x))
-            try:
-                dx_f = _solve_step(solver, H_ff, -g_f, x, free, settings, r, stats)
-            except LinearSolveError as e:
-                stats.iterations += 1
-                return finish(False, str(e))
-            slope = float(g_f @ dx_f)
-        if not (np.isfinite(slope) and slope < 0):
-            # not a descent direction (inexact/failed solve): steepest descent, Cauchy-scaled
-            stats.descent_fallbacks += 1
-            Hg = H_ff @ g_f
-            curv = float(g_f @ Hg)
-            dx_f = -g_f * (float(g_f @ g_f) / curv if curv > 0 else 1.0 / fscale)
-            slope = float(g_f @ dx_f)
-        dx = np.zeros_like(x)
-        dx[free] = dx_f
-        alpha = 1.0
-        if hasattr(potential, "max_step"):
-            alpha = float(min(1.0, potential.max_step(x, dx)))
-            if not alpha > 0:
-                stats.iterations += 1
-                return finish(False, f"max_step returned {alpha}: no safe step along the Newton direction")
-        steps = 0
-        E_new = potential.energy(x + alpha * dx)
-        if settings.line_search:
-            roundoff = 64 * np.finfo(float).eps * max(abs(E), 1e-300)
-            while not (E_new <= E + settings.armijo * alpha * slope + roundoff):
-                if steps >= settings.max_backtracks:
+    try:  # the factors go back to the pool however the solve ends
+        while True:
+            r = float(np.abs(g[free]).max()) / fscale
+            stats.residuals.append(r)
+            stats.energies.append(E)
+            if not np.isfinite(r):
+                return finish(False, "residual is NaN/inf")
+            if r <= settings.tol:
+                return finish(True, "converged")
+            if stats.iterations >= settings.max_iters:
+                return finish(False, f"iteration cap max_iters={settings.max_iters} reached")
+            g_f = g[free]
+            exact = (exact_allowed and r < settings.exact_below)
+            dx_f = None
+            if exact:
+                H_ff = restricted(potential.hessian(x, project=False))
+                try:
+                    dx_f = _solve_step(solver, H_ff, -g_f, x, free, settings, r, stats, definite=False)
+                    slope = float(g_f @ dx_f)
+                except LinearSolveError:   # incl. Cholesky failing: the exact Hessian is indefinite
+                    slope = np.nan
+                if np.isfinite(slope) and slope < 0:
+                    stats.exact_hessian_steps += 1
+                else:  # exact Hessian indefinite here: projected from now on
+                    exact_allowed, dx_f = False, None
+            if dx_f is None:
+                H_ff = restricted(potential.hessian(x))
+                try:
+                    dx_f = _solve_step(solver, H_ff, -g_f, x, free, settings, r, stats)
+                except LinearSolveError as e:
                     stats.iterations += 1
-                    stats.line_search_steps.append(steps)
-                    return finish(False, "line search stalled: no decrease along the step "
-                                         f"after {steps} backtracks")
-                alpha *= settings.backtrack
-                steps += 1
-                E_new = potential.energy(x + alpha * dx)
-        x = x + alpha * dx
-        E = E_new
-        stats.iterations += 1
-        stats.line_search_steps.append(steps)
-        stats.step_sizes.append(alpha)
-        g = potential.gradient(x)
+                    return finish(False, str(e))
+                slope = float(g_f @ dx_f)
+            if not (np.isfinite(slope) and slope < 0):
+                # not a descent direction (inexact/failed solve): steepest descent, Cauchy-scaled
+                stats.descent_fallbacks += 1
+                Hg = H_ff @ g_f
+                curv = float(g_f @ Hg)
+                dx_f = -g_f * (float(g_f @ g_f) / curv if curv > 0 else 1.0 / fscale)
+                slope = float(g_f @ dx_f)
+            dx = np.zeros_like(x)
+            dx[free] = dx_f
+            alpha = 1.0
+            if hasattr(potential, "max_step"):
+                alpha = float(min(1.0, potential.max_step(x, dx)))
+                if not alpha > 0:
+                    stats.iterations += 1
+                    return finish(False, f"max_step returned {alpha}: no safe step along the Newton direction")
+            steps = 0
+            E_new = potential.energy(x + alpha * dx)
+            if settings.line_search:
+                roundoff = 64 * np.finfo(float).eps * max(abs(E), 1e-300)
+                while not (E_new <= E + settings.armijo * alpha * slope + roundoff):
+                    if steps >= settings.max_backtracks:
+                        stats.iterations += 1
+                        stats.line_search_steps.append(steps)
+                        return finish(False, "line search stalled: no decrease along the step "
+                                             f"after {steps} backtracks")
+                    alpha *= settings.backtrack
+                    steps += 1
+                    E_new = potential.energy(x + alpha * dx)
+            x = x + alpha * dx
+            E = E_new
+            stats.iterations += 1
+            stats.line_search_steps.append(steps)
+            stats.step_sizes.append(alpha)
+            g = potential.gradient(x)
+    finally:
+        solver.close()

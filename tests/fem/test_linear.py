@@ -169,3 +169,73 @@ def test_restriction_reuses_the_pattern_and_matches_fancy_indexing():
         assert R.shape == ref.shape and abs(R - ref).max() == 0.0 and abs(ref).max() > 0
         first = R if first is None else first
         assert np.shares_memory(R.indices, first.indices)   # one pattern, gathered values only
+
+
+def _bar_hessians():
+    p = twisted_bar((10, 3, 3), angle=0.8)
+    free = ~p.fixed
+    H = p.potential.hessian(p.x0)[free][:, free].tocsr()
+    lam_min = float(np.linalg.eigvalsh(H.toarray())[0])
+    assert lam_min > 0
+    # the same pattern, shifted past its smallest eigenvalue: symmetric indefinite, nonsingular
+    Hi = H.copy()
+    Hi.data[Hi.indices == np.repeat(np.arange(H.shape[0]), np.diff(H.indptr))] -= 1.5 * lam_min
+    assert np.array_equal(Hi.indices, H.indices) and np.linalg.eigvalsh(Hi.toarray())[0] < 0
+    return p, free, H, Hi
+
+
+def test_pardiso_cholesky_solves_spd_rejects_indefinite_and_keeps_its_analysis():
+    from fem.linear import NotPositiveDefiniteError, PardisoFactor, SuperLUFactor, factorisation
+    _, free, H, Hi = _bar_hessians()
+    b = np.random.default_rng(5).standard_normal(H.shape[0])
+    f = factorisation(H, spd=True)
+    assert isinstance(f, PardisoFactor) and f.spd
+    ref = SuperLUFactor(H).solve(b)
+    assert np.linalg.norm(f.solve(b) - ref) <= 1e-9 * np.linalg.norm(ref)
+    with pytest.raises(NotPositiveDefiniteError, match="not positive definite"):
+        f.refactor(Hi)
+    assert not f.valid and f.analyses == 1
+    f.refactor(H)                                   # numeric phase only: the analysis survived
+    assert f.valid and f.analyses == 1
+    assert np.linalg.norm(f.solve(b) - ref) <= 1e-9 * np.linalg.norm(ref)
+    # LDL^T factors the indefinite matrix
+    xi = PardisoFactor(Hi).solve(b)
+    assert np.linalg.norm(Hi @ xi - b) <= 1e-9 * np.linalg.norm(b)
+
+
+def test_step_solver_cholesky_policy():
+    """A matrix said to be definite that Cholesky rejects is solved by LDL^T; one that is not
+    said to be (an exact Hessian) raises, so Newton takes the projected step."""
+    from fem.linear import NotPositiveDefiniteError, StepSolver
+    _, _, H, Hi = _bar_hessians()
+    b = np.ones(H.shape[0])
+    s = StepSolver("direct")
+    with pytest.raises(NotPositiveDefiniteError):
+        s.solve(Hi, b, None, 1e-10, definite=False)
+    sol = s.solve(Hi, b, None, 1e-10, definite=True)
+    assert np.linalg.norm(Hi @ sol.dx - b) <= 1e-9 * np.linalg.norm(b)
+    s.close()
+
+
+def test_newton_hands_its_factors_to_the_next_solve_of_the_same_mesh():
+    """The symbolic analysis is done once for a sequence of solves on one mesh (the pool), and
+    pooled factors change no result."""
+    from fem.linear import PARDISO_POOL
+    p = twisted_bar((10, 3, 3), angle=0.8)
+    PARDISO_POOL.clear()
+    r1 = newton(p.potential, p.x0, p.fixed, NewtonSettings(tol=1e-9))
+    assert len(PARDISO_POOL._idle) == 1
+    handle = PARDISO_POOL._idle[0]
+    n_analyses = handle.analyses
+    r2 = newton(p.potential, p.x0, p.fixed, NewtonSettings(tol=1e-9))
+    assert PARDISO_POOL._idle == [handle] and handle.analyses == n_analyses
+    assert r1.stats.iterations == r2.stats.iterations >= 3
+    assert np.array_equal(r1.x, r2.x)
+    size = PARDISO_POOL.size
+    PARDISO_POOL.size = 0                 # no pool: every solve analyses afresh, same answer
+    try:
+        PARDISO_POOL.clear()
+        r3 = newton(p.potential, p.x0, p.fixed, NewtonSettings(tol=1e-9))
+        assert PARDISO_POOL._idle == [] and np.array_equal(r3.x, r1.x)
+    finally:
+        PARDISO_POOL.size = size
