@@ -509,7 +509,13 @@ class BarrierContact:
         g = point_triangle_distance_gradient(p, t[:, 0], t[:, 1], t[:, 2], c.kind)
         return _scatter_gradient(c.nodes, self._db(c.s)[:, None] * g, len(X))
 
-    def hessian(self, x) -> sp.csr_matrix:
+    has_exact_hessian = True
+
+    def hessian(self, x, project: bool | None = None) -> sp.csr_matrix:
+        """(3n, 3n) CSR barrier Hessian, each pair's 12x12 block PSD-projected unless ``project``
+        (default ``self.project``) is False: Newton's exact steps near convergence ask for the
+        exact one (with the projected barrier a resting contact turned the tail linear: an arm
+        pose crawled 1e-4 -> 1.7e-5 in 8 'exact' steps and hit the 60-iteration cap)."""
         x = np.asarray(x, dtype=np.float64)
         c = self._pairs(x)
         X = x.reshape(-1, 3)
@@ -517,7 +523,8 @@ class BarrierContact:
         g = point_triangle_distance_gradient(p, t[:, 0], t[:, 1], t[:, 2], c.kind)
         H = point_triangle_distance_hessian(p, t[:, 0], t[:, 1], t[:, 2], c.kind)
         H = self._d2b(c.s)[:, None, None] * g[:, :, None] * g[:, None, :] + self._db(c.s)[:, None, None] * H
-        return _scatter_hessian(c.nodes, psd_projection(H) if self.project else H, len(X))
+        project = self.project if project is None else project
+        return _scatter_hessian(c.nodes, psd_projection(H) if project else H, len(X))
 
     def max_step(self, x, dx) -> float:
         return self.surface.max_step(np.asarray(x, float).reshape(-1, 3), np.asarray(dx, float).reshape(-1, 3))

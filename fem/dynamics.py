@@ -113,11 +113,15 @@ class _Timed:
         if hasattr(pot, "max_step"):
             self.max_step = self._timed(pot.max_step)
 
+    @property
+    def has_exact_hessian(self) -> bool:
+        return bool(getattr(self.pot, "has_exact_hessian", False))
+
     def _timed(self, f):
-        def g(*a):
+        def g(*a, **kw):
             t = time.perf_counter()
             try:
-                return f(*a)
+                return f(*a, **kw)
             finally:
                 self.seconds += time.perf_counter() - t
         return g
@@ -128,8 +132,8 @@ class _Timed:
     def gradient(self, x):
         return self._timed(self.pot.gradient)(x)
 
-    def hessian(self, x):
-        return self._timed(self.pot.hessian)(x)
+    def hessian(self, x, **kw):
+        return self._timed(self.pot.hessian)(x, **kw)
 
 
 @dataclass(frozen=True)

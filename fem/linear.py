@@ -382,6 +382,7 @@ class StepSolver:
         self._factor_s = None     # seconds of the last (re)factorisation
         self._apply_s = None      # seconds of one preconditioned CG iteration (solve + matvec)
         self._lagged_failed = False
+        self._exact_indefinite = False
 
     def solve(self, A: sp.csr_matrix, b: np.ndarray, B: np.ndarray | None, rtol: float,
               definite: bool = True) -> LinearSolution:
@@ -389,9 +390,11 @@ class StepSolver:
         fresh factorisation); B (k, 6) near-nullspace for AMG.
 
         ``definite``: A is positive definite by construction (a PSD-projected Hessian with the
-        rigid modes held): it is factored by Cholesky, and by LDL^T only if round-off makes
-        Cholesky fail. Otherwise (an exact Hessian) Cholesky failing raises
-        NotPositiveDefiniteError: the caller takes the projected step instead."""
+        rigid modes held). Every matrix is factored by Cholesky first, by LDL^T where that
+        fails; an exact Hessian (``definite`` False) that Cholesky rejected once goes straight
+        to LDL^T for the rest of the solve. An indefinite exact Hessian still gives a usable
+        Newton direction often enough (Newton checks descent): with the penalty of an
+        interpenetrating arm pose, refusing it turned a 6-step quadratic tail into 11 linear steps."""
         if self.method == "direct":
             return self._direct(A, b, rtol, definite)
         if self._ml is not None:
@@ -434,10 +437,9 @@ class StepSolver:
         # sparsity pattern, so the symbolic analysis of the first one is reused
         t0 = time.perf_counter()
         try:
-            self._lu = factorisation(A, reuse=self._lu, spd=True)
+            self._lu = factorisation(A, reuse=self._lu, spd=definite or not self._exact_indefinite)
         except NotPositiveDefiniteError:
-            if not definite:
-                raise
+            self._exact_indefinite = self._exact_indefinite or not definite
             self._lu = factorisation(A, reuse=self._lu, spd=False)
         t1 = time.perf_counter()
         self.builds += 1

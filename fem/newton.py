@@ -251,7 +251,7 @@ def newton(potential, x0, fixed=None, settings: NewtonSettings = NewtonSettings(
                 try:
                     dx_f = _solve_step(solver, H_ff, -g_f, x, free, settings, r, stats, definite=False)
                     slope = float(g_f @ dx_f)
-                except LinearSolveError:   # incl. Cholesky failing: the exact Hessian is indefinite
+                except LinearSolveError:
                     slope = np.nan
                 if np.isfinite(slope) and slope < 0:
                     stats.exact_hessian_steps += 1

@@ -274,3 +274,50 @@ def test_penalty_phase_never_makes_a_new_intersection():
     assert pen.max_step(X.ravel(), dx.ravel()) < 0.5
     free = PenetrationPenalty(S, 1e3, depth=0.3, offset=0.01, x_ref=X, ccd=False)
     assert free.max_step(X.ravel(), dx.ravel()) == 1.0      # without CCD the next round catches it
+
+
+class _ProjectedOnly:
+    """The barrier without ``has_exact_hessian``: Newton can only use its projected Hessian."""
+
+    def __init__(self, b):
+        self.b = b
+
+    def energy(self, x):
+        return self.b.energy(x)
+
+    def gradient(self, x):
+        return self.b.gradient(x)
+
+    def hessian(self, x):
+        return self.b.hessian(x)
+
+    def max_step(self, x, d):
+        return self.b.max_step(x, d)
+
+
+def test_exact_barrier_hessian_gives_newton_its_quadratic_tail_in_resting_contact():
+    """The small cube pulled down and sideways onto the big one comes to rest on the barrier.
+    With the exact barrier Hessian in Newton's exact steps the tail is quadratic; with the
+    per-pair PSD projection only it is linear (on an arm pose: 60 iterations, not converged)."""
+    from fem.newton import NewtonSettings, newton
+    from fem.potentials import Sum
+    X, S = _two_cubes(0.004)
+    target = X.copy()
+    target[8:] += [0.03, 0.0, -0.05]
+    springs = _Springs(target, 10.0)
+    B = BarrierContact(S, 0.01, 1e3)
+    x = X.ravel()
+    np.testing.assert_array_equal(B.hessian(x + 0.0, project=False).toarray(),
+                                  BarrierContact(S, 0.01, 1e3, project=False).hessian(x).toarray())
+    fixed = np.zeros(X.size, bool)
+    fixed[:24] = True
+    settings = NewtonSettings(tol=1e-9, exact_below=1.0, max_iters=100)
+    exact = newton(Sum([springs, B]), x, fixed, settings)
+    proj = newton(Sum([springs, _ProjectedOnly(B)]), x, fixed, settings)
+    assert exact.stats.exact_hessian_steps >= 3 and proj.stats.exact_hessian_steps == 0
+    assert B.stats(exact.x).pairs >= 4                                  # really resting on the barrier
+    np.testing.assert_allclose(exact.x, proj.x, atol=1e-7)
+    r, q = exact.stats.residuals, proj.stats.residuals
+    assert r[-1] <= 10 * r[-2] ** 2 and r[-2] <= 10 * r[-3] ** 2         # quadratic
+    assert q[-1] > 100 * q[-2] ** 2                                     # linear
+    assert exact.stats.iterations < proj.stats.iterations

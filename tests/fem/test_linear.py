@@ -204,16 +204,31 @@ def test_pardiso_cholesky_solves_spd_rejects_indefinite_and_keeps_its_analysis()
 
 
 def test_step_solver_cholesky_policy():
-    """A matrix said to be definite that Cholesky rejects is solved by LDL^T; one that is not
-    said to be (an exact Hessian) raises, so Newton takes the projected step."""
-    from fem.linear import NotPositiveDefiniteError, StepSolver
+    """Cholesky first; a matrix it rejects is solved by LDL^T, and after an indefinite exact
+    Hessian the solver goes straight to LDL^T for exact Hessians (one failed Cholesky a solve)."""
+    from fem.linear import PardisoFactor, StepSolver
     _, _, H, Hi = _bar_hessians()
     b = np.ones(H.shape[0])
-    s = StepSolver("direct")
-    with pytest.raises(NotPositiveDefiniteError):
-        s.solve(Hi, b, None, 1e-10, definite=False)
-    sol = s.solve(Hi, b, None, 1e-10, definite=True)
-    assert np.linalg.norm(Hi @ sol.dx - b) <= 1e-9 * np.linalg.norm(b)
+    s = StepSolver("direct", lagged_max_iterations=0)
+    sol = s.solve(H, b, None, 1e-10)
+    assert s._lu.spd and np.linalg.norm(H @ sol.dx - b) <= 1e-9 * np.linalg.norm(b)
+    calls = []
+    orig = PardisoFactor.refactor
+
+    def spy(self, A):
+        calls.append(self.spd)
+        return orig(self, A)
+    PardisoFactor.refactor = spy
+    try:
+        for _ in range(2):
+            sol = s.solve(Hi, b, None, 1e-10, definite=False)
+            assert np.linalg.norm(Hi @ sol.dx - b) <= 1e-9 * np.linalg.norm(b) and not s._lu.spd
+        sol = s.solve(H, b, None, 1e-10)                 # a projected Hessian: Cholesky again
+        assert s._lu.spd and np.linalg.norm(H @ sol.dx - b) <= 1e-9 * np.linalg.norm(b)
+    finally:
+        PardisoFactor.refactor = orig
+    # first exact: Cholesky (rejected) then LDL^T; second exact: LDL^T only; then Cholesky
+    assert calls.count(True) == 2 and calls.count(False) == 2 and calls[0] is True
     s.close()
 
 
