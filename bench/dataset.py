@@ -1,17 +1,20 @@
 """Quasistatic dataset generation throughput and the value of warm starts.
 
-    python3 bench/dataset.py [--scene arm] [--poses 24] [--workers 2] [--cold 8] [--frames 4] [--json]
+    python3 bench/dataset.py [--scene arm] [--poses 200] [--workers 2] [--cold 12] [--frames 4] [--json]
 
 1. Runs ``pipelines.stages.dataset`` on ``--poses`` seeded random poses of the
    scene (its own joints and limits) with ``--workers`` local Dask workers, in
    a fresh per-sample store (the scene model is built once and reused):
    ``poses_per_hour`` = solved poses / wall time of the stage (cluster start
    included), ``failed`` = poses whose solve did not converge.
-2. Pairs warm against cold on the same poses: ``--cold`` of the poses that were
-   offered a warm start (the solver keeps it only if its energy is below the
-   skinned start's) are solved again from the skinned positions, so
-   ``warm_start_iter_ratio = newton_iters_warm / newton_iters_cold`` compares
-   Newton iterations on identical poses (goal <= 0.5).
+2. Pairs the run against cold solves of the same poses: ``--cold`` poses evenly
+   spread over the run's sample ids (whatever start the run gave them: the skin
+   for the very first, the task's previous pose in the first wave, a prediction
+   from all poses solved before in later waves, ``pipelines.warmstart``) are
+   solved again from the skinned positions, so ``warm_start_iter_ratio =
+   newton_iters_warm / newton_iters_cold`` compares Newton iterations on
+   identical poses (goal <= 0.5); ``warm_start_time_ratio`` the same for seconds.
+   ``starts`` counts the run's starts by kind.
 3. The same comparison on ``--frames`` consecutive frames (30 fps) of the
    ``jumping_jacks`` keyframed motion, where neighbours are close: keys
    ``motion_iters_cold``, ``motion_iters_warm``, ``motion_warm_ratio``.
@@ -35,7 +38,7 @@ import h5py
 import numpy as np
 
 from pipelines import poses, samples, stages
-from pipelines.tasks import warm_start, warm_start_order
+from pipelines.tasks import warm_start
 from tetmesh.scene import load
 
 
@@ -46,11 +49,12 @@ def _scene(name: str, n: int):
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    # arm: ~2 s a pose with contact, so 24 poses + the pairings take ~2 min on 2 cores
+    # arm: ~1-2 s a pose with contact, so its 200 poses + the pairings take ~3-4 min on 2 cores; the
+    # predictor needs a few dozen solved poses in 6-D before its starts beat the neighbour's
     ap.add_argument("--scene", default="arm")
-    ap.add_argument("--poses", type=int, default=24)
+    ap.add_argument("--poses", type=int, default=200)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--cold", type=int, default=8, help="warm-started poses re-solved cold for the pairing")
+    ap.add_argument("--cold", type=int, default=12, help="poses of the run re-solved cold for the pairing")
     ap.add_argument("--frames", type=int, default=4, help="jumping_jacks frames for the motion pairing (0: skip)")
     ap.add_argument("--out", type=Path, default=Path("out/bench_dataset"))
     ap.add_argument("--json", action="store_true")
@@ -66,27 +70,29 @@ def main(argv=None) -> dict:
     wall = time.perf_counter() - t0
     with h5py.File(rep.path, "r") as f:
         it, warm, sid = f["stats/iterations"][()], f["stats/warm"][()], f["sample_id"][()]
-    # pairing: re-solve cold some poses the run solved from a warm start (from the pose
-    # just before them in their chunk); same pose, same solver, only the start differs
+        secs, start = f["stats/seconds"][()], f["stats/start"][()].astype(str)
+    # pairing: re-solve cold poses spread evenly over the run (whatever start the run gave
+    # them, so this measures the policy); same pose, same solver, only the start differs
     thetas = poses.training_poses(sc, model.skeleton, accept=stages.pose_filter(sc, model))
-    order = warm_start_order(thetas)
-    size = stages.chunk_size(len(thetas), a.workers)
-    pos = {int(p): k for k, p in enumerate(order)}
     done = {int(s): k for k, s in enumerate(sid)}
-    # every pose offered a warm start (not first in its chunk); the solver keeps it only
-    # when it is better than the skin (pipelines.samples), so this measures the policy
-    pairs = [int(s) for s in sid if pos[int(s)] % size and int(order[pos[int(s)] - 1]) in done][: a.cold]
-    cold_it, warm_it = [], []
+    ids = sorted(done)
+    pairs = [ids[int(k)] for k in np.unique(np.linspace(0, len(ids) - 1, min(a.cold, len(ids))).round())]
+    cold_it, warm_it, cold_s, warm_s = [], [], [], []
     for s in pairs:
         _, st = samples.solve_pose(model, thetas[s])
         cold_it.append(st["iterations"])
+        cold_s.append(st["seconds"])
         warm_it.append(int(it[done[s]]))
+        warm_s.append(float(secs[done[s]]))
     out = {"scene": sc.name, "poses": int(rep.computed), "failed": int(rep.failed),
            "workers": a.workers, "tets": int(model.mesh.n_tets), "nodes": int(model.mesh.n_nodes),
            "seconds": round(wall, 1), "poses_per_hour": round(3600 * rep.computed / wall, 1),
            "newton_iters_cold": float(np.mean(cold_it)) if cold_it else None,
            "newton_iters_warm": float(np.mean(warm_it)) if warm_it else None,
            "paired_poses": len(pairs),
+           "starts": {k: int((start == k).sum()) for k in ("skin", "neighbour", "predicted")},
+           "paired_starts": [str(start[done[s]]) for s in pairs],
+           "paired_iters": [[int(c), int(w)] for c, w in zip(cold_it, warm_it)],
            "run_iters_mean_all": float(it.mean()) if len(it) else None,
            "run_warm_share": float(warm.mean()) if len(warm) else None,
            "timing": "one run per number (each solve takes seconds to minutes)"}
@@ -94,6 +100,8 @@ def main(argv=None) -> dict:
         out["solve_s_median"] = float(np.median(f["stats/seconds"][()])) if len(f["stats/seconds"]) else None
     out["warm_start_iter_ratio"] = (round(out["newton_iters_warm"] / out["newton_iters_cold"], 3)
                                     if cold_it and out["newton_iters_cold"] else None)
+    # seconds: the run's solves shared the box with another worker, the cold ones ran alone
+    out["warm_start_time_ratio"] = round(float(np.sum(warm_s) / np.sum(cold_s)), 3) if cold_s else None
     if a.frames > 0:
         m = poses.motion("jumping_jacks", model.skeleton, fps=30.0, seconds=a.frames / 30.0) \
             if "upperarm_l" in model.skeleton.names else poses.sweep(model.skeleton, 30.0, a.frames / 30.0)

@@ -18,7 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-SOLVER = {"tol": 1e-6, "max_iters": 60}
+# exact Hessian below residual 1 (fem's default: 1e-2): on 7 arm poses solved from the skin and
+# from predicted starts, 70 / 41 Newton iterations against 73 / 48, and 8.9 s against 10.3 s cold
+SOLVER = {"tol": 1e-6, "max_iters": 60, "exact_below": 1.0}
 
 
 def load_model(scene, out: Path):
@@ -123,6 +125,31 @@ def _stats(r, seconds: float) -> dict:
             "linear_solver": s.linear_solver}
 
 
+def _safe_start(pot, contact, xs: np.ndarray, xw: np.ndarray) -> tuple[np.ndarray, bool]:
+    """The start of a quasistatic solve: the offered warm start ``xw (N, 3)`` or the skinned
+    positions ``xs (N, 3)``, whichever has the lower energy (a far neighbour's transported
+    solution can be worse than plain skinning); returns (start, warm used).
+
+    With contact and a skinned pose that is intersection-free, the warm start is first moved
+    only as far as continuous collision detection allows, vertex by vertex (a prediction a
+    millimetre off near the armpit would otherwise start inside the torso and cost a penalty
+    phase of ~8 Newton iterations), and the energies compared include the barrier."""
+    from fem.potentials import Sum
+    if contact is not None and not contact.penetrating(xs.ravel()):
+        surf, dhat = contact.surface, contact.settings.dhat
+        dx = xw - xs
+        local = dx * surf.vertex_steps(xs, dx, min_distance=dhat)[:, None]
+        if surf.max_step(xs, local) >= 1.0:
+            xw = xs + local
+        else:
+            xw = xs + surf.max_step(xs, dx, min_distance=dhat) * dx
+        pot = Sum([pot, contact.barrier])
+    ew, ec = pot.energy(xw.ravel()), pot.energy(xs.ravel())
+    if np.isfinite(ew) and ew < ec:
+        return xw, True
+    return xs.copy(), False
+
+
 def solve_pose(model, theta: np.ndarray, x0: np.ndarray | None = None, settings=None):
     """Quasistatic equilibrium of ``model`` at pose ``theta``.
 
@@ -150,13 +177,9 @@ def solve_pose(model, theta: np.ndarray, x0: np.ndarray | None = None, settings=
     pot = _internal(ph, xs, model.spring_nodes, model.scene.dynamics.gravity)
     x, warm = xs.copy(), False
     if x0 is not None:
-        # a safeguarded warm start: keep it only if its energy is below the skinned start's
-        # (a far neighbour's transported solution can be worse than plain skinning)
         xw = np.array(x0, np.float64)
         xw[model.kinematic] = xs[model.kinematic]
-        ew, ec = pot.energy(xw.ravel()), pot.energy(x.ravel())
-        if np.isfinite(ew) and ew < ec:
-            x, warm = xw, True
+        x, warm = _safe_start(pot, ph.contact, xs, xw)
     try:
         if ph.contact is None:
             r = newton(pot, x.ravel(), ph.fixed, settings)

@@ -18,6 +18,7 @@ Files: ``OUT/<scene>/quasistatic.h5``, ``OUT/<scene>/dynamics.h5`` (schema in
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
@@ -32,6 +33,7 @@ from pipelines.store import (DYNAMICS_SCHEMA, QUASISTATIC_SCHEMA, SampleStore, S
                              atomic_savez, atomic_write_text, common_attrs, h5_attr, open_h5, write_h5)
 from pipelines.tasks import (Physics, PoseChunk, Segment, default_physics, model_of, simulate,
                              solve_chunk, warm_start_order)
+from pipelines.warmstart import DisplacementPredictor, coverage_order, waves
 
 
 @dataclass(frozen=True)
@@ -235,28 +237,29 @@ def dataset(scene, out: Path, workers: int = 2, scheduler: str | None = None, pr
     manifest = _manifest(d, "quasistatic")
     changed = cache.changes(_load_manifest(manifest), {"inputs": inputs, "mesh_key": model.key,
                                                        "code": code})
-    # verify what is on disk: a file that does not read back is recomputed
+    # verify what is on disk: a file that does not read back is recomputed; the solved
+    # positions are kept for the warm-start predictor
+    solved = {}
     for k in set(keys):
         if store.has(k) == "done":
-            store.load(k)
+            smp = store.load(k)
+            if smp is not None:
+                solved[k] = smp["x"]
     status = [store.has(k) for k in keys]
     todo = np.array([s is None for s in status])
     reused = int(P - todo.sum())
     summaries, failures = [], []
     if todo.any():
-        order = warm_start_order(thetas)
-        size = chunk or chunk_size(int(todo.sum()), workers)
-        tasks = [PoseChunk(physics, scene, str(out), str(store.root),
-                           tuple(keys[i] for i in order[s]), tuple(int(i) for i in order[s]),
-                           thetas[order[s]])
-                 for s in cluster.chunks(P, size) if todo[order[s]].any()]
-        desc = f"{scene.name} quasistatic"
-        if workers == 0 and not scheduler:
-            res, failures = _run_serial(solve_chunk, tasks, progress, desc)
-        else:
-            with _client(workers, scheduler) as c:
-                res, failures = cluster.run(c, solve_chunk, tasks, retries=2, progress=progress, desc=desc)
-        summaries = [s for r in res if r for s in r]
+        serial = workers == 0 and not scheduler
+        with (contextlib.nullcontext() if serial else _client(workers, scheduler)) as c:
+            for tasks, desc in _quasistatic_waves(physics, scene, out, store, model, keys, thetas, todo,
+                                                  solved, workers, chunk):
+                if serial:
+                    res, fails = _run_serial(solve_chunk, tasks, progress, desc)
+                else:
+                    res, fails = cluster.run(c, solve_chunk, tasks, retries=2, progress=progress, desc=desc)
+                failures += fails
+                summaries += [s for r in res if r for s in r]
     computed = sum(s["status"] == "computed" for s in summaries)
     rep = _assemble_quasistatic(scene, model, store, keys, thetas, content, code, path)
     if not failures:
@@ -272,6 +275,43 @@ def dataset(scene, out: Path, workers: int = 2, scheduler: str | None = None, pr
     return StageReport(computed, reused, rep["failed"], time.perf_counter() - t0, path, msg,
                        corrupted=len(store.corrupted), changes=tuple(changed),
                        task_failures=tuple(failures))
+
+
+def warm_start_seed(workers: int) -> int:
+    """Poses of the first wave (solved from the skin, or from reused samples)."""
+    return max(8, 2 * max(int(workers), 1))
+
+
+def _quasistatic_waves(physics, scene, out, store, model, keys, thetas, todo, solved, workers, chunk):
+    """Yield (tasks, progress label) per wave (``pipelines.warmstart``): the missing poses in
+    coverage order, each wave's starts predicted from every sample solved before it (``solved``:
+    key -> (N, 3) positions, extended here with what the previous wave stored). Within a wave
+    the poses of a task follow a nearest-neighbour path; a pose without a prediction (too few
+    solved poses) starts from its solved predecessor in the task."""
+    order = coverage_order(thetas)
+    groups = waves(order[todo[order]], len({keys[i] for i in range(len(keys)) if not todo[i]}),
+                   warm_start_seed(workers))
+    for w, wave in enumerate(groups):
+        for i in range(len(keys)):       # what the previous waves stored
+            if keys[i] not in solved and store.has(keys[i]) == "done":
+                smp = store.load(keys[i])
+                if smp is not None:
+                    solved[keys[i]] = smp["x"]
+        hist = [i for i in range(len(keys)) if keys[i] in solved]
+        hist = sorted({keys[i]: i for i in hist}.values())          # one row per distinct sample
+        pred = DisplacementPredictor(model, thetas[hist], [solved[keys[i]] for i in hist]).predict(thetas[wave]) \
+            if hist else None
+        path = wave[warm_start_order(thetas[wave])]
+        pos = {int(i): k for k, i in enumerate(wave)}
+        size = chunk or chunk_size(len(wave), workers)
+        tasks = []
+        for s in cluster.chunks(len(path), size):
+            idx = path[s]
+            d_pred = () if pred is None else tuple(pred[pos[int(i)]].astype(np.float32) for i in idx)
+            tasks.append(PoseChunk(physics, scene, str(out), str(store.root), tuple(keys[i] for i in idx),
+                                   tuple(int(i) for i in idx), thetas[idx], d_pred))
+        yield tasks, (f"{scene.name} quasistatic, wave {w + 1}/{len(groups)} ({len(wave)} poses, "
+                      + (f"starts predicted from {len(hist)} solved)" if pred is not None else "no predictor yet)"))
 
 
 def _failed_count(path: Path) -> int:
@@ -320,7 +360,8 @@ def _assemble_quasistatic(scene, model, store: SampleStore, keys, thetas, conten
             "sample_id": (np.array([i for i, _ in good], np.int64), np.int64)}
     stats = {"iterations": (stat(good, "iterations", np.int64), np.int64),
              "residual": (stat(good, "residual", np.float64, np.nan), np.float64),
-             "seconds": (secs, np.float64), "warm": (stat(good, "warm", bool, False), bool)}
+             "seconds": (secs, np.float64), "warm": (stat(good, "warm", bool, False), bool),
+             "start": (np.array([str(s["stats"].get("start", "")) for _, s in good], dtype="S9"), "S9")}
     failed = {"theta": (np.stack([thetas[i] for i, _ in bad]) if bad else np.zeros((0, b, 3)), np.float64),
               "sample_id": (np.array([i for i, _ in bad], np.int64), np.int64)}
     failed_stats = {"iterations": (stat(bad, "iterations", np.int64), np.int64),

@@ -30,7 +30,10 @@ HDF5 schema
     converged   (P,) bool           all True (failed solves are in /failed)
     sample_id   (P,) int64          index of the pose in the stage's pose list
     stats/iterations (P,) int64, stats/residual (P,) float64,
-    stats/seconds (P,) float64, stats/warm (P,) bool
+    stats/seconds (P,) float64, stats/warm (P,) bool, stats/start (P,) S9:
+                                    what the solve started from: "skin",
+                                    "neighbour" (the solved pose before it in
+                                    its task) or "predicted" (pipelines.warmstart)
     /surface    F (k, 3) int64 into the n nodes, source (n,) int64 character
                 vertex of each node (-1 on caps), uv (u, 2) float64,
                 face_uv (k, 3) int64 into uv

@@ -96,6 +96,13 @@ def warm_start(model, theta: np.ndarray, prev_theta: np.ndarray, prev_x: np.ndar
     return xs + np.einsum("nij,nj->ni", R, d_local)
 
 
+def start_from_displacement(model, theta: np.ndarray, d_local: np.ndarray) -> np.ndarray:
+    """(N, 3) x_skin(θ) + R(θ) d: a local-frame displacement ``d_local (N, 3)`` (a prediction,
+    ``pipelines.warmstart``) placed at pose ``theta``."""
+    xs, R = skin_frames(model, theta)
+    return xs + np.einsum("nij,nj->ni", R, np.asarray(d_local, np.float64))
+
+
 def warm_start_order(thetas: np.ndarray) -> np.ndarray:
     """(P,) permutation: a greedy nearest-neighbour path through the poses.
 
@@ -126,6 +133,8 @@ class PoseChunk:
     """Poses solved in sequence by one task (already in warm-start order).
 
     keys : (c,) content keys; ids : (c,) sample ids; thetas : (c, b, 3).
+    d_pred : () or (c,) predicted local displacements (N, 3) float32 (``pipelines.warmstart``),
+        None for a pose without one; a pose without starts from its solved predecessor in the chunk.
     """
     physics: Physics
     scene: object
@@ -134,6 +143,7 @@ class PoseChunk:
     keys: tuple
     ids: tuple
     thetas: np.ndarray
+    d_pred: tuple = ()
 
 
 def sample_arrays(model, theta: np.ndarray, x: np.ndarray) -> dict:
@@ -153,7 +163,8 @@ def solve_chunk(task: PoseChunk) -> list[dict]:
     store = SampleStore(Path(task.root))
     prev = None
     out = []
-    for key, sid, theta in zip(task.keys, task.ids, task.thetas):
+    preds = task.d_pred or (None,) * len(task.keys)
+    for key, sid, theta, pred in zip(task.keys, task.ids, task.thetas, preds):
         state = store.has(key)
         if state == "done":
             s = store.load(key)
@@ -164,13 +175,19 @@ def solve_chunk(task: PoseChunk) -> list[dict]:
         elif state == "failed":
             out.append({"key": key, "id": sid, "status": "failed-reused"})
             continue
-        x0 = None if prev is None else warm_start(model, theta, *prev)
+        if pred is not None:
+            x0, source = start_from_displacement(model, theta, pred), "predicted"
+        elif prev is not None:
+            x0, source = warm_start(model, theta, *prev), "neighbour"
+        else:
+            x0, source = None, "skin"
         t0 = time.perf_counter()
         x, stats = solve(model, theta, x0)
-        # "warm": the solve started from the neighbour (a solver may decline a poor warm start)
+        # "warm": the solve started from the offered start (a solver may decline a poor one)
         warm = bool(stats.get("warm_used", x0 is not None))
         stats = dict(stats, seconds=float(stats.get("seconds", time.perf_counter() - t0)),
-                     warm=warm, warm_offered=x0 is not None, sample_id=int(sid))
+                     warm=warm, warm_offered=x0 is not None, start=source if warm else "skin",
+                     sample_id=int(sid))
         ok = bool(stats.get("converged")) and bool(np.all(np.isfinite(x)))
         if not ok:
             stats["converged"] = False
@@ -179,7 +196,7 @@ def solve_chunk(task: PoseChunk) -> list[dict]:
             store.save(key, sample_arrays(model, theta, x), stats)
             prev = (theta, x)
         out.append({"key": key, "id": sid, "status": "computed" if ok else "failed",
-                    "iterations": int(stats.get("iterations", 0)), "warm": warm,
+                    "iterations": int(stats.get("iterations", 0)), "warm": warm, "start": stats["start"],
                     "seconds": stats["seconds"]})
     return out
 

@@ -135,11 +135,16 @@ def test_warm_start_order_is_a_nearest_neighbour_path():
 
 
 def test_warm_starts_save_iterations(tmp_path):
+    """Waves (pipelines.warmstart): only the very first pose starts from the skin; the rest of
+    the first wave from their task's previous pose; later waves from predictions over every
+    pose solved before them, which start closer than the neighbour."""
     r = run(scene(n=32), tmp_path, chunk=8)
     with h5py.File(r.path, "r") as f:
-        it, warm = f["stats/iterations"][()], f["stats/warm"][()]
-    assert warm.sum() == 32 - 4                                 # one cold start per chunk
-    assert it[warm].mean() < 0.9 * it[~warm].mean()
+        it, warm, start = f["stats/iterations"][()], f["stats/warm"][()], f["stats/start"][()].astype(str)
+    assert (start == "skin").sum() == 1 and (start == "neighbour").sum() == 7     # wave 1: 8 poses, 1 task
+    assert (start == "predicted").sum() == 24 and warm.sum() == 31
+    assert it[start == "predicted"].mean() < 0.85 * it[start == "neighbour"].mean()
+    assert it[start == "neighbour"].mean() <= it[start == "skin"].mean()
 
 
 def test_dask_run_equals_serial_run(tmp_path, client):

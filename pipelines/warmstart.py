@@ -1,0 +1,113 @@
+"""Warm starts for a set of random poses: solve in waves, predict each start from all solved so far.
+
+A random pose's nearest solved neighbour is far away in a 6-D joint space (on the arm's
+200 poses ~0.5 rad), and carrying the neighbour's displacement into the new skinning frames
+(``tasks.warm_start``) leaves a start 4.4 mm RMS from the equilibrium (skinning: 6.8 mm).
+Interpolating the displacement field over *all* solved poses does far better, so the poses are
+solved in waves:
+
+1. ``coverage_order`` — farthest-point order in joint-angle space (from the pose nearest rest),
+   so every prefix covers the pose space evenly and later poses sit between earlier ones;
+2. ``waves`` — the first ``seed`` poses, then waves as large as everything solved before
+   them (sizes 8, 8, 16, 32, ...: log2(P) synchronisation points);
+3. ``DisplacementPredictor`` — a cubic RBF (``scipy.interpolate.RBFInterpolator``) from
+   the joint angles that vary to the per-node displacement in the local skinning frames of
+   every solved pose, with a linear polynomial tail, quadratic once there are three poses per
+   quadratic term; a wave's starts are its predictions, x0 = x_skin(θ) + R(θ) d(θ).
+
+Measured on the arm's 200 solved poses (6 varying angles; RMS distance of the start to the
+equilibrium over free nodes, median per wave of the schedule above): history 16 → 3.9 mm,
+32 → 1.8, 64 → 1.1, 128 → 0.36 mm. Thin-plate splines gave 3.8 / 1.9 / 1.3 / 0.55 mm, a linear
+kernel 4.0 / 2.1 / 1.5 / 0.73 mm; carrying the nearest solved neighbour's displacement
+(``tasks.warm_start``) 6.6 / 6.2 / 5.5 / 3.5 mm, plain skinning 6.8 mm. The starts of one wave depend only on
+the samples solved before it, not on which worker finished first, so a run is reproducible.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from pipelines.tasks import skin_frames, start_from_displacement  # noqa: F401 (re-exported)
+
+
+def coverage_order(thetas: np.ndarray) -> np.ndarray:
+    """(P,) permutation: farthest-point order of the poses ``thetas (P, b, 3)`` (Euclidean in θ).
+
+    Starts at the pose nearest the rest pose; each next pose is the one farthest from all
+    chosen so far."""
+    t = np.asarray(thetas, np.float64).reshape(len(thetas), -1)
+    P = len(t)
+    if P == 0:
+        return np.zeros(0, np.int64)
+    order = np.empty(P, np.int64)
+    order[0] = int(np.argmin(np.linalg.norm(t, axis=1)))
+    d = np.linalg.norm(t - t[order[0]], axis=1)
+    d[order[0]] = -1.0
+    for i in range(1, P):   # inherently sequential; each step is one vectorised update
+        j = int(np.argmax(d))
+        order[i] = j
+        d = np.minimum(d, np.linalg.norm(t - t[j], axis=1))
+        d[order[: i + 1]] = -1.0
+    return order
+
+
+def waves(todo: np.ndarray, n_solved: int, seed: int) -> list[np.ndarray]:
+    """Split ``todo`` (poses to solve, in coverage order) into waves.
+
+    Each wave is as large as the number of poses solved before it (``n_solved`` already on
+    disk, plus the earlier waves), at least ``seed``: a wave's starts are predicted from all
+    the samples solved before it."""
+    todo = np.asarray(todo, np.int64)
+    out, start, solved = [], 0, int(n_solved)
+    while start < len(todo):
+        size = max(int(seed), solved)
+        out.append(todo[start:start + size])
+        start += size
+        solved += len(out[-1])
+    return out
+
+
+class DisplacementPredictor:
+    """Local-frame displacement of every node as a smooth function of the joint angles.
+
+    Parameters
+    ----------
+    model : the scene model (``skin_transforms``, ``mesh``).
+    thetas : (n, b, 3) solved poses; xs : (n, N, 3) their equilibrium positions.
+    min_per_dim : the fit needs at least this many solved poses per varying angle (plus one);
+        fewer (an early wave) and ``predict`` returns None: a linear fit through a handful of
+        poses in 6-D predicts worse than plain skinning (10.6 vs 6.8 mm RMS from 8 poses).
+    """
+
+    def __init__(self, model, thetas: np.ndarray, xs: np.ndarray, min_per_dim: int = 2):
+        self.model = model
+        th = np.asarray(thetas, np.float64)
+        self.n = len(th)
+        flat = th.reshape(self.n, -1) if self.n else np.zeros((0, 0))
+        # only the angles that vary: constant columns make the polynomial tail singular
+        self.columns = np.flatnonzero(np.ptp(flat, axis=0) > 1e-9) if self.n else np.zeros(0, np.int64)
+        self.interp = None
+        if self.n and len(self.columns) and self.n >= min_per_dim * len(self.columns) + 1:
+            from scipy.interpolate import RBFInterpolator
+            D = np.stack([_local_displacement(model, t, x) for t, x in zip(th, xs)])
+            d = len(self.columns)
+            degree = 2 if self.n >= 3 * (d + 1) * (d + 2) // 2 else 1
+            try:
+                self.interp = RBFInterpolator(flat[:, self.columns], D.reshape(self.n, -1),
+                                              kernel="cubic", degree=degree)
+            except (np.linalg.LinAlgError, ValueError):   # poses on a lower-dimensional set
+                self.interp = None
+
+    def predict(self, thetas: np.ndarray) -> np.ndarray | None:
+        """(q, N, 3) float64 predicted local displacements of poses ``thetas (q, b, 3)``, or
+        None when there are too few solved poses to fit."""
+        if self.interp is None:
+            return None
+        th = np.asarray(thetas, np.float64)
+        d = self.interp(th.reshape(len(th), -1)[:, self.columns])
+        return d.reshape(len(th), -1, 3)
+
+
+def _local_displacement(model, theta, x) -> np.ndarray:
+    """(N, 3) Rᵀ (x − x_skin) at pose ``theta``."""
+    xs, R = skin_frames(model, theta)
+    return np.einsum("nji,nj->ni", R, np.asarray(x, np.float64) - xs)

@@ -1,0 +1,73 @@
+"""Wave warm starts: coverage order, wave sizes, the displacement predictor."""
+import numpy as np
+import pytest
+
+import pipeline_fakes as fakes
+from pipelines.tasks import skin_frames, start_from_displacement, warm_start
+from pipelines.warmstart import DisplacementPredictor, coverage_order, waves
+from tetmesh.scene import parse
+
+
+def test_coverage_order_spreads_every_prefix():
+    th = np.random.default_rng(1).uniform(-1, 1, size=(60, 2, 3))
+    o = coverage_order(th)
+    assert sorted(o.tolist()) == list(range(60))
+    flat = th.reshape(60, -1)
+    assert o[0] == int(np.argmin(np.linalg.norm(flat, axis=1)))
+    # the covering radius of a prefix (largest distance of any pose to the prefix) shrinks, and
+    # a farthest-point prefix covers better than the first poses of a random order
+    def radius(idx):
+        return np.linalg.norm(flat[:, None] - flat[idx][None], axis=2).min(1).max()
+    r = [radius(o[:k]) for k in (4, 8, 16, 32)]
+    assert all(a > b for a, b in zip(r, r[1:]))
+    assert radius(o[:8]) < radius(np.arange(8))
+
+
+def test_waves_double_from_the_seed_and_count_reused_samples():
+    sizes = [len(w) for w in waves(np.arange(100), 0, 8)]
+    assert sizes == [8, 8, 16, 32, 36]
+    assert [len(w) for w in waves(np.arange(100), 50, 8)] == [50, 50]   # a resumed run
+    assert np.array_equal(np.concatenate(waves(np.arange(30), 0, 8)), np.arange(30))
+    assert waves(np.arange(0), 0, 8) == []
+
+
+@pytest.fixture(scope="module")
+def fake(tmp_path_factory):
+    sc = parse({"name": "fakebar", "poses": {"random": 0, "joints": ["lower"]}})
+    return fakes.model(sc, tmp_path_factory.mktemp("fake"))
+
+
+def _poses(n, seed):
+    th = np.zeros((n, 2, 3))
+    th[:, 1] = np.random.default_rng(seed).uniform(-0.8, 0.8, size=(n, 3))
+    return th
+
+
+def test_predictor_interpolates_the_local_displacement_field(fake):
+    train, test = _poses(40, 0), _poses(10, 1)
+    sol = np.stack([fakes._target(fake, t)[1] for t in train])
+    p = DisplacementPredictor(fake, train, sol)
+    assert list(p.columns) == [3, 4, 5]                  # only the angles that vary
+    # at a solved pose it returns that solution
+    x_back = start_from_displacement(fake, train[3], p.predict(train[3:4])[0])
+    assert np.abs(x_back - sol[3]).max() < 1e-8
+    # between solved poses it is far closer than carrying the nearest neighbour's displacement
+    err_p, err_nn, err_skin = [], [], []
+    for t in test:
+        truth = fakes._target(fake, t)[1]
+        j = int(np.argmin(np.linalg.norm((train - t).reshape(40, -1), axis=1)))
+        err_p.append(np.abs(start_from_displacement(fake, t, p.predict(t[None])[0]) - truth).max())
+        err_nn.append(np.abs(warm_start(fake, t, train[j], sol[j]) - truth).max())
+        err_skin.append(np.abs(skin_frames(fake, t)[0] - truth).max())
+    assert np.median(err_nn) > 1e-4                        # the field is not trivial
+    assert np.median(err_p) < 0.2 * np.median(err_nn) and np.median(err_p) < 0.1 * np.median(err_skin)
+
+
+def test_predictor_declines_with_too_few_poses(fake):
+    th = _poses(6, 2)                                      # 3 varying angles need >= 7 poses
+    sol = np.stack([fakes._target(fake, t)[1] for t in th])
+    assert DisplacementPredictor(fake, th, sol).predict(th[:1]) is None
+    assert DisplacementPredictor(fake, th[:0], sol[:0]).predict(th[:1]) is None
+    assert DisplacementPredictor(fake, np.concatenate([th, _poses(4, 3)]),
+                                 np.concatenate([sol, [fakes._target(fake, t)[1] for t in _poses(4, 3)]])
+                                 ).predict(th[:1]) is not None
