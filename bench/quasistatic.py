@@ -26,9 +26,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import argparse  # noqa: E402
 import json  # noqa: E402
+import os  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
+from threadpoolctl import threadpool_limits  # noqa: E402
 
 from fem.linear import direct_backend  # noqa: E402
 from fem.materials import InvertibleNeoHookean  # noqa: E402
@@ -166,6 +168,8 @@ def main(argv=None) -> int:
     ap.add_argument("--tol", type=float, default=1e-6)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--baseline-repeats", type=int, default=3)
+    ap.add_argument("--baseline-blas-threads", type=int, default=os.cpu_count(),
+                    help="BLAS threads for the scikit-fem baseline (default: all cores, OpenBLAS's default)")
     a = ap.parse_args(argv)
     X, T, fixed_nodes, x0, mat, info = mesh_pose(a.mesh) if a.mesh else scene_pose(a.scene, a.seed)
     fixed = np.repeat(fixed_nodes, 3)
@@ -183,11 +187,14 @@ def main(argv=None) -> int:
 
     base = SkfemNeoHookean(X, T, mat.mu, mat.lam)
     btimes, bcpu, bx, biters = [], [], None, 0
-    for _ in range(a.baseline_repeats):
-        t, c = time.perf_counter(), time.process_time()
-        bx, biters = base.solve(x0, fixed_nodes, el.force_scale, a.tol)
-        btimes.append(time.perf_counter() - t)
-        bcpu.append(time.process_time() - c)
+    # the baseline as the library runs it: BLAS at its default thread count (importing fem
+    # limits BLAS to one thread for our solver; SuperLU's dense kernels are BLAS calls)
+    with threadpool_limits(a.baseline_blas_threads, user_api="blas"):
+        for _ in range(a.baseline_repeats):
+            t, c = time.perf_counter(), time.process_time()
+            bx, biters = base.solve(x0, fixed_nodes, el.force_scale, a.tol)
+            btimes.append(time.perf_counter() - t)
+            bcpu.append(time.process_time() - c)
     baseline_s, baseline_cpu = float(np.median(btimes)), float(np.median(bcpu))
     x = res.x.reshape(-1, 3)
     # 'direct' names the method; the factorisation library behind it (PARDISO or SuperLU)
@@ -197,7 +204,8 @@ def main(argv=None) -> int:
     rel_diff = float(np.linalg.norm(x - bx) / max(np.linalg.norm(x - X), 1e-300))
     out = dict(tets=int(len(T)), nodes=int(len(X)), fixed_nodes=int(fixed_nodes.sum()),
                pose_s=pose_s, newton_iters=res.stats.iterations, linear_solver=solver_name,
-               baseline_s=baseline_s, baseline_iters=int(biters), speedup=baseline_s / pose_s,
+               baseline_s=baseline_s, baseline_iters=int(biters), baseline_blas_threads=a.baseline_blas_threads,
+               speedup=baseline_s / pose_s,
                rel_diff=rel_diff, pose_cpu_s=pose_cpu, baseline_cpu_s=baseline_cpu,
                speedup_cpu=baseline_cpu / pose_cpu, tol=a.tol, source=str(a.mesh) if a.mesh else a.scene,
                seed=info.get("seed"), pose_scale=info.get("pose_scale"))

@@ -13,9 +13,12 @@ The direct factorisation is MKL PARDISO (Cholesky for the PSD-projected Hessians
 indefinite LDL^T with Bunch-Kaufman pivoting where a matrix may be indefinite or Cholesky fails by
 round-off; the upper triangle) when the ``mkl`` wheel (PyPI; a pyproject dependency) is
 installed: on the arm-scene Newton matrix (9,939 free dofs) it factors ~3-4x faster than
-SuperLU. MKL runs its sequential layer: one core per solve, so it never oversubscribes the
-single-threaded Dask workers (the parallelism is across poses), and one thread factored faster than
-two on this 2-core box (0.060 s vs 0.080 s). Without MKL it falls back to SuperLU; the solution's
+SuperLU. MKL runs its TBB threading layer, the runtime numba's threads use too, so the two share
+one pool instead of oversubscribing the cores: in one process on this 2-core box PARDISO's share
+of an arm-scene Newton solve is 0.19 s on two threads against 0.33 s on one (measured with BLAS at
+one thread, see ``fem/__init__``: OpenBLAS's spinning threads had made two MKL threads slower
+than one, 0.080 vs 0.060 s a factorisation). Dask workers set MKL_NUM_THREADS=1 (the parallelism
+is across poses there). Without MKL it falls back to SuperLU; the solution's
 ``method`` stays 'direct'; ``direct_backend()`` and ``factorisation(A).name`` say which was used.
 A refactorisation (``PardisoFactor.refactor``, used by ``StepSolver``) of a matrix with the stored
 pattern of the last one keeps PARDISO's symbolic analysis (METIS ordering + symbolic factorisation)
@@ -106,7 +109,7 @@ class SuperLUFactor:
 
 @functools.cache
 def _mkl_pardiso():
-    """MKL's ``pardiso`` C entry point, sequential layer, or None when MKL is not installed."""
+    """MKL's ``pardiso`` C entry point, TBB threading layer, or None when MKL is not installed."""
     names = ["libmkl_rt.so.3", "libmkl_rt.so.2", "libmkl_rt.so"]
     for root in (sys.prefix, site.getuserbase()):
         names += sorted(glob.glob(os.path.join(root, "lib", "libmkl_rt.so*")), key=len)
@@ -115,8 +118,9 @@ def _mkl_pardiso():
             lib = ctypes.CDLL(name)
         except OSError:
             continue
-        # before any other MKL call: no OpenMP runtime, one thread (see the module docstring)
-        lib.MKL_Set_Threading_Layer(ctypes.c_int(1))           # MKL_THREADING_SEQUENTIAL
+        # before any other MKL call: the TBB layer (see the module docstring); MKL_NUM_THREADS
+        # (1 in Dask workers) still sets how many threads it uses
+        lib.MKL_Set_Threading_Layer(ctypes.c_int(4))           # MKL_THREADING_TBB
         f = lib.pardiso
         i32 = ctypes.POINTER(ctypes.c_int32)
         f.argtypes = [ctypes.c_void_p, i32, i32, i32, i32, i32, ctypes.c_void_p, i32, i32, i32, i32,

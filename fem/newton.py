@@ -169,7 +169,9 @@ class _Restriction:
             self._pattern = (entry.indices, entry.indptr, entry.shape)
             self._key = (H.indptr.copy(), H.indices.copy())
         indices, indptr, shape = self._pattern
-        return sp.csr_matrix((H.data[self._pos], indices, indptr), shape=shape)
+        Hf = sp.csr_matrix((H.data[self._pos], indices, indptr), shape=shape)
+        Hf.has_canonical_format = True     # sorted once above: spare every later O(nnz) check
+        return Hf
 
 
 def _solve_step(solver, H_ff, rhs, x, free, settings, r, stats, definite=True):

@@ -14,7 +14,7 @@ import numba
 import numpy as np
 import scipy.sparse as sp
 
-from .assembly import assemble_matrix, pattern
+from .assembly import pattern
 from .elements import assembled_forces, deformation_gradients, rest_elements
 from .materials import stiffness
 
@@ -88,7 +88,7 @@ class Sum:
         return np.unique(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.int64)
 
 
-PARALLEL_MIN_TETS = 20000   # below this, thread start-up costs more than it saves (fused serial path)
+PARALLEL_MIN_TETS = 512     # fused threaded kernel from here: 2 threads 0.46 vs 0.86 ms at 576 tets, 22.6 vs 46.2 ms at 28k
 
 
 class Elastic:
@@ -138,12 +138,11 @@ class Elastic:
         project = self.project if project is None else project
         mu, h1, h2 = self.material.stiffness_parameters(F)
         pat = self.pattern
-        if numba.get_num_threads() == 1 or e.n_tets < PARALLEL_MIN_TETS:
-            data = stiffness.assemble_hessian(F, e.gradients, e.volumes, mu, h1, h2, bool(project), e.T,
-                                              pat.indptr, pat.block_slot, pat.nnz)
-            return pat.matrix(data)
-        blocks = stiffness.element_hessians(F, e.gradients, e.volumes, mu, h1, h2, bool(project))
-        return assemble_matrix(pat, blocks)
+        args = (F, e.gradients, e.volumes, mu, h1, h2, bool(project), e.T, pat.indptr, pat.block_slot, pat.nnz)
+        threads = numba.get_num_threads()
+        if threads == 1 or e.n_tets < PARALLEL_MIN_TETS:
+            return pat.matrix(stiffness.assemble_hessian(*args))
+        return pat.matrix(stiffness.assemble_hessian_threads(*args, threads))
 
 
 def _diagonal(values: np.ndarray, n_dofs: int) -> sp.csr_matrix:

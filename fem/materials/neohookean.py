@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from . import stiffness
@@ -45,15 +46,37 @@ def _lame_from_youngs(E: float, nu: float) -> dict:
 
 def determinants(F: np.ndarray) -> np.ndarray:
     """(m,) det F for F (m, 3, 3), as the triple product of the columns."""
-    return np.einsum("mi,mi->m", F[:, :, 0], np.cross(F[:, :, 1], F[:, :, 2]))
+    return _determinants(np.ascontiguousarray(F, dtype=np.float64))
 
 
 def cofactors(F: np.ndarray) -> np.ndarray:
     """(m, 3, 3) cof F = dJ/dF: column j is f_{j+1} x f_{j+2} (f_j the columns of F)."""
-    C = np.empty_like(F)
-    C[:, :, 0] = np.cross(F[:, :, 1], F[:, :, 2])
-    C[:, :, 1] = np.cross(F[:, :, 2], F[:, :, 0])
-    C[:, :, 2] = np.cross(F[:, :, 0], F[:, :, 1])
+    return _cofactors(np.ascontiguousarray(F, dtype=np.float64))
+
+
+# numba loops: numpy's cross on (m, 3) column slices cost ~0.6 ms a call on 20k elements,
+# 24 ms of a 0.44 s arm-scene Newton solve
+@numba.njit(cache=True)
+def _determinants(F):
+    m = F.shape[0]
+    J = np.empty(m)
+    for e in range(m):
+        J[e] = (F[e, 0, 0] * (F[e, 1, 1] * F[e, 2, 2] - F[e, 2, 1] * F[e, 1, 2])
+                - F[e, 1, 0] * (F[e, 0, 1] * F[e, 2, 2] - F[e, 2, 1] * F[e, 0, 2])
+                + F[e, 2, 0] * (F[e, 0, 1] * F[e, 1, 2] - F[e, 1, 1] * F[e, 0, 2]))
+    return J
+
+
+@numba.njit(cache=True)
+def _cofactors(F):
+    m = F.shape[0]
+    C = np.empty((m, 3, 3))
+    for e in range(m):
+        for j in range(3):
+            a, b = (j + 1) % 3, (j + 2) % 3
+            C[e, 0, j] = F[e, 1, a] * F[e, 2, b] - F[e, 2, a] * F[e, 1, b]
+            C[e, 1, j] = F[e, 2, a] * F[e, 0, b] - F[e, 0, a] * F[e, 2, b]
+            C[e, 2, j] = F[e, 0, a] * F[e, 1, b] - F[e, 1, a] * F[e, 0, b]
     return C
 
 
