@@ -17,8 +17,8 @@ SuperLU. MKL runs its TBB threading layer, the runtime numba's threads use too, 
 one pool instead of oversubscribing the cores: in one process on this 2-core box PARDISO's share
 of an arm-scene Newton solve is 0.19 s on two threads against 0.33 s on one (measured with BLAS at
 one thread, see ``fem/__init__``: OpenBLAS's spinning threads had made two MKL threads slower
-than one, 0.080 vs 0.060 s a factorisation). Dask workers set MKL_NUM_THREADS=1 (the parallelism
-is across poses there). Without MKL it falls back to SuperLU; the solution's
+than one, 0.080 vs 0.060 s a factorisation). Where MKL_NUM_THREADS=1 (Dask workers: the
+parallelism is across poses there) MKL runs its sequential layer instead. Without MKL it falls back to SuperLU; the solution's
 ``method`` stays 'direct'; ``direct_backend()`` and ``factorisation(A).name`` say which was used.
 A refactorisation (``PardisoFactor.refactor``, used by ``StepSolver``) of a matrix with the stored
 pattern of the last one keeps PARDISO's symbolic analysis (METIS ordering + symbolic factorisation)
@@ -107,6 +107,11 @@ class SuperLUFactor:
         return self._lu.solve(b)
 
 
+def _one_thread() -> bool:
+    """True when the process asked for one MKL thread (MKL_NUM_THREADS=1) or has one core."""
+    return os.environ.get("MKL_NUM_THREADS", "").strip() == "1" or (os.cpu_count() or 1) == 1
+
+
 @functools.cache
 def _mkl_pardiso():
     """MKL's ``pardiso`` C entry point, TBB threading layer, or None when MKL is not installed."""
@@ -118,9 +123,11 @@ def _mkl_pardiso():
             lib = ctypes.CDLL(name)
         except OSError:
             continue
-        # before any other MKL call: the TBB layer (see the module docstring); MKL_NUM_THREADS
-        # (1 in Dask workers) still sets how many threads it uses
-        lib.MKL_Set_Threading_Layer(ctypes.c_int(4))           # MKL_THREADING_TBB
+        # before any other MKL call: the TBB layer (see the module docstring), or the sequential
+        # one where MKL_NUM_THREADS=1 (Dask workers): MKL's TBB layer ignores MKL_NUM_THREADS, and
+        # two workers each factoring on two TBB threads made the blob's dynamics 0.61 s a frame
+        # instead of 0.36-0.42
+        lib.MKL_Set_Threading_Layer(ctypes.c_int(1 if _one_thread() else 4))   # SEQUENTIAL / TBB
         f = lib.pardiso
         i32 = ctypes.POINTER(ctypes.c_int32)
         f.argtypes = [ctypes.c_void_p, i32, i32, i32, i32, i32, ctypes.c_void_p, i32, i32, i32, i32,

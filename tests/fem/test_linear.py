@@ -254,3 +254,18 @@ def test_newton_hands_its_factors_to_the_next_solve_of_the_same_mesh():
         assert PARDISO_POOL._idle == [] and np.array_equal(r3.x, r1.x)
     finally:
         PARDISO_POOL.size = size
+
+
+def test_mkl_threading_layer_rule(monkeypatch):
+    """MKL runs sequentially where one thread was asked for (Dask workers set MKL_NUM_THREADS=1:
+    its TBB layer would ignore that and oversubscribe the cores), threaded elsewhere."""
+    from fem.linear import _one_thread
+    monkeypatch.setenv("MKL_NUM_THREADS", "1")
+    assert _one_thread()
+    monkeypatch.setenv("MKL_NUM_THREADS", "2")
+    monkeypatch.setattr("os.cpu_count", lambda: 2)
+    assert not _one_thread()
+    monkeypatch.delenv("MKL_NUM_THREADS")
+    assert not _one_thread()
+    monkeypatch.setattr("os.cpu_count", lambda: 1)
+    assert _one_thread()

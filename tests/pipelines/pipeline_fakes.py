@@ -202,3 +202,9 @@ def raise_once(marker: str) -> int:
 
 def thread_env(_=None) -> str:
     return os.environ.get("OMP_NUM_THREADS", "")
+
+
+def mkl_sequential(_=None) -> bool:
+    """In a worker: does fem.linear run MKL on its sequential layer (one thread)?"""
+    from fem.linear import _one_thread
+    return _one_thread()

@@ -12,6 +12,7 @@ def client():
 
 def test_workers_are_single_threaded(client):
     assert set(client.run(fakes.thread_env).values()) == {"1"}
+    assert set(client.run(fakes.mkl_sequential).values()) == {True}   # MKL's TBB layer would not be
     assert len(client.scheduler_info()["workers"]) == 2
 
 
