@@ -18,8 +18,9 @@ one pool instead of oversubscribing the cores: in one process on this 2-core box
 of an arm-scene Newton solve is 0.19 s on two threads against 0.33 s on one (measured with BLAS at
 one thread, see ``fem/__init__``: OpenBLAS's spinning threads had made two MKL threads slower
 than one, 0.080 vs 0.060 s a factorisation). Where MKL_NUM_THREADS=1 (Dask workers: the
-parallelism is across poses there) MKL runs its sequential layer instead. Without MKL it falls back to SuperLU; the solution's
-``method`` stays 'direct'; ``direct_backend()`` and ``factorisation(A).name`` say which was used.
+parallelism is across poses there) MKL runs its sequential layer instead. Without MKL it falls
+back to SuperLU; the solution's ``method`` stays 'direct'; ``direct_backend()`` and
+``factorisation(A).name`` say which was used.
 A refactorisation (``PardisoFactor.refactor``, used by ``StepSolver``) of a matrix with the stored
 pattern of the last one keeps PARDISO's symbolic analysis (METIS ordering + symbolic factorisation)
 and redoes only the numeric phase: 0.04-0.06 s instead of ~0.10 s on the arm-scene matrix above.
