@@ -397,7 +397,7 @@ class StepSolver:
         self._exact_indefinite = False
 
     def solve(self, A: sp.csr_matrix, b: np.ndarray, B: np.ndarray | None, rtol: float,
-              definite: bool = True) -> LinearSolution:
+              definite: bool = True, lagged: bool = False) -> LinearSolution:
         """Solve A dx = b (A symmetric (k, k), b (k,)) to relative residual ``rtol`` (exactly for a
         fresh factorisation); B (k, 6) near-nullspace for AMG.
 
@@ -406,9 +406,13 @@ class StepSolver:
         fails; an exact Hessian (``definite`` False) that Cholesky rejected once goes straight
         to LDL^T for the rest of the solve. An indefinite exact Hessian still gives a usable
         Newton direction often enough (Newton checks descent): with the penalty of an
-        interpenetrating arm pose, refusing it turned a 6-step quadratic tail into 11 linear steps."""
+        interpenetrating arm pose, refusing it turned a 6-step quadratic tail into 11 linear steps.
+
+        ``lagged``: try CG preconditioned by the current factors even after lagged CG has run
+        over budget in this solve (the caller knows A is close to the factored matrix: the
+        second of two consecutive exact-Hessian steps)."""
         if self.method == "direct":
-            return self._direct(A, b, rtol, definite)
+            return self._direct(A, b, rtol, definite, lagged)
         if self._ml is not None:
             sol = self._pcg(A, b, rtol)
             if sol is not None and sol.iterations <= self.rebuild_factor * max(self._base_iterations, 5):
@@ -434,10 +438,11 @@ class StepSolver:
         PARDISO_POOL.give(self._lu)
         self._lu = None
 
-    def _direct(self, A, b, rtol, definite=True):
+    def _direct(self, A, b, rtol, definite=True, lagged=False):
         lu = self._lu
-        budget = self.lagged_budget()
-        if lu is not None and getattr(lu, "valid", True) and budget >= 1 and not self._lagged_failed:
+        # a caller-requested retry gets a fixed budget: its outcome must not depend on timings
+        budget = min(3, self.lagged_max_iterations) if lagged and self._lagged_failed else self.lagged_budget()
+        if lu is not None and getattr(lu, "valid", True) and budget >= 1 and (lagged or not self._lagged_failed):
             M = spla.LinearOperator(A.shape, matvec=lambda v: lu.solve(np.ascontiguousarray(v)), dtype=float)
             sol = self._pcg(A, b, rtol, M, "direct", budget)
             if sol is not None:

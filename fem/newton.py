@@ -174,11 +174,11 @@ class _Restriction:
         return Hf
 
 
-def _solve_step(solver, H_ff, rhs, x, free, settings, r, stats, definite=True):
+def _solve_step(solver, H_ff, rhs, x, free, settings, r, stats, definite=True, lagged=False):
     # forcing term ~ residual keeps the quadratic tail of inexact Newton
     rtol = float(np.clip(0.1 * r, 1e-10, settings.amg_rtol))
     B = rigid_modes(x)[free] if solver.method == "amg" else None
-    sol = solver.solve(H_ff, rhs, B, rtol, definite)
+    sol = solver.solve(H_ff, rhs, B, rtol, definite, lagged)
     stats.linear_iterations.append(sol.iterations)
     stats.linear_solver = sol.method if stats.linear_solver in ("", sol.method) else "mixed"
     return sol.dx
@@ -234,6 +234,7 @@ def newton(potential, x0, fixed=None, settings: NewtonSettings = NewtonSettings(
     solver = StepSolver(method_for(int(free.sum()), settings.linear, settings.direct_max_dofs))
     restricted = _Restriction(free)
     exact_allowed = settings.exact_below > 0 and bool(getattr(potential, "has_exact_hessian", False))
+    last_exact = False
     try:  # the factors go back to the pool however the solve ends
         while True:
             r = float(np.abs(g[free]).max()) / fscale
@@ -251,7 +252,10 @@ def newton(potential, x0, fixed=None, settings: NewtonSettings = NewtonSettings(
             if exact:
                 H_ff = restricted(potential.hessian(x, project=False))
                 try:
-                    dx_f = _solve_step(solver, H_ff, -g_f, x, free, settings, r, stats, definite=False)
+                    # consecutive exact steps near convergence: the Hessian barely moves, so the
+                    # last step's factors precondition CG to the forcing tolerance in a few iterations
+                    dx_f = _solve_step(solver, H_ff, -g_f, x, free, settings, r, stats, definite=False,
+                                       lagged=last_exact)
                     slope = float(g_f @ dx_f)
                 except LinearSolveError:
                     slope = np.nan
@@ -259,6 +263,7 @@ def newton(potential, x0, fixed=None, settings: NewtonSettings = NewtonSettings(
                     stats.exact_hessian_steps += 1
                 else:  # exact Hessian indefinite here: projected from now on
                     exact_allowed, dx_f = False, None
+            last_exact = dx_f is not None
             if dx_f is None:
                 H_ff = restricted(potential.hessian(x))
                 try:
