@@ -18,9 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
-# exact Hessian below residual 1 (fem's default: 1e-2): on 7 arm poses solved from the skin and
-# from predicted starts, 70 / 41 Newton iterations against 73 / 48, and 8.9 s against 10.3 s cold
-SOLVER = {"tol": 1e-6, "max_iters": 60, "exact_below": 1.0}
+# fem's exact_below (1e-2). 1.0 saved ~10 % of the arm's iterations (7 poses, skin and predicted
+# starts: 70 / 41 against 73 / 48) but lost two of the bar's 48 poses to the 60-iteration cap: exact
+# steps from residual ~1 slid along the bent elbow's soft mode (residual 5e-3 -> 4 with the energy
+# still falling) where the projected steps converge in 53 and 27 iterations
+SOLVER = {"tol": 1e-6, "max_iters": 60}
 
 
 def load_model(scene, out: Path):
@@ -125,10 +127,10 @@ def _stats(r, seconds: float) -> dict:
             "linear_solver": s.linear_solver}
 
 
-def _safe_start(pot, contact, xs: np.ndarray, xw: np.ndarray) -> tuple[np.ndarray, bool]:
+def _safe_start(pot, contact, xs: np.ndarray, xw: np.ndarray) -> tuple[np.ndarray, bool, np.ndarray]:
     """The start of a quasistatic solve: the offered warm start ``xw (N, 3)`` or the skinned
     positions ``xs (N, 3)``, whichever has the lower energy (a far neighbour's transported
-    solution can be worse than plain skinning); returns (start, warm used).
+    solution can be worse than plain skinning); returns (start, warm used, the other one).
 
     With contact and a skinned pose that is intersection-free, the warm start is first moved
     only as far as continuous collision detection allows, vertex by vertex (a prediction a
@@ -146,8 +148,8 @@ def _safe_start(pot, contact, xs: np.ndarray, xw: np.ndarray) -> tuple[np.ndarra
         pot = Sum([pot, contact.barrier])
     ew, ec = pot.energy(xw.ravel()), pot.energy(xs.ravel())
     if np.isfinite(ew) and ew < ec:
-        return xw, True
-    return xs.copy(), False
+        return xw, True, xs.copy()
+    return xs.copy(), False, xw
 
 
 def solve_pose(model, theta: np.ndarray, x0: np.ndarray | None = None, settings=None):
@@ -165,8 +167,9 @@ def solve_pose(model, theta: np.ndarray, x0: np.ndarray | None = None, settings=
     Returns
     -------
     x : (N, 3) float64 equilibrium (the last iterate if not converged).
-    stats : dict with iterations, residual, converged, message, seconds,
-        line_search_steps, linear_iterations, linear_solver, warm_used.
+    stats : dict with iterations (of every attempt), residual, converged, message, seconds,
+        line_search_steps, linear_iterations, linear_solver, warm_used (the start that produced
+        the answer), retried (the first start did not converge and the other one was tried).
     """
     from fem.contact import PenetrationError, solve_with_contact
     from fem.newton import NewtonError, NewtonSettings, newton
@@ -175,25 +178,37 @@ def solve_pose(model, theta: np.ndarray, x0: np.ndarray | None = None, settings=
     settings = settings or NewtonSettings(**SOLVER, raise_on_failure=False)
     xs = model.skin(np.asarray(theta, np.float64)[None])[0]
     pot = _internal(ph, xs, model.spring_nodes, model.scene.dynamics.gravity)
-    x, warm = xs.copy(), False
+    starts = [(xs.copy(), False)]
     if x0 is not None:
         xw = np.array(x0, np.float64)
         xw[model.kinematic] = xs[model.kinematic]
-        x, warm = _safe_start(pot, ph.contact, xs, xw)
-    try:
-        if ph.contact is None:
-            r = newton(pot, x.ravel(), ph.fixed, settings)
-        else:
-            r, _ = solve_with_contact(pot, x.ravel(), ph.contact, ph.fixed, settings)
-    except NewtonError as e:
-        if e.result is None:
-            raise
-        r = e.result
-    except PenetrationError as e:
-        return x, {"iterations": 0, "residual": float("nan"), "converged": False, "message": str(e),
-                   "seconds": time.perf_counter() - t0, "line_search_steps": 0, "linear_iterations": 0,
-                   "linear_solver": "", "warm_used": warm}
-    return r.x.reshape(-1, 3), dict(_stats(r, time.perf_counter() - t0), warm_used=warm)
+        x, warm, other = _safe_start(pot, ph.contact, xs, xw)
+        # a solve that does not converge from the chosen start is tried once from the other: on
+        # the bent bar some poses stall from the skin and converge from a solved neighbour
+        starts = [(x, warm), (other, not warm)]
+    done = 0
+    for k, (x, warm) in enumerate(starts):
+        try:
+            if ph.contact is None:
+                r = newton(pot, x.ravel(), ph.fixed, settings)
+            else:
+                r, _ = solve_with_contact(pot, x.ravel(), ph.contact, ph.fixed, settings)
+        except NewtonError as e:
+            if e.result is None:
+                raise
+            r = e.result
+        except PenetrationError as e:
+            if k + 1 < len(starts):
+                continue
+            return x, {"iterations": done, "residual": float("nan"), "converged": False, "message": str(e),
+                       "seconds": time.perf_counter() - t0, "line_search_steps": 0, "linear_iterations": 0,
+                       "linear_solver": "", "warm_used": warm, "retried": k > 0}
+        done += r.stats.iterations
+        if r.stats.converged:
+            break
+    st = dict(_stats(r, time.perf_counter() - t0), warm_used=warm, retried=k > 0)
+    st["iterations"] = done
+    return r.x.reshape(-1, 3), st
 
 
 def simulate_segment(model, thetas: np.ndarray, fps: float, state: dict | None = None,

@@ -32,6 +32,26 @@ def test_bent_pose_converges_and_warm_start_from_solution_is_free(bar):
     np.testing.assert_allclose(x2, x, atol=1e-8)
 
 
+def test_a_start_that_does_not_converge_is_retried_from_the_other(bar, monkeypatch):
+    """The chosen start fails (a wild one within a tight iteration cap); the solve is retried
+    from the other start (the skin) and the answer, its start and both attempts are reported."""
+    from fem.newton import NewtonSettings
+    th = np.zeros((2, 3))
+    th[1, 2] = np.radians(25)
+    ref, st_ref = samples.solve_pose(bar, th)
+    xs = bar.skin(th[None])[0]
+    wild = xs + 0.02 * np.random.default_rng(0).standard_normal(xs.shape)
+    monkeypatch.setattr(samples, "_safe_start", lambda pot, contact, xs_, xw: (xw, True, xs_.copy()))
+    cap = NewtonSettings(tol=1e-6, max_iters=st_ref["iterations"] + 2, raise_on_failure=False)
+    x, st = samples.solve_pose(bar, th, wild, cap)
+    assert st["converged"] and st["retried"] and not st["warm_used"]
+    assert st["iterations"] >= cap.max_iters + st_ref["iterations"]     # both attempts counted
+    np.testing.assert_allclose(x, ref, atol=1e-7)
+    # with no second start there is nothing to retry: an honest failure
+    x1, st1 = samples.solve_pose(bar, th, None, NewtonSettings(tol=1e-6, max_iters=1, raise_on_failure=False))
+    assert not st1["converged"] and not st1["retried"]
+
+
 def test_quasistatic_and_dynamic_ground_truth_sag_under_the_same_gravity(tmp_path):
     """blob has gravity: its rest-pose equilibrium sags, and a dynamic run
     held at the rest pose stays at that equilibrium (the two stages agree)."""
