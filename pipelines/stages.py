@@ -314,6 +314,14 @@ def _quasistatic_waves(physics, scene, out, store, model, keys, thetas, todo, so
                       + (f"starts predicted from {len(hist)} solved)" if pred is not None else "no predictor yet)"))
 
 
+def _converged_prefix(bad) -> int:
+    """Frames of a failed dynamics segment before its first unconverged one that were kept
+    (0 when none, or for a record written before the prefix was stored)."""
+    if bad is None or "prefix_x_D" not in bad:
+        return 0
+    return int(len(bad["prefix_x_D"]))
+
+
 def _failed_count(path: Path) -> int:
     try:
         with open_h5(path) as f:
@@ -462,12 +470,19 @@ def dynamics(scene, out: Path, workers: int = 2, scheduler: str | None = None, p
         if len(parts) < len(segs):
             s_bad, k_bad = segs[len(parts)]
             bad = store.load(k_bad, failed=True) if store.has(k_bad) == "failed" else None
-            if bad is None or not parts:
+            keep = _converged_prefix(bad)
+            if bad is None or not (parts or keep):
                 incomplete.append(name)
                 continue
             # a segment that did not converge ends the motion: publish the converged frames
-            # before it (ground truth), never the failed ones, and say so
-            truncated[name] = {"frames": int(s_bad.start), "of": int(len(m.theta)),
+            # before it and its own converged frames up to the first failed one (ground truth),
+            # never the failed ones, and say so
+            if keep:
+                parts.append({"theta": bad["theta"][:keep], "iterations": bad["iterations"][:keep],
+                              "residual": bad["residual"][:keep], "converged": bad["converged"][:keep],
+                              **{k: bad[f"prefix_{k}"] for k in ("root_translation", "x_D", "x_skin",
+                                                                 "frame_seconds")}})
+            truncated[name] = {"frames": int(s_bad.start) + keep, "of": int(len(m.theta)),
                                "reason": str(bad["stats"].get("message", "a frame did not converge"))}
         cat = {k: np.concatenate([p[k] for p in parts]) for k in
                ("theta", "root_translation", "x_D", "x_skin", "iterations", "residual", "frame_seconds",
@@ -493,7 +508,7 @@ def dynamics(scene, out: Path, workers: int = 2, scheduler: str | None = None, p
            + (f", {len(store.corrupted)} corrupted segment file(s) recomputed" if store.corrupted else "")
            + (f", {len(failures)} task(s) failed after retries: {failures[0].error}" if failures else "")
            + (f"; incomplete: {', '.join(incomplete)} (rerun to resume)" if incomplete else "")
-           + "".join(f"; {n}: published frames 0-{t['frames'] - 1} of {t['of']} (the segment from frame "
+           + "".join(f"; {n}: published frames 0-{t['frames'] - 1} of {t['of']} (frame "
                      f"{t['frames']} did not converge: {t['reason'][:160]})" for n, t in truncated.items())
            + _changes_note(changed if computed else []) + f" -> {path}")
     return StageReport(computed, reused, seg_failed, time.perf_counter() - t0, path, msg,

@@ -255,8 +255,13 @@ def simulate(task: Segment, previous: dict | None) -> dict:
               "converged": conv, "state_x": new_state["x"], "state_v": new_state["v"]}
     if not ok:
         why = "; ".join(str(m) for m in stats.get("message", [])) or "a frame did not converge"
-        store.save(task.key, {k: arrays[k] for k in ("theta", "iterations", "residual", "converged")},
-                   dict(meta, converged=False, message=why), failed=True)
+        # the frames before the first unconverged one are ground truth: kept, so the motion can
+        # be published up to there (the rest of the segment's arrays are not)
+        keep = int(np.argmin(conv)) if not conv.all() else 0
+        prefix = {k: arrays[k][:keep] for k in ("root_translation", "x_D", "x_skin", "frame_seconds")}
+        store.save(task.key, dict({k: arrays[k] for k in ("theta", "iterations", "residual", "converged")},
+                                  **{f"prefix_{k}": v for k, v in prefix.items()}),
+                   dict(meta, converged=False, message=why, converged_prefix=keep), failed=True)
         return {"key": task.key, "status": "failed", "state": None}
     store.save(task.key, arrays, dict(meta, converged=True))
     return {"key": task.key, "status": "computed", "state": new_state,

@@ -165,7 +165,8 @@ def test_a_segment_that_fails_ends_its_motion_and_the_converged_frames_are_publi
     run = lambda: stages.dynamics(sc, tmp_path, workers=0, physics=fakes.PHYSICS, progress=False,
                                   segment_frames=10)
     r = run()
-    ok = 10 * (first // 10)                                   # frames of the segments before it
+    ok = first            # the segments before it and its own frames before the failed one
+    assert first % 10                                         # ... which is not a segment's first
     assert r.failed == 1 and f"published frames 0-{ok - 1} of 60" in r.message
     assert "fake: no convergence" in r.message                # the reason is kept and said
     with h5py.File(r.path, "r") as f:
