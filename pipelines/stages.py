@@ -66,7 +66,11 @@ class ValidationReport:
 
 
 def _content_hash(schema: str, keys: list[str]) -> str:
+    """Hash of what a stage's HDF5 file holds: its schema, its samples' keys and the code that
+    assembles them (this module: a changed assembly re-writes the file from the stored samples
+    without recomputing any)."""
     h = hashlib.sha256(schema.encode())
+    h.update(cache.source_digest(Path(__file__)).encode())
     for k in keys:
         h.update(k.encode())
     return h.hexdigest()[:24]

@@ -221,3 +221,18 @@ def test_filtered_training_poses_are_kept_and_redrawn_only_when_their_inputs_cha
     assert len(calls) > n and not np.array_equal(a, b)
     (tmp_path / "poses.npz").write_bytes(b"not an npz")               # unreadable: redrawn, no error
     assert np.array_equal(stages.training_thetas(sc2, model, tmp_path), b)
+
+
+def test_a_changed_assembler_rewrites_the_file_from_the_stored_samples(tmp_path, monkeypatch):
+    """The HDF5 content hash covers the code that assembles it: after a change of that code
+    the file is written again from the stored samples, and no sample is recomputed."""
+    r1 = run(scene(), tmp_path)
+    assert "nothing to do" in run(scene(), tmp_path).message
+    real = stages.cache.source_digest
+    monkeypatch.setattr(stages.cache, "source_digest",
+                        lambda p: real(p) + ("x" if p.name == "stages.py" else ""))
+    r2 = run(scene(), tmp_path)
+    assert r2.computed == 0 and r2.reused == 16 and "nothing to do" not in r2.message
+    with h5py.File(r1.path, "r") as f:
+        assert f["x_qs_volume"].shape[0] == 16
+    assert "nothing to do" in run(scene(), tmp_path).message
