@@ -142,8 +142,8 @@ class PardisoFactor:
     """MKL PARDISO factors of the symmetric matrix A (k, k): Cholesky LL^T (mtype 2) when
     ``spd``, else LDL^T with Bunch-Kaufman pivoting (mtype -2, symmetric indefinite).
 
-    Cholesky is ~1.5x faster on the arm-scene Newton matrix (0.036 vs 0.054 s a numeric
-    factorisation) and is what every PSD-projected Hessian gets; it raises
+    Cholesky is what every PSD-projected Hessian gets (0.036 vs 0.054 s a numeric factorisation
+    of the arm-scene Newton matrix timed alone; inside Newton the two came out close); it raises
     NotPositiveDefiniteError on an indefinite matrix (the handle keeps its analysis). Raises
     LinearSolveError when A is singular (LDL^T perturbs zero pivots instead of failing; a
     perturbed pivot on these matrices means a free rigid mode)."""
@@ -155,6 +155,7 @@ class PardisoFactor:
             raise RuntimeError("MKL is not installed: pip install pypardiso (or mkl)")
         self.spd = bool(spd)
         self._MTYPE = 2 if self.spd else -2
+        self._err = 0            # PARDISO's error code of the last failed call
         self._pt = np.zeros(64, dtype=np.int64)
         self._iparm = np.zeros(64, dtype=np.int32)
         self._pattern = None     # (indptr, indices) of the A whose pattern PARDISO analysed
@@ -203,7 +204,7 @@ class PardisoFactor:
         try:
             self._call(phase, np.zeros(n))
         except LinearSolveError as e:
-            if self.spd and getattr(self, "_err", 0) == -4:
+            if self.spd and self._err == -4:
                 raise NotPositiveDefiniteError(f"Cholesky factorisation failed: the matrix is not positive "
                                                f"definite (PARDISO error -4, pivot {self._iparm[29]})") from e
             raise
@@ -321,11 +322,8 @@ def factorisation(A: sp.csr_matrix, reuse=None, spd: bool = False):
         if isinstance(reuse, PardisoFactor) and reuse.spd == spd:
             return reuse.refactor(A)
         pooled = PARDISO_POOL.take(A, spd)
-        if pooled is not None:
-            PARDISO_POOL.give(reuse)
-            return pooled.refactor(A)
-        PARDISO_POOL.give(reuse)
-        return PardisoFactor(A, spd=spd)
+        PARDISO_POOL.give(reuse)              # the other kind's handle waits for its next use
+        return pooled.refactor(A) if pooled is not None else PardisoFactor(A, spd=spd)
     return SuperLUFactor(A)
 
 

@@ -185,7 +185,7 @@ def solve_pose(model, theta: np.ndarray, x0: np.ndarray | None = None, settings=
         x, warm, other = _safe_start(pot, ph.contact, xs, xw)
         # a solve that does not converge from the chosen start is tried once from the other: on
         # the bent bar some poses stall from the skin and converge from a solved neighbour
-        starts = [(x, warm), (other, not warm)]
+        starts = [(x, warm)] + ([(other, not warm)] if np.isfinite(other).all() else [])
     done = 0
     for k, (x, warm) in enumerate(starts):
         try:

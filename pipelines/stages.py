@@ -31,8 +31,8 @@ import numpy as np
 from pipelines import cache, cluster, poses
 from pipelines.store import (DYNAMICS_SCHEMA, QUASISTATIC_SCHEMA, SampleStore, StoreError,
                              atomic_savez, atomic_write_text, common_attrs, h5_attr, open_h5, write_h5)
-from pipelines.tasks import (Physics, PoseChunk, Segment, default_physics, model_of, simulate,
-                             solve_chunk, warm_start_order)
+from pipelines.tasks import (Physics, PoseChunk, Segment, default_physics, local_displacement, model_of,
+                             simulate, solve_chunk, warm_start_order)
 from pipelines.warmstart import DisplacementPredictor, coverage_order, waves
 
 
@@ -241,14 +241,10 @@ def dataset(scene, out: Path, workers: int = 2, scheduler: str | None = None, pr
     manifest = _manifest(d, "quasistatic")
     changed = cache.changes(_load_manifest(manifest), {"inputs": inputs, "mesh_key": model.key,
                                                        "code": code})
-    # verify what is on disk: a file that does not read back is recomputed; the solved
-    # positions are kept for the warm-start predictor
+    # verify what is on disk (a file that does not read back is recomputed), keeping the solved
+    # samples for the warm-start predictor
     solved = {}
-    for k in set(keys):
-        if store.has(k) == "done":
-            smp = store.load(k)
-            if smp is not None:
-                solved[k] = smp["x"]
+    _load_solved(store, model, keys, thetas, solved)
     status = [store.has(k) for k in keys]
     todo = np.array([s is None for s in status])
     reused = int(P - todo.sum())
@@ -288,23 +284,18 @@ def warm_start_seed(workers: int) -> int:
 
 def _quasistatic_waves(physics, scene, out, store, model, keys, thetas, todo, solved, workers, chunk):
     """Yield (tasks, progress label) per wave (``pipelines.warmstart``): the missing poses in
-    coverage order, each wave's starts predicted from every sample solved before it (``solved``:
-    key -> (N, 3) positions, extended here with what the previous wave stored). Within a wave
+    coverage order, each wave's starts predicted from every sample solved before it (``solved``,
+    see ``_load_solved``, extended here with what the previous wave stored). Within a wave
     the poses of a task follow a nearest-neighbour path; a pose without a prediction (too few
     solved poses) starts from its solved predecessor in the task."""
     order = coverage_order(thetas)
     groups = waves(order[todo[order]], len({keys[i] for i in range(len(keys)) if not todo[i]}),
                    warm_start_seed(workers))
     for w, wave in enumerate(groups):
-        for i in range(len(keys)):       # what the previous waves stored
-            if keys[i] not in solved and store.has(keys[i]) == "done":
-                smp = store.load(keys[i])
-                if smp is not None:
-                    solved[keys[i]] = smp["x"]
-        hist = [i for i in range(len(keys)) if keys[i] in solved]
-        hist = sorted({keys[i]: i for i in hist}.values())          # one row per distinct sample
-        pred = DisplacementPredictor(model, thetas[hist], [solved[keys[i]] for i in hist]).predict(thetas[wave]) \
-            if hist else None
+        _load_solved(store, model, keys, thetas, solved)           # what the previous waves stored
+        hist = sorted({k: i for i, k in enumerate(keys) if k in solved}.values())   # one row a sample
+        pred = (DisplacementPredictor(thetas[hist], np.stack([solved[keys[i]] for i in hist]))
+                .predict(thetas[wave]) if hist else None)
         path = wave[warm_start_order(thetas[wave])]
         pos = {int(i): k for k, i in enumerate(wave)}
         size = chunk or chunk_size(len(wave), workers)
@@ -316,6 +307,16 @@ def _quasistatic_waves(physics, scene, out, store, model, keys, thetas, todo, so
                                    tuple(int(i) for i in idx), thetas[idx], d_pred))
         yield tasks, (f"{scene.name} quasistatic, wave {w + 1}/{len(groups)} ({len(wave)} poses, "
                       + (f"starts predicted from {len(hist)} solved)" if pred is not None else "no predictor yet)"))
+
+
+def _load_solved(store, model, keys, thetas, solved: dict) -> None:
+    """Add to ``solved`` (key -> (N, 3) local-frame displacement, ``tasks.local_displacement``)
+    every stored sample not in it yet; a file that does not read back is left to recompute."""
+    for i, k in enumerate(keys):
+        if k not in solved and store.has(k) == "done":
+            smp = store.load(k)
+            if smp is not None:
+                solved[k] = local_displacement(model, thetas[i], smp["x"])
 
 
 def _converged_prefix(bad) -> int:

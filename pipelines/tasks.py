@@ -90,10 +90,14 @@ def warm_start(model, theta: np.ndarray, prev_theta: np.ndarray, prev_x: np.ndar
     is carried into the new frames: x0 = x_skin(θ) + R(θ) R(θ')ᵀ (x' − x_skin(θ')).
     Kinematic nodes land exactly on their targets (their displacement is zero).
     """
-    xs_p, R_p = skin_frames(model, prev_theta)
+    return start_from_displacement(model, theta, local_displacement(model, prev_theta, prev_x))
+
+
+def local_displacement(model, theta: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """(N, 3) R(θ)ᵀ (x − x_skin(θ)): positions ``x (N, 3)`` as a displacement in the local
+    skinning frames of pose ``theta`` (the inverse of ``start_from_displacement``)."""
     xs, R = skin_frames(model, theta)
-    d_local = np.einsum("nji,nj->ni", R_p, prev_x - xs_p)
-    return xs + np.einsum("nij,nj->ni", R, d_local)
+    return np.einsum("nji,nj->ni", R, np.asarray(x, np.float64) - xs)
 
 
 def start_from_displacement(model, theta: np.ndarray, d_local: np.ndarray) -> np.ndarray:

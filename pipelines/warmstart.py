@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipelines.tasks import skin_frames, start_from_displacement  # noqa: F401 (re-exported)
 
 
 def coverage_order(thetas: np.ndarray) -> np.ndarray:
@@ -71,15 +70,14 @@ class DisplacementPredictor:
 
     Parameters
     ----------
-    model : the scene model (``skin_transforms``, ``mesh``).
-    thetas : (n, b, 3) solved poses; xs : (n, N, 3) their equilibrium positions.
+    thetas : (n, b, 3) solved poses; D : (n, N, 3) their equilibria as local-frame
+        displacements (``tasks.local_displacement``).
     min_per_dim : the fit needs at least this many solved poses per varying angle (plus one);
         fewer (an early wave) and ``predict`` returns None: a linear fit through a handful of
         poses in 6-D predicts worse than plain skinning (10.6 vs 6.8 mm RMS from 8 poses).
     """
 
-    def __init__(self, model, thetas: np.ndarray, xs: np.ndarray, min_per_dim: int = 2):
-        self.model = model
+    def __init__(self, thetas: np.ndarray, D: np.ndarray, min_per_dim: int = 2):
         th = np.asarray(thetas, np.float64)
         self.n = len(th)
         flat = th.reshape(self.n, -1) if self.n else np.zeros((0, 0))
@@ -88,7 +86,7 @@ class DisplacementPredictor:
         self.interp = None
         if self.n and len(self.columns) and self.n >= min_per_dim * len(self.columns) + 1:
             from scipy.interpolate import RBFInterpolator
-            D = np.stack([_local_displacement(model, t, x) for t, x in zip(th, xs)])
+            D = np.asarray(D, np.float64)
             d = len(self.columns)
             degree = 2 if self.n >= 3 * (d + 1) * (d + 2) // 2 else 1
             try:
@@ -105,9 +103,3 @@ class DisplacementPredictor:
         th = np.asarray(thetas, np.float64)
         d = self.interp(th.reshape(len(th), -1)[:, self.columns])
         return d.reshape(len(th), -1, 3)
-
-
-def _local_displacement(model, theta, x) -> np.ndarray:
-    """(N, 3) Rᵀ (x − x_skin) at pose ``theta``."""
-    xs, R = skin_frames(model, theta)
-    return np.einsum("nji,nj->ni", R, np.asarray(x, np.float64) - xs)

@@ -50,6 +50,11 @@ def test_a_start_that_does_not_converge_is_retried_from_the_other(bar, monkeypat
     # with no second start there is nothing to retry: an honest failure
     x1, st1 = samples.solve_pose(bar, th, None, NewtonSettings(tol=1e-6, max_iters=1, raise_on_failure=False))
     assert not st1["converged"] and not st1["retried"]
+    # an offered start that is not finite is never tried (the skin fails alone, no exception)
+    monkeypatch.undo()
+    x2, st2 = samples.solve_pose(bar, th, np.full_like(xs, np.nan),
+                                 NewtonSettings(tol=1e-6, max_iters=1, raise_on_failure=False))
+    assert not st2["converged"] and not st2["retried"] and not st2["warm_used"] and np.isfinite(x2).all()
 
 
 def test_quasistatic_and_dynamic_ground_truth_sag_under_the_same_gravity(tmp_path):

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 import pipeline_fakes as fakes
-from pipelines.tasks import skin_frames, start_from_displacement, warm_start
+from pipelines.tasks import local_displacement, skin_frames, start_from_displacement, warm_start
 from pipelines.warmstart import DisplacementPredictor, coverage_order, waves
 from tetmesh.scene import parse
 
@@ -46,7 +46,7 @@ def _poses(n, seed):
 def test_predictor_interpolates_the_local_displacement_field(fake):
     train, test = _poses(40, 0), _poses(10, 1)
     sol = np.stack([fakes._target(fake, t)[1] for t in train])
-    p = DisplacementPredictor(fake, train, sol)
+    p = DisplacementPredictor(train, _local(fake, train, sol))
     assert list(p.columns) == [3, 4, 5]                  # only the angles that vary
     # at a solved pose it returns that solution
     x_back = start_from_displacement(fake, train[3], p.predict(train[3:4])[0])
@@ -65,9 +65,12 @@ def test_predictor_interpolates_the_local_displacement_field(fake):
 
 def test_predictor_declines_with_too_few_poses(fake):
     th = _poses(6, 2)                                      # 3 varying angles need >= 7 poses
-    sol = np.stack([fakes._target(fake, t)[1] for t in th])
-    assert DisplacementPredictor(fake, th, sol).predict(th[:1]) is None
-    assert DisplacementPredictor(fake, th[:0], sol[:0]).predict(th[:1]) is None
-    assert DisplacementPredictor(fake, np.concatenate([th, _poses(4, 3)]),
-                                 np.concatenate([sol, [fakes._target(fake, t)[1] for t in _poses(4, 3)]])
-                                 ).predict(th[:1]) is not None
+    more = np.concatenate([th, _poses(4, 3)])
+    D = _local(fake, more, np.stack([fakes._target(fake, t)[1] for t in more]))
+    assert DisplacementPredictor(th, D[:6]).predict(th[:1]) is None
+    assert DisplacementPredictor(th[:0], D[:0]).predict(th[:1]) is None
+    assert DisplacementPredictor(more, D).predict(th[:1]) is not None
+
+
+def _local(model, thetas, xs):
+    return np.stack([local_displacement(model, t, x) for t, x in zip(thetas, xs)])
