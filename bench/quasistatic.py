@@ -11,9 +11,12 @@ Ours: invertible neo-Hookean, fixed-pattern assembly, Newton with line search ('
 solver). Baseline: scikit-fem's own way of writing hyperelasticity -- BilinearForm/LinearForm
 with ``skfem.helpers`` for the plain neo-Hookean stress and tangent, ``condense`` + ``solve``
 (its default direct solver) per Newton step, 1-point quadrature (exact for P1; a stronger
-baseline than the 4-point default). Both stop at the same force-scaled residual. Timings are
-medians of --repeats solves in this process, wall and CPU time (CPU time is the steadier
-number on a loaded machine).
+baseline than the 4-point default). Both stop at the same force-scaled residual. The runs are
+interleaved in --baseline-repeats rounds (--repeats of ours, as many of ours in double
+precision, one baseline): ``speedup`` is the median over rounds of baseline / median(ours in
+the round), so each ratio compares runs made seconds apart on this shared machine; wall and CPU
+time (CPU time is the steadier number on a loaded machine). ``mixed_precision_gain``: double /
+mixed seconds of ours.
 
     python3 bench/quasistatic.py [--json] [--scene arm | --mesh file.npz] [--tol 1e-6]
 """
@@ -166,8 +169,8 @@ def main(argv=None) -> int:
     ap.add_argument("--mesh", type=Path, default=None)
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--tol", type=float, default=1e-6)
-    ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--baseline-repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=3, help="our solves per round")
+    ap.add_argument("--baseline-repeats", type=int, default=5, help="rounds (one baseline solve each)")
     ap.add_argument("--baseline-blas-threads", type=int, default=os.cpu_count(),
                     help="BLAS threads for the scikit-fem baseline (default: all cores, OpenBLAS's default)")
     a = ap.parse_args(argv)
@@ -176,25 +179,34 @@ def main(argv=None) -> int:
 
     el = Elastic(X, T, mat)
     settings = NewtonSettings(tol=a.tol)
+    double = NewtonSettings(tol=a.tol, precision="double")
     newton(el, x0.ravel(), fixed, settings)                 # warm-up (numba compile)
-    times, cpu, res = [], [], None
-    for _ in range(a.repeats):
-        c = time.process_time()
-        res = newton(el, x0.ravel(), fixed, settings)
-        cpu.append(time.process_time() - c)
-        times.append(res.stats.seconds)
-    pose_s, pose_cpu = float(np.median(times)), float(np.median(cpu))
-
+    newton(el, x0.ravel(), fixed, double)
     base = SkfemNeoHookean(X, T, mat.mu, mat.lam)
-    btimes, bcpu, bx, biters = [], [], None, 0
-    # the baseline as the library runs it: BLAS at its default thread count (importing fem
-    # limits BLAS to one thread for our solver; SuperLU's dense kernels are BLAS calls)
-    with threadpool_limits(a.baseline_blas_threads, user_api="blas"):
-        for _ in range(a.baseline_repeats):
+    # interleaved rounds (ours x repeats, ours in double precision x repeats, baseline x 1): the
+    # speed of this shared machine drifts over tens of seconds, so each round's ratio compares
+    # runs made within seconds of each other, and the speedups are the medians over rounds
+    times, cpu, dtimes, btimes, bcpu, ratios, cpu_ratios, res, bx, biters = [], [], [], [], [], [], [], None, None, 0
+    for _ in range(a.baseline_repeats):
+        t_round, c_round = [], []
+        for _ in range(a.repeats):
+            c = time.process_time()
+            res = newton(el, x0.ravel(), fixed, settings)
+            c_round.append(time.process_time() - c)
+            t_round.append(res.stats.seconds)
+            dtimes.append(newton(el, x0.ravel(), fixed, double).stats.seconds)
+        # the baseline as the library runs it: BLAS at its default thread count (importing fem
+        # limits BLAS to one thread for our solver; SuperLU's dense kernels are BLAS calls)
+        with threadpool_limits(a.baseline_blas_threads, user_api="blas"):
             t, c = time.perf_counter(), time.process_time()
             bx, biters = base.solve(x0, fixed_nodes, el.force_scale, a.tol)
             btimes.append(time.perf_counter() - t)
             bcpu.append(time.process_time() - c)
+        ratios.append(btimes[-1] / float(np.median(t_round)))
+        cpu_ratios.append(bcpu[-1] / float(np.median(c_round)))
+        times += t_round
+        cpu += c_round
+    pose_s, pose_cpu = float(np.median(times)), float(np.median(cpu))
     baseline_s, baseline_cpu = float(np.median(btimes)), float(np.median(bcpu))
     x = res.x.reshape(-1, 3)
     # 'direct' names the method; the factorisation library behind it (PARDISO or SuperLU)
@@ -205,9 +217,10 @@ def main(argv=None) -> int:
     out = dict(tets=int(len(T)), nodes=int(len(X)), fixed_nodes=int(fixed_nodes.sum()),
                pose_s=pose_s, newton_iters=res.stats.iterations, linear_solver=solver_name,
                baseline_s=baseline_s, baseline_iters=int(biters), baseline_blas_threads=a.baseline_blas_threads,
-               speedup=baseline_s / pose_s,
+               speedup=float(np.median(ratios)), speedup_rounds=[round(r, 2) for r in ratios],
                rel_diff=rel_diff, pose_cpu_s=pose_cpu, baseline_cpu_s=baseline_cpu,
-               speedup_cpu=baseline_cpu / pose_cpu, tol=a.tol, source=str(a.mesh) if a.mesh else a.scene,
+               speedup_cpu=float(np.median(cpu_ratios)), pose_double_s=float(np.median(dtimes)),
+               mixed_precision_gain=float(np.median(dtimes)) / pose_s, tol=a.tol, source=str(a.mesh) if a.mesh else a.scene,
                seed=info.get("seed"), pose_scale=info.get("pose_scale"))
     if "x_full" in info:   # the unscaled pose (inverted skinned elements): ours only
         full = newton(el, info["x_full"].ravel(), fixed, settings)
@@ -215,10 +228,12 @@ def main(argv=None) -> int:
     print(f"{out['source']}: {out['tets']} tets, {out['nodes']} nodes, {out['fixed_nodes']} Dirichlet nodes")
     print(f"{'':<26}{'seconds':>9}{'iters':>7}")
     print(f"{'ours (Newton, ' + solver_name + ')':<26}{pose_s:>9.3f}{res.stats.iterations:>7}")
+    print(f"{'  same, double precision':<26}{out['pose_double_s']:>9.3f}{res.stats.iterations:>7}")
     print(f"{'scikit-fem forms':<26}{baseline_s:>9.3f}{biters:>7}")
     print(f"CPU seconds: ours {pose_cpu:.3f}, scikit-fem {baseline_cpu:.3f} (speedup {out['speedup_cpu']:.1f}x; "
           f"wall time is noisy on a shared machine)")
-    print(f"speedup {out['speedup']:.1f}x, solutions differ by {rel_diff:.2e} (relative to the displacement)")
+    print(f"speedup {out['speedup']:.1f}x (median of the rounds {out['speedup_rounds']}), solutions differ by "
+          f"{rel_diff:.2e} (relative to the displacement)")
     if "full_pose_s" in out:
         print(f"pose angles scaled by {out['pose_scale']:.1f} for the baseline (plain neo-Hookean needs an "
               f"uninverted start); the full pose: ours {out['full_pose_s']:.3f} s, {out['full_pose_iters']} iterations")

@@ -50,7 +50,7 @@ class Pattern:
     def matrix(self, data: np.ndarray) -> sp.csr_matrix:
         """CSR matrix on this pattern with values ``data`` (nnz,) (shares the index arrays)."""
         A = sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n_dofs, self.n_dofs))
-        A.has_sorted_indices = True
+        A.has_canonical_format = True     # sorted, no duplicates by construction (``pattern``)
         return A
 
 

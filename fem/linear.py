@@ -27,6 +27,13 @@ and redoes only the numeric phase: 0.04-0.06 s instead of ~0.10 s on the arm-sce
 Between Newton solves the handles wait in ``PARDISO_POOL``, so the next solve on the same mesh
 (the next pose) skips the analysis too. Cholesky + pool against LDL^T without, the same arm pose
 solved 20 times each, interleaved, one process: median 0.572 s vs 0.619 s.
+
+Mixed precision (``StepSolver(precision='mixed')``, the default; ``NewtonSettings.precision``):
+the Cholesky factors are single precision and each solve is refined in double to a relative
+residual of 1e-10 (``PardisoFactor(single=True)``): a third of the factorisation time on the
+arm-scene matrix (0.0125 vs 0.036 s) for the same Newton iterates (to ~1e-16 on the bench pose).
+A matrix too ill-conditioned for single precision (Cholesky rejects it, or the refinement
+stalls: PrecisionError) is factored in double, and the rest of that Newton solve stays double.
 """
 from __future__ import annotations
 
@@ -53,6 +60,11 @@ class LinearSolveError(RuntimeError):
 class NotPositiveDefiniteError(LinearSolveError):
     """A Cholesky factorisation of a matrix that is not positive definite (an exact Hessian
     away from a stable equilibrium)."""
+
+
+class PrecisionError(LinearSolveError):
+    """Single-precision factors too inaccurate for the matrix: iterative refinement in double
+    precision did not reach its tolerance (an ill-conditioned matrix); factor in double."""
 
 
 @dataclass(frozen=True)
@@ -142,18 +154,33 @@ class PardisoFactor:
     """MKL PARDISO factors of the symmetric matrix A (k, k): Cholesky LL^T (mtype 2) when
     ``spd``, else LDL^T with Bunch-Kaufman pivoting (mtype -2, symmetric indefinite).
 
+    ``single``: mixed precision. The Cholesky factors are computed and applied in single
+    precision (PARDISO iparm[27] = 1) and every ``solve`` is refined in double precision
+    (residual b - A x with the float64 A, a single-precision correction) to a relative residual
+    of ``REFINE_RTOL``, so callers get a double-accuracy answer. On the arm-scene Newton matrix
+    (10,056 dofs, 395k stored entries) a numeric factorisation takes 0.0125 s in single against
+    0.036 s in double; a single solve leaves a relative residual of 2e-6 and one refinement step
+    5.6e-12. A matrix too ill-conditioned for that (refinement slower than halving the residual
+    a step, or not there in ``REFINE_MAX`` steps) raises PrecisionError.
+
     Cholesky is what every PSD-projected Hessian gets (0.036 vs 0.054 s a numeric factorisation
     of the arm-scene Newton matrix timed alone; inside Newton the two came out close); it raises
     NotPositiveDefiniteError on an indefinite matrix (the handle keeps its analysis). Raises
     LinearSolveError when A is singular (LDL^T perturbs zero pivots instead of failing; a
     perturbed pivot on these matrices means a free rigid mode)."""
     name = "pardiso"
+    REFINE_RTOL = 1e-10      # single precision: refine to this relative residual ...
+    REFINE_MAX = 6           # ... in at most this many steps (PrecisionError past it)
 
-    def __init__(self, A: sp.spmatrix, spd: bool = False):
+    def __init__(self, A: sp.spmatrix, spd: bool = False, single: bool = False):
         self._f = _mkl_pardiso()
         if self._f is None:
             raise RuntimeError("MKL is not installed: pip install pypardiso (or mkl)")
+        if single and not spd:
+            raise ValueError("single-precision PARDISO factors are Cholesky only (spd=True)")
         self.spd = bool(spd)
+        self.single = bool(single)
+        self._dtype = np.float32 if self.single else np.float64
         self._MTYPE = 2 if self.spd else -2
         self._err = 0            # PARDISO's error code of the last failed call
         self._pt = np.zeros(64, dtype=np.int64)
@@ -179,8 +206,9 @@ class PardisoFactor:
         analysis is kept for the next refactor; ``solve`` raises until then)."""
         A = _canonical(A)
         n = A.shape[0]
+        self._A = A if self.single else None     # the float64 matrix of the refinement residuals
         if self.has_pattern(A):
-            self._data = np.ascontiguousarray(A.data[self._upper], dtype=np.float64)
+            self._data = np.ascontiguousarray(A.data[self._upper], dtype=self._dtype)
             phase = 22
         else:
             self.free()
@@ -188,7 +216,7 @@ class PardisoFactor:
             rows = np.repeat(np.arange(n, dtype=np.int64), np.diff(A.indptr))
             # upper triangle (PARDISO's symmetric input) in A's canonical (row, column) order
             self._upper = np.flatnonzero(A.indices >= rows)
-            self._data = np.ascontiguousarray(A.data[self._upper], dtype=np.float64)
+            self._data = np.ascontiguousarray(A.data[self._upper], dtype=self._dtype)
             self._ia = np.concatenate([[0], np.cumsum(np.bincount(rows[self._upper], minlength=n))]).astype(np.int32)
             self._ja = A.indices[self._upper].astype(np.int32)
             self._pattern = (A.indptr.copy(), A.indices.copy())
@@ -197,6 +225,7 @@ class PardisoFactor:
             ip[0] = 1        # explicit parameters below, the rest 0
             ip[1] = 2        # METIS nested-dissection ordering
             ip[9] = 8        # pivot perturbation 1e-8 (symmetric default)
+            ip[27] = int(self.single)   # single-precision factors and solves
             ip[34] = 1       # zero-based indices (scipy's)
             phase = 12
             self.analyses += 1
@@ -220,7 +249,7 @@ class PardisoFactor:
 
     def _call(self, phase: int, b: np.ndarray) -> np.ndarray:
         i32 = ctypes.c_int32
-        b = np.ascontiguousarray(b, dtype=np.float64)
+        b = np.ascontiguousarray(b, dtype=self._dtype)
         x = np.empty_like(b)
         err = i32(0)
         ptr = ctypes.POINTER(i32)
@@ -239,12 +268,34 @@ class PardisoFactor:
                                       "use linear='amg' or uninstall mkl to use SuperLU"))
         return x
 
-    def solve(self, b: np.ndarray) -> np.ndarray:
-        """x (k,) with A x = b (k,)."""
+    def solve(self, b: np.ndarray, refine: bool = True) -> np.ndarray:
+        """x (k,) float64 with A x = b (k,). Single-precision factors: refined in double to
+        ``REFINE_RTOL`` unless ``refine`` is False (a preconditioner application, where the raw
+        single-precision solve is enough)."""
         if not self._valid:
             raise LinearSolveError("PARDISO factors were released or the last refactor was singular; "
                                    "refactor a nonsingular matrix first")
-        return self._call(33, b)
+        x = self._call(33, b).astype(np.float64)
+        if not (self.single and refine):
+            return x
+        b = np.asarray(b, dtype=np.float64)
+        nb = float(np.linalg.norm(b))
+        if nb == 0.0:
+            return x
+        rel_old = np.inf
+        for _ in range(self.REFINE_MAX + 1):
+            r = b - self._A @ x
+            rel = float(np.linalg.norm(r)) / nb
+            if rel <= self.REFINE_RTOL:
+                return x
+            if not rel < 0.5 * rel_old:      # not converging (or NaN)
+                break
+            rel_old = rel
+            nr = float(np.linalg.norm(r))
+            x += nr * self._call(33, r / nr)    # unit right-hand side: no float32 underflow
+        raise PrecisionError(f"single-precision PARDISO factors: iterative refinement stalled at "
+                             f"relative residual {rel:.2e} (the matrix is too ill-conditioned); "
+                             "factor in double precision (precision='double')")
 
     def free(self) -> None:
         """Release PARDISO's internal memory (also on garbage collection)."""
@@ -276,17 +327,18 @@ class _PardisoPool:
     one ``StepSolver`` at a time (taken here, given back by ``StepSolver.close``); at most
     ``size`` idle handles are kept, the oldest freed first."""
 
-    def __init__(self, size: int = 4):
+    def __init__(self, size: int = 6):
         self.size = size
         self._idle: list[PardisoFactor] = []
         self._lock = threading.Lock()
 
-    def take(self, A: sp.csr_matrix, spd: bool):
-        """An idle handle of kind ``spd`` whose analysed pattern is A's, removed from the pool, or None."""
+    def take(self, A: sp.csr_matrix, spd: bool, single: bool = False):
+        """An idle handle of kind (``spd``, ``single``) whose analysed pattern is A's, removed from
+        the pool, or None."""
         with self._lock:
             for k in range(len(self._idle) - 1, -1, -1):
                 f = self._idle[k]
-                if f.spd == spd and f.has_pattern(A):
+                if f.spd == spd and f.single == single and f.has_pattern(A):
                     return self._idle.pop(k)
         return None
 
@@ -308,22 +360,24 @@ class _PardisoPool:
 PARDISO_POOL = _PardisoPool()
 
 
-def factorisation(A: sp.csr_matrix, reuse=None, spd: bool = False):
+def factorisation(A: sp.csr_matrix, reuse=None, spd: bool = False, single: bool = False):
     """Factors of the symmetric (k, k) matrix A with ``.solve(b)`` and ``.name``: PARDISO when MKL
     is installed and every diagonal entry is nonzero (PARDISO needs stored diagonals; a zero one
     means a dof with no stiffness, which SuperLU reports as singular), else SuperLU.
 
     ``spd``: A is expected positive definite: PARDISO's Cholesky (NotPositiveDefiniteError if it
-    is not); else LDL^T. ``reuse``: earlier factors (of any matrix) to overwrite; a
+    is not); else LDL^T. ``single`` (with ``spd``): mixed-precision Cholesky (``PardisoFactor``;
+    ignored by SuperLU). ``reuse``: earlier factors (of any matrix) to overwrite; a
     ``PardisoFactor`` of the same kind is refactored in place, keeping its symbolic analysis when
     A has the same sparsity pattern (else an idle pooled handle with A's pattern is used)."""
     if _mkl_pardiso() is not None and A.shape[0] > 0 and np.all(A.diagonal() != 0):
         A = _canonical(A)
-        if isinstance(reuse, PardisoFactor) and reuse.spd == spd:
+        single = bool(single and spd)
+        if isinstance(reuse, PardisoFactor) and reuse.spd == spd and reuse.single == single:
             return reuse.refactor(A)
-        pooled = PARDISO_POOL.take(A, spd)
+        pooled = PARDISO_POOL.take(A, spd, single)
         PARDISO_POOL.give(reuse)              # the other kind's handle waits for its next use
-        return pooled.refactor(A) if pooled is not None else PardisoFactor(A, spd=spd)
+        return pooled.refactor(A) if pooled is not None else PardisoFactor(A, spd=spd, single=single)
     return SuperLUFactor(A)
 
 
@@ -377,12 +431,19 @@ class StepSolver:
     ----------
     method : 'direct' | 'amg'.
     rebuild_factor : float; lagged_max_iterations : int; maxiter : CG cap.
+    precision : 'mixed' (Cholesky factors in single precision, refined in double: see
+        ``PardisoFactor``; the solve falls back to double-precision factors for good once a
+        single-precision factorisation or refinement fails) | 'double'.
     """
 
     def __init__(self, method: str, rebuild_factor: float = 2.0, lagged_max_iterations: int = 12,
-                 maxiter: int = 500):
+                 maxiter: int = 500, precision: str = "mixed"):
         if method not in ("direct", "amg"):
             raise ValueError(f"method must be 'direct' or 'amg', got {method!r}")
+        if precision not in ("mixed", "double"):
+            raise ValueError(f"precision must be 'mixed' or 'double', got {precision!r}")
+        self.precision = precision
+        self._single_failed = False
         self.method, self.rebuild_factor, self.maxiter = method, rebuild_factor, maxiter
         self.lagged_max_iterations = lagged_max_iterations
         self._ml = None
@@ -441,7 +502,10 @@ class StepSolver:
         # a caller-requested retry gets a fixed budget: its outcome must not depend on timings
         budget = min(3, self.lagged_max_iterations) if lagged and self._lagged_failed else self.lagged_budget()
         if lu is not None and getattr(lu, "valid", True) and budget >= 1 and (lagged or not self._lagged_failed):
-            M = spla.LinearOperator(A.shape, matvec=lambda v: lu.solve(np.ascontiguousarray(v)), dtype=float)
+            # single-precision factors precondition unrefined: CG does the refining
+            apply = ((lambda v: lu.solve(np.ascontiguousarray(v), refine=False))
+                     if getattr(lu, "single", False) else (lambda v: lu.solve(np.ascontiguousarray(v))))
+            M = spla.LinearOperator(A.shape, matvec=apply, dtype=float)
             sol = self._pcg(A, b, rtol, M, "direct", budget)
             if sol is not None:
                 return sol
@@ -451,19 +515,41 @@ class StepSolver:
         # PARDISO factors are refactored in place: the Hessians of one Newton solve share their
         # sparsity pattern, so the symbolic analysis of the first one is reused
         t0 = time.perf_counter()
-        try:
-            self._lu = factorisation(A, reuse=self._lu, spd=definite or not self._exact_indefinite)
-        except NotPositiveDefiniteError:
-            self._exact_indefinite = self._exact_indefinite or not definite
-            self._lu = factorisation(A, reuse=self._lu, spd=False)
+        self._factor(A, definite)
         t1 = time.perf_counter()
         self.builds += 1
-        sol = direct_solve(A, b, self._lu)
+        try:
+            sol = direct_solve(A, b, self._lu)
+        except PrecisionError:           # too ill-conditioned for single precision: double from now on
+            self._single_failed = True
+            self._factor(A, definite)
+            t1 = time.perf_counter()
+            sol = direct_solve(A, b, self._lu)
         t2 = time.perf_counter()
         # a first factorisation includes the symbolic analysis (about half of it): count half
         self._factor_s = (t1 - t0) * (0.5 if self.builds == 1 else 1.0)
         self._apply_s = t2 - t1       # one solve + one residual matvec ~ one PCG iteration
         return sol
+
+    def _factor(self, A, definite):
+        """Factor A into self._lu: Cholesky (single precision first under 'mixed'), then LDL^T.
+
+        A projected Hessian (``definite``) that single-precision Cholesky rejects is positive
+        definite all the same (round-off of an ill-conditioned matrix): double Cholesky next, and
+        single precision is not tried again in this solve. An exact Hessian that Cholesky rejects
+        is taken as indefinite: LDL^T, for the rest of the solve too."""
+        spd = definite or not self._exact_indefinite
+        single = spd and self.precision == "mixed" and not self._single_failed
+        kinds = ([(True, True)] if single else []) + ([(True, False)] if spd and (definite or not single) else [])
+        for chol, one in kinds:
+            try:
+                self._lu = factorisation(A, reuse=self._lu, spd=chol, single=one)
+                return
+            except NotPositiveDefiniteError:
+                if one and definite:
+                    self._single_failed = True
+        self._exact_indefinite = self._exact_indefinite or not definite
+        self._lu = factorisation(A, reuse=self._lu, spd=False)
 
     def _pcg(self, A, b, rtol, M=None, method="amg", maxiter=None):
         count = [0]

@@ -46,6 +46,9 @@ class NewtonSettings:
         neo-Hookean element), which turns the tail linear; the exact global Hessian at a stable
         equilibrium is positive definite and restores the quadratic tail. A step from it that is
         not a descent direction falls back to the projected Hessian. 0 disables.
+    precision : 'mixed' | 'double': direct solves with single-precision Cholesky factors refined
+        in double precision (``fem.linear.PardisoFactor``; double-precision factors where
+        single precision fails) or double-precision factors throughout.
     """
     tol: float = 1e-6
     max_iters: int = 50
@@ -60,6 +63,7 @@ class NewtonSettings:
     force_scale: float | None = None
     check_rigid_modes: bool = True
     exact_below: float = 1e-2
+    precision: str = "mixed"
 
     def __post_init__(self):
         if not self.tol > 0:
@@ -71,6 +75,8 @@ class NewtonSettings:
         if not 0 < self.backtrack < 1:
             raise ValueError(f"backtrack must be in (0, 1), got {self.backtrack}")
         method_for(1, self.linear, self.direct_max_dofs)
+        if self.precision not in ("mixed", "double"):
+            raise ValueError(f"precision must be 'mixed' or 'double', got {self.precision!r}")
 
 
 @dataclass
@@ -231,7 +237,8 @@ def newton(potential, x0, fixed=None, settings: NewtonSettings = NewtonSettings(
     stats.force_scale = fscale
     if settings.check_rigid_modes:
         _check_rigid_modes(potential, x.reshape(-1, 3), free)
-    solver = StepSolver(method_for(int(free.sum()), settings.linear, settings.direct_max_dofs))
+    solver = StepSolver(method_for(int(free.sum()), settings.linear, settings.direct_max_dofs),
+                        precision=settings.precision)
     restricted = _Restriction(free)
     exact_allowed = settings.exact_below > 0 and bool(getattr(potential, "has_exact_hessian", False))
     last_exact = False

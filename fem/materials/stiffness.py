@@ -153,12 +153,17 @@ def _quotient(num, den, limit, scale):
 
 
 @numba.njit(cache=True, inline="always")
-def _diagonal_modes(s, mu, h1, h2, project, lam, D, A, B, w, Q):
+def _diagonal_modes(s, mu, h1, h2, project, lam, D, A, B, w, Q, keep_block=False):
     """Nine eigen-modes of the diagonal-space stiffness of Psi = mu/2|s|^2 + h(J).
 
     Fills lam (9,) with eigenvalues (clamped at 0 when ``project``) and
     D (9, 3, 3) with the orthonormal diagonal-space mode matrices
-    (dP-hat = sum_k lam_k <D_k, dF-hat> D_k). A, B, Q (3, 3), w (3,) are scratch."""
+    (dP-hat = sum_k lam_k <D_k, dF-hat> D_k). A, B, Q (3, 3), w (3,) are scratch.
+
+    ``keep_block``: when the 3x3 block A = Psi_,ij needs no projection (``project`` False, or A
+    positive definite by Sylvester's criterion: most elements), skip its eigen-decomposition,
+    leave it in ``A`` and return True; modes 0-2 (lam, D) are then not filled and the caller
+    uses A on the basis e_i e_i^T directly. Otherwise (and without ``keep_block``) return False."""
     c0 = s[1] * s[2]
     c1 = s[0] * s[2]
     c2 = s[0] * s[1]
@@ -171,18 +176,27 @@ def _diagonal_modes(s, mu, h1, h2, project, lam, D, A, B, w, Q):
     A[0, 1] = A[1, 0] = h2 * c0 * c1 + h1 * s[2]
     A[0, 2] = A[2, 0] = h2 * c0 * c2 + h1 * s[1]
     A[1, 2] = A[2, 1] = h2 * c1 * c2 + h1 * s[0]
-    for i in range(3):
-        for j in range(3):
-            B[i, j] = A[i, j]
-    _symmetric_eigen3(B, w, Q)
+    coupled = keep_block and (not project or (
+        A[0, 0] > 0.0 and A[0, 0] * A[1, 1] - A[0, 1] * A[0, 1] > 0.0
+        and A[0, 0] * (A[1, 1] * A[2, 2] - A[1, 2] * A[1, 2])
+        - A[0, 1] * (A[0, 1] * A[2, 2] - A[1, 2] * A[0, 2])
+        + A[0, 2] * (A[0, 1] * A[1, 2] - A[1, 1] * A[0, 2]) > 0.0))
     for k in range(9):
         for i in range(3):
             for j in range(3):
                 D[k, i, j] = 0.0
-    for k in range(3):
-        lam[k] = w[k]
+    if not coupled:
         for i in range(3):
-            D[k, i, i] = Q[i, k]
+            for j in range(3):
+                B[i, j] = A[i, j]
+        _symmetric_eigen3(B, w, Q)
+        for k in range(3):
+            lam[k] = w[k]
+            for i in range(3):
+                D[k, i, i] = Q[i, k]
+    else:
+        for k in range(3):
+            lam[k] = 0.0
     for n in range(3):
         i = 0 if n < 2 else 1
         j = 1 if n == 0 else 2
@@ -200,6 +214,7 @@ def _diagonal_modes(s, mu, h1, h2, project, lam, D, A, B, w, Q):
         for k in range(9):
             if lam[k] < 0.0:
                 lam[k] = 0.0
+    return coupled
 
 
 @numba.njit(cache=True, inline="always")
@@ -210,17 +225,35 @@ def _chunks(m):
 
 
 @numba.njit(cache=True, inline="always")
-def _element_block(e, F, G, vol, mu, h1, h2, project, U, V, s, A, B, Qe, w, lam, D, GV, M, g, He):
+def _element_block(e, F, G, vol, mu, h1, h2, project, U, V, s, A, B, Qe, w, lam, D, GV, M, g, He, P):
     """Upper triangle of element ``e``'s (12, 12) Hessian into ``He`` (the rest are scratch):
-    He = vol_e sum_k lam_k g_k g_k^T over the nine diagonal-space modes (clamped if ``project``)."""
+    He = vol_e sum_k lam_k g_k g_k^T over the nine diagonal-space modes (clamped if ``project``).
+
+    Where the 3x3 scaling block A needs no projection (``_diagonal_modes(keep_block=True)``),
+    its three modes are replaced by A on the basis e_i e_i^T: He += vol_e sum_ij A_ij p_i p_j^T
+    with p_i = G (u_i v_i^T)^T (rows of ``P``), no eigen-decomposition (serial arm-scene
+    assembly 30 -> 26 ms)."""
     _rotation_svd(F[e], U, s, V, A)
-    _diagonal_modes(s, mu, h1[e], h2[e], project, lam, D, A, B, w, Qe)
+    coupled = _diagonal_modes(s, mu, h1[e], h2[e], project, lam, D, A, B, w, Qe, True)
     for a in range(4):
         for c in range(3):
             GV[a, c] = G[e, a, 0] * V[0, c] + G[e, a, 1] * V[1, c] + G[e, a, 2] * V[2, c]
     for r in range(12):
         for q in range(12):
             He[r, q] = 0.0
+    if coupled:
+        # p_i[3a + j] = (G V)[a, i] U[j, i]: the gradient of <u_i v_i^T, F> w.r.t. the nodes
+        for i in range(3):
+            for a in range(4):
+                for j in range(3):
+                    P[i, 3 * a + j] = GV[a, i] * U[j, i]
+        for i in range(3):
+            for q in range(12):   # g = vol sum_j A_ij p_j
+                g[q] = vol[e] * (A[i, 0] * P[0, q] + A[i, 1] * P[1, q] + A[i, 2] * P[2, q])
+            for r in range(12):
+                pr = P[i, r]
+                for q in range(r, 12):
+                    He[r, q] += pr * g[q]
     for k in range(9):
         if lam[k] == 0.0:
             continue
@@ -296,10 +329,10 @@ def stiffness_tensors(F, mu, h1, h2, project):
 @numba.njit(cache=True)
 def _block_scratch():
     """Scratch buffers of ``_element_block`` (allocated once per thread chunk, not per element):
-    U, V, s, A, B, Qe, w, lam, D, GV, M, g, He."""
+    U, V, s, A, B, Qe, w, lam, D, GV, M, g, He, P."""
     return (np.empty((3, 3)), np.empty((3, 3)), np.empty(3), np.empty((3, 3)), np.empty((3, 3)),
             np.empty((3, 3)), np.empty(3), np.empty(9), np.empty((9, 3, 3)), np.empty((4, 3)),
-            np.empty((3, 3)), np.empty(12), np.empty((12, 12)))
+            np.empty((3, 3)), np.empty(12), np.empty((12, 12)), np.empty((3, 12)))
 
 
 @numba.njit(cache=True, parallel=True)
@@ -318,9 +351,9 @@ def element_hessians(F, G, vol, mu, h1, h2, project):
     H = np.empty((m, 12, 12))
     n, size = _chunks(m)
     for chunk in numba.prange(n):
-        U, V, s, A, B, Qe, w, lam, D, GV, M, g, He = _block_scratch()
+        U, V, s, A, B, Qe, w, lam, D, GV, M, g, He, P = _block_scratch()
         for e in range(chunk * size, min(m, (chunk + 1) * size)):
-            _element_block(e, F, G, vol, mu, h1, h2, project, U, V, s, A, B, Qe, w, lam, D, GV, M, g, He)
+            _element_block(e, F, G, vol, mu, h1, h2, project, U, V, s, A, B, Qe, w, lam, D, GV, M, g, He, P)
             for r in range(12):
                 for q in range(r, 12):
                     H[e, r, q] = He[r, q]
@@ -337,9 +370,9 @@ def assemble_hessian(F, G, vol, mu, h1, h2, project, T, indptr, block_slot, nnz)
     rows 3 T[e, a] + r starts at indptr[3 T[e, a] + r] + (block_slot - indptr[3 T[e, a]]).
     """
     data = np.zeros(nnz)
-    U, V, s, A, B, Qe, w, lam, D, GV, M, g, He = _block_scratch()
+    U, V, s, A, B, Qe, w, lam, D, GV, M, g, He, P = _block_scratch()
     for e in range(F.shape[0]):
-        _element_block(e, F, G, vol, mu, h1, h2, project, U, V, s, A, B, Qe, w, lam, D, GV, M, g, He)
+        _element_block(e, F, G, vol, mu, h1, h2, project, U, V, s, A, B, Qe, w, lam, D, GV, M, g, He, P)
         _scatter_block(e, He, T, indptr, block_slot, data)
     return data
 
@@ -354,9 +387,9 @@ def assemble_hessian_threads(F, G, vol, mu, h1, h2, project, T, indptr, block_sl
     size = (m + n_parts - 1) // n_parts
     acc = np.zeros((n_parts, nnz))
     for p in numba.prange(n_parts):
-        U, V, s, A, B, Qe, w, lam, D, GV, M, g, He = _block_scratch()
+        U, V, s, A, B, Qe, w, lam, D, GV, M, g, He, P = _block_scratch()
         for e in range(p * size, min(m, (p + 1) * size)):
-            _element_block(e, F, G, vol, mu, h1, h2, project, U, V, s, A, B, Qe, w, lam, D, GV, M, g, He)
+            _element_block(e, F, G, vol, mu, h1, h2, project, U, V, s, A, B, Qe, w, lam, D, GV, M, g, He, P)
             _scatter_block(e, He, T, indptr, block_slot, acc[p])
     data = acc[0].copy()
     for p in range(1, n_parts):

@@ -203,6 +203,60 @@ def test_pardiso_cholesky_solves_spd_rejects_indefinite_and_keeps_its_analysis()
     assert np.linalg.norm(Hi @ xi - b) <= 1e-9 * np.linalg.norm(b)
 
 
+def test_single_precision_cholesky_is_refined_to_double_accuracy():
+    """Mixed precision: the raw single-precision solve is ~1e-6 accurate, the refined one matches
+    double-precision factors to 1e-10 (relative residual), and single is Cholesky only."""
+    from fem.linear import PardisoFactor
+    _, _, H, _ = _bar_hessians()
+    b = np.random.default_rng(7).standard_normal(H.shape[0])
+    f32, f64 = PardisoFactor(H, spd=True, single=True), PardisoFactor(H, spd=True)
+    assert f32._data.dtype == np.float32 and f64._data.dtype == np.float64
+    raw, x, ref = f32.solve(b, refine=False), f32.solve(b), f64.solve(b)
+    rel = lambda y: np.linalg.norm(H @ y - b) / np.linalg.norm(b)   # noqa: E731
+    assert 1e-9 < rel(raw) < 1e-4          # single precision really was used ...
+    assert rel(x) <= PardisoFactor.REFINE_RTOL and rel(ref) < 1e-13   # ... and refined away
+    assert np.linalg.norm(x - ref) <= 1e-8 * np.linalg.norm(ref)
+    with pytest.raises(ValueError, match="Cholesky only"):
+        PardisoFactor(H, spd=False, single=True)
+
+
+def _ill_conditioned_spd(n=40, cond=1e10, seed=3):
+    """A dense-in-a-band SPD matrix with condition number ``cond``: beyond single precision."""
+    rng = np.random.default_rng(seed)
+    Q, _ = np.linalg.qr(rng.standard_normal((n, n)))
+    A = (Q * np.logspace(0, -np.log10(cond), n)) @ Q.T
+    return sp.csr_matrix(0.5 * (A + A.T))
+
+
+def test_single_precision_fails_loudly_and_the_step_solver_falls_back_to_double():
+    from fem.linear import NotPositiveDefiniteError, PardisoFactor, PrecisionError, StepSolver
+    A = _ill_conditioned_spd()
+    b = np.random.default_rng(1).standard_normal(A.shape[0])
+    with pytest.raises((PrecisionError, NotPositiveDefiniteError)):
+        PardisoFactor(A, spd=True, single=True).solve(b)
+    s = StepSolver("direct", lagged_max_iterations=0)
+    sol = s.solve(A, b, None, 1e-10)           # a projected Hessian: definite
+    assert s._single_failed and not s._lu.single
+    xref = np.linalg.solve(A.toarray(), b)
+    # cond 1e10: what double precision can do, where single's 1e-7 x 1e10 is no digit at all
+    assert np.linalg.norm(sol.dx - xref) <= 1e-3 * np.linalg.norm(xref)
+    assert np.linalg.norm(A @ sol.dx - b) <= 1e-6 * np.linalg.norm(b)
+    s.close()
+    with pytest.raises(ValueError, match="precision"):
+        StepSolver("direct", precision="half")
+
+
+def test_newton_in_mixed_precision_takes_the_double_precision_path():
+    """Same iterations, same equilibrium (to far below the solver tolerance), fewer seconds is the
+    benchmark's business (bench/quasistatic.py: mixed_precision_gain)."""
+    p = twisted_bar((10, 3, 3), angle=0.8)
+    r = {pr: newton(p.potential, p.x0, p.fixed, NewtonSettings(tol=1e-9, precision=pr)) for pr in ("mixed", "double")}
+    assert r["mixed"].stats.iterations == r["double"].stats.iterations >= 3
+    assert np.abs(r["mixed"].x - r["double"].x).max() <= 1e-9 * np.abs(p.x0).max()
+    with pytest.raises(ValueError, match="precision"):
+        NewtonSettings(precision="single")
+
+
 def test_step_solver_cholesky_policy():
     """Cholesky first; a matrix it rejects is solved by LDL^T, and after an indefinite exact
     Hessian the solver goes straight to LDL^T for exact Hessians (one failed Cholesky a solve)."""
