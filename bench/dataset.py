@@ -8,9 +8,9 @@
    ``poses_per_hour`` = solved poses / wall time of the stage (cluster start
    included), ``failed`` = poses whose solve did not converge.
 2. Pairs the run against cold solves of the same poses: ``--cold`` poses evenly
-   spread over the run's sample ids (whatever start the run gave them: the skin
-   for the very first, the task's previous pose in the first wave, a prediction
-   from all poses solved before in later waves, ``pipelines.warmstart``) are
+   spread over the run's solve order (whatever start the run gave them: the skin
+   or the task's previous pose in the first wave, a prediction from all poses
+   solved before in later waves, ``pipelines.warmstart``) are
    solved again from the skinned positions, so ``warm_start_iter_ratio =
    newton_iters_warm / newton_iters_cold`` compares Newton iterations on
    identical poses (goal <= 0.5); ``warm_start_time_ratio`` the same for seconds.
@@ -39,6 +39,7 @@ import numpy as np
 
 from pipelines import poses, samples, stages
 from pipelines.tasks import warm_start
+from pipelines.warmstart import coverage_order
 from tetmesh.scene import load
 
 
@@ -54,7 +55,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--scene", default="arm")
     ap.add_argument("--poses", type=int, default=200)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--cold", type=int, default=12, help="poses of the run re-solved cold for the pairing")
+    ap.add_argument("--cold", type=int, default=24, help="poses of the run re-solved cold for the pairing")
     ap.add_argument("--frames", type=int, default=4, help="jumping_jacks frames for the motion pairing (0: skip)")
     ap.add_argument("--out", type=Path, default=Path("out/bench_dataset"))
     ap.add_argument("--json", action="store_true")
@@ -75,8 +76,13 @@ def main(argv=None) -> dict:
     # them, so this measures the policy); same pose, same solver, only the start differs
     thetas = poses.training_poses(sc, model.skeleton, accept=stages.pose_filter(sc, model))
     done = {int(s): k for k, s in enumerate(sid)}
-    ids = sorted(done)
-    pairs = [ids[int(k)] for k in np.unique(np.linspace(0, len(ids) - 1, min(a.cold, len(ids))).round())]
+    # stratified over the run's solve order (pipelines.stages._quasistatic_waves: coverage order,
+    # first wave nearest rest), so each wave is paired in proportion to its size; spreading
+    # over sample ids instead (a random order) gave 0.449 and 0.633 on two runs of one code
+    seed = stages.warm_start_seed(a.workers)
+    run_order = [int(i) for i in coverage_order(thetas, inner=seed) if int(i) in done]
+    pairs = [run_order[int(k)] for k in np.unique(np.linspace(0, len(run_order) - 1,
+                                                             min(a.cold, len(run_order))).round())]
     cold_it, warm_it, cold_s, warm_s = [], [], [], []
     for s in pairs:
         _, st = samples.solve_pose(model, thetas[s])

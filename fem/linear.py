@@ -126,6 +126,22 @@ def _one_thread() -> bool:
 
 
 @functools.cache
+def _load_tbb() -> bool:
+    """Load oneTBB's runtime (the ``tbb`` wheel, a dependency of ``mkl``) into the process
+    namespace; False when it is not installed."""
+    names = ["libtbb.so.12"]
+    for root in (sys.prefix, site.getuserbase()):
+        names += sorted(glob.glob(os.path.join(root, "lib", "libtbb.so.12*")), key=len)
+    for name in names:
+        try:
+            ctypes.CDLL(name, mode=ctypes.RTLD_GLOBAL)
+            return True
+        except OSError:
+            continue
+    return False
+
+
+@functools.cache
 def _mkl_pardiso():
     """MKL's ``pardiso`` C entry point, TBB threading layer, or None when MKL is not installed."""
     names = ["libmkl_rt.so.3", "libmkl_rt.so.2", "libmkl_rt.so"]
@@ -139,8 +155,11 @@ def _mkl_pardiso():
         # before any other MKL call: the TBB layer (see the module docstring), or the sequential
         # one where MKL_NUM_THREADS=1 (Dask workers): MKL's TBB layer ignores MKL_NUM_THREADS, and
         # two workers each factoring on two TBB threads made the blob's dynamics 0.61 s a frame
-        # instead of 0.36-0.42
-        lib.MKL_Set_Threading_Layer(ctypes.c_int(1 if _one_thread() else 4))   # SEQUENTIAL / TBB
+        # instead of 0.36-0.42. The TBB layer needs libtbb loaded: numba loads it only once a
+        # parallel kernel has run, and MKL aborts the process (not an exception) when it cannot
+        # find it, so it is loaded here, and without it MKL runs sequentially
+        tbb = not _one_thread() and _load_tbb()
+        lib.MKL_Set_Threading_Layer(ctypes.c_int(4 if tbb else 1))   # TBB / SEQUENTIAL
         f = lib.pardiso
         i32 = ctypes.POINTER(ctypes.c_int32)
         f.argtypes = [ctypes.c_void_p, i32, i32, i32, i32, i32, ctypes.c_void_p, i32, i32, i32, i32,

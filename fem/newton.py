@@ -46,6 +46,11 @@ class NewtonSettings:
         neo-Hookean element), which turns the tail linear; the exact global Hessian at a stable
         equilibrium is positive definite and restores the quadratic tail. A step from it that is
         not a descent direction falls back to the projected Hessian. 0 disables.
+    exact_growth : an exact-Hessian step after which the residual is more than this factor larger
+        is undone and the solve goes on with the projected Hessian. Far from the equilibrium
+        (a larger ``exact_below``) an indefinite exact Hessian can still give a descent
+        direction that slides along a soft mode: on a bent elbow the energy fell while the
+        residual went 5e-3 -> 4, and the projected steps took 50 iterations to come back.
     precision : 'mixed' | 'double': direct solves with single-precision Cholesky factors refined
         in double precision (``fem.linear.PardisoFactor``; double-precision factors where
         single precision fails) or double-precision factors throughout.
@@ -63,6 +68,7 @@ class NewtonSettings:
     force_scale: float | None = None
     check_rigid_modes: bool = True
     exact_below: float = 1e-2
+    exact_growth: float = 10.0
     precision: str = "mixed"
 
     def __post_init__(self):
@@ -72,6 +78,8 @@ class NewtonSettings:
             raise ValueError(f"max_iters must be >= 1, got {self.max_iters}")
         if not 0 < self.armijo < 0.5:
             raise ValueError(f"armijo must be in (0, 0.5), got {self.armijo}")
+        if not self.exact_growth >= 1:
+            raise ValueError(f"exact_growth must be >= 1, got {self.exact_growth}")
         if not 0 < self.backtrack < 1:
             raise ValueError(f"backtrack must be in (0, 1), got {self.backtrack}")
         method_for(1, self.linear, self.direct_max_dofs)
@@ -91,6 +99,7 @@ class SolveStats:
     linear_solver: str = ""
     descent_fallbacks: int = 0
     exact_hessian_steps: int = 0
+    exact_steps_undone: int = 0
     seconds: float = 0.0
     converged: bool = False
     message: str = ""
@@ -307,11 +316,17 @@ def newton(potential, x0, fixed=None, settings: NewtonSettings = NewtonSettings(
                     alpha *= settings.backtrack
                     steps += 1
                     E_new = potential.energy(x + alpha * dx)
-            x = x + alpha * dx
-            E = E_new
+            x_new = x + alpha * dx
+            g_new = potential.gradient(x_new)
             stats.iterations += 1
             stats.line_search_steps.append(steps)
+            if last_exact and float(np.abs(g_new[free]).max()) / fscale > settings.exact_growth * r:
+                # an exact step that blew the residual up: undo it, projected from here on
+                stats.exact_steps_undone += 1
+                stats.step_sizes.append(0.0)
+                exact_allowed = last_exact = False
+                continue
+            x, E, g = x_new, E_new, g_new
             stats.step_sizes.append(alpha)
-            g = potential.gradient(x)
     finally:
         solver.close()

@@ -18,11 +18,13 @@ from pathlib import Path
 
 import numpy as np
 
-# fem's exact_below (1e-2). 1.0 saved ~10 % of the arm's iterations (7 poses, skin and predicted
-# starts: 70 / 41 against 73 / 48) but lost two of the bar's 48 poses to the 60-iteration cap: exact
-# steps from residual ~1 slid along the bent elbow's soft mode (residual 5e-3 -> 4 with the energy
-# still falling) where the projected steps converge in 53 and 27 iterations
-SOLVER = {"tol": 1e-6, "max_iters": 60}
+# exact Hessians below residual 0.1 (fem's default 1e-2): with the residual guard of
+# NewtonSettings.exact_growth and the doubling waves, `make dataset SCENE=bar` converged 48/48
+# poses in 19.3 Newton iterations a pose against 47/48 in 25.0 at 1e-2 (1.0: 47/48, 17.6); with
+# the waves of pipelines.warmstart now 47/48 in 16.9. On 8 arm poses from the skin 82 against 89
+# iterations, from predicted starts 24 against 29 (6 poses). Without the guard 1.0 lost two bar
+# poses to the cap: exact steps slid along the bent elbow's soft mode
+SOLVER = {"tol": 1e-6, "max_iters": 60, "exact_below": 0.1}
 
 
 def load_model(scene, out: Path):

@@ -277,6 +277,11 @@ def dataset(scene, out: Path, workers: int = 2, scheduler: str | None = None, pr
                        task_failures=tuple(failures))
 
 
+# waves grow by half of what is solved: 9 more synchronisation points than doubling on 200 poses
+# (each costs ~half a pose's solve of idle workers) for starts predicted from a longer history
+WAVE_GROWTH = 1.5
+
+
 def warm_start_seed(workers: int) -> int:
     """Poses of the first wave (solved from the skin, or from reused samples)."""
     return max(8, 2 * max(int(workers), 1))
@@ -288,9 +293,10 @@ def _quasistatic_waves(physics, scene, out, store, model, keys, thetas, todo, so
     see ``_load_solved``, extended here with what the previous wave stored). Within a wave
     the poses of a task follow a nearest-neighbour path; a pose without a prediction (too few
     solved poses) starts from its solved predecessor in the task."""
-    order = coverage_order(thetas)
+    seed = warm_start_seed(workers)
+    order = coverage_order(thetas, inner=seed)
     groups = waves(order[todo[order]], len({keys[i] for i in range(len(keys)) if not todo[i]}),
-                   warm_start_seed(workers))
+                   seed, WAVE_GROWTH)
     for w, wave in enumerate(groups):
         _load_solved(store, model, keys, thetas, solved)           # what the previous waves stored
         hist = sorted({k: i for i, k in enumerate(keys) if k in solved}.values())   # one row a sample

@@ -6,10 +6,11 @@ A random pose's nearest solved neighbour is far away in a 6-D joint space (on th
 Interpolating the displacement field over *all* solved poses does far better, so the poses are
 solved in waves:
 
-1. ``coverage_order`` — farthest-point order in joint-angle space (from the pose nearest rest),
-   so every prefix covers the pose space evenly and later poses sit between earlier ones;
-2. ``waves`` — the first ``seed`` poses, then waves as large as everything solved before
-   them (sizes 8, 8, 16, 32, ...: log2(P) synchronisation points);
+1. ``coverage_order`` — the first wave's poses nearest the rest pose (cheap cold solves),
+   then farthest-point order in joint-angle space, so every prefix covers the pose space
+   evenly and later poses sit between earlier ones;
+2. ``waves`` — the first ``seed`` poses, then waves half as large as everything solved before
+   them (growth 1.5: sizes 8, 8, 8, 12, 18, 27, ...: log1.5(P) synchronisation points);
 3. ``DisplacementPredictor`` — a cubic RBF (``scipy.interpolate.RBFInterpolator``) from
    the joint angles that vary to the per-node displacement in the local skinning frames of
    every solved pose, with a linear polynomial tail, quadratic once there are three poses per
@@ -28,20 +29,27 @@ import numpy as np
 
 
 
-def coverage_order(thetas: np.ndarray) -> np.ndarray:
-    """(P,) permutation: farthest-point order of the poses ``thetas (P, b, 3)`` (Euclidean in θ).
+def coverage_order(thetas: np.ndarray, inner: int = 1) -> np.ndarray:
+    """(P,) permutation: the ``inner`` poses nearest the rest pose, then farthest-point order
+    of the poses ``thetas (P, b, 3)`` (Euclidean in θ): each next pose is the one farthest from
+    all chosen so far.
 
-    Starts at the pose nearest the rest pose; each next pose is the one farthest from all
-    chosen so far."""
+    The first wave has no prediction and starts from the skin. Farthest points from the
+    first pose on would make that wave the extremes, the hardest poses to solve cold (on the
+    arm, skinning leaves the 8 extremes 7.7 mm RMS from their equilibria, the 8 poses nearest
+    rest 3.2 mm); near-rest poses first are cheap cold solves, and the extremes come in a later
+    wave with a (linear-tail) prediction. Over the arm's 200 poses the mean start error fell
+    from 1.83 to 1.71 mm (first 32 poses: 5.8 to 4.9 mm)."""
     t = np.asarray(thetas, np.float64).reshape(len(thetas), -1)
     P = len(t)
     if P == 0:
         return np.zeros(0, np.int64)
+    k = int(min(max(int(inner), 1), P))
     order = np.empty(P, np.int64)
-    order[0] = int(np.argmin(np.linalg.norm(t, axis=1)))
-    d = np.linalg.norm(t - t[order[0]], axis=1)
-    d[order[0]] = -1.0
-    for i in range(1, P):   # inherently sequential; each step is one vectorised update
+    order[:k] = np.argsort(np.linalg.norm(t, axis=1), kind="stable")[:k]
+    d = np.min(np.linalg.norm(t[:, None, :] - t[order[:k]][None], axis=2), axis=1)
+    d[order[:k]] = -1.0
+    for i in range(k, P):   # inherently sequential; each step is one vectorised update
         j = int(np.argmax(d))
         order[i] = j
         d = np.minimum(d, np.linalg.norm(t - t[j], axis=1))
@@ -49,16 +57,20 @@ def coverage_order(thetas: np.ndarray) -> np.ndarray:
     return order
 
 
-def waves(todo: np.ndarray, n_solved: int, seed: int) -> list[np.ndarray]:
+def waves(todo: np.ndarray, n_solved: int, seed: int, growth: float = 2.0) -> list[np.ndarray]:
     """Split ``todo`` (poses to solve, in coverage order) into waves.
 
-    Each wave is as large as the number of poses solved before it (``n_solved`` already on
-    disk, plus the earlier waves), at least ``seed``: a wave's starts are predicted from all
-    the samples solved before it."""
+    Each wave is ``growth - 1`` times the number of poses solved before it (``n_solved``
+    already on disk, plus the earlier waves; at least ``seed``): a wave's starts are predicted
+    from all the samples solved before it. ``growth`` 2 gives sizes 8, 8, 16, 32, ...
+    (log2 P synchronisation points), 1.5 gives 8, 8, 8, 12, 18, ... (more, smaller waves
+    whose poses are predicted from a history nearer their own index)."""
+    if not growth > 1:
+        raise ValueError(f"wave growth must be > 1, got {growth}")
     todo = np.asarray(todo, np.int64)
     out, start, solved = [], 0, int(n_solved)
     while start < len(todo):
-        size = max(int(seed), solved)
+        size = max(int(seed), int(np.ceil((growth - 1.0) * solved)))
         out.append(todo[start:start + size])
         start += size
         solved += len(out[-1])

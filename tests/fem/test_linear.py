@@ -323,3 +323,22 @@ def test_mkl_threading_layer_rule(monkeypatch):
     assert not _one_thread()
     monkeypatch.setattr("os.cpu_count", lambda: 1)
     assert _one_thread()
+
+
+def test_pardiso_as_the_first_threaded_call_of_a_process():
+    """MKL's TBB layer needs libtbb, which numba loads only once a parallel kernel has run; MKL
+    aborts the whole process when it is missing. A process whose first threaded call is a
+    PARDISO factorisation must survive it (and solve correctly)."""
+    import os
+    import subprocess
+    import sys
+    code = ("import numpy as np, scipy.sparse as sp\n"
+            "from fem.linear import factorisation\n"
+            "A = sp.diags([np.full(49, -1.0), np.full(50, 4.0), np.full(49, -1.0)], [-1, 0, 1]).tocsr()\n"
+            "x = factorisation(A, spd=True, single=True).solve(np.ones(50))\n"
+            "print(float(np.abs(A @ x - 1).max()))\n")
+    env = {k: v for k, v in os.environ.items() if k != "MKL_NUM_THREADS"}
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=root, timeout=120)
+    assert p.returncode == 0, p.stderr[-500:]
+    assert float(p.stdout.strip().splitlines()[-1]) < 1e-12

@@ -145,3 +145,34 @@ def test_non_convergence_raises_with_result_or_flags():
     res = newton(p.potential, p.x0, p.fixed, NewtonSettings(max_iters=2, raise_on_failure=False))
     assert not res.stats.converged and len(res.stats.residuals) == 3
     assert res.stats.linear_solver == "direct" and res.stats.seconds > 0
+
+
+class _DoubleWell:
+    """Sum of (x_i^2 - 1)^2 with a too-soft 'exact' Hessian (0.1 I): from x = 0.05 its step
+    lowers the energy (to x ~ 1.05) while the residual doubles; the projected Hessian is
+    |f''| + 0.1 (an honest convex model)."""
+    has_exact_hessian = True
+    force_scale = 1.0
+
+    def energy(self, x):
+        return float(np.sum((x * x - 1.0) ** 2))
+
+    def gradient(self, x):
+        return 4.0 * x * (x * x - 1.0)
+
+    def hessian(self, x, project=None):
+        import scipy.sparse as sp
+        d = np.full(len(x), 0.1) if project is False else np.abs(12.0 * x * x - 4.0) + 0.1
+        return sp.diags(d).tocsr()
+
+
+@pytest.mark.parametrize("growth, undone", [(1.5, 1), (1e9, 0)])
+def test_an_exact_step_that_blows_up_the_residual_is_undone(growth, undone):
+    s = NewtonSettings(tol=1e-10, exact_below=1.0, exact_growth=growth, check_rigid_modes=False)
+    r = newton(_DoubleWell(), np.full(3, 0.05), None, s)
+    assert r.stats.converged and np.allclose(np.abs(r.x), 1.0)
+    assert r.stats.exact_steps_undone == undone
+    if undone:   # the undone step left x where it was: the next residual repeats the start's
+        assert r.stats.residuals[1] == r.stats.residuals[0] and r.stats.step_sizes[0] == 0.0
+    with pytest.raises(ValueError, match="exact_growth"):
+        NewtonSettings(exact_growth=0.5)

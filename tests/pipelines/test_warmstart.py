@@ -21,6 +21,12 @@ def test_coverage_order_spreads_every_prefix():
     r = [radius(o[:k]) for k in (4, 8, 16, 32)]
     assert all(a > b for a, b in zip(r, r[1:]))
     assert radius(o[:8]) < radius(np.arange(8))
+    # the first wave nearest rest, then farthest points from it
+    oi = coverage_order(th, inner=5)
+    assert sorted(oi.tolist()) == list(range(60))
+    assert set(oi[:5].tolist()) == set(np.argsort(np.linalg.norm(flat, axis=1))[:5].tolist())
+    gap = np.linalg.norm(flat[:, None] - flat[oi[:5]][None], axis=2).min(1)
+    assert oi[5] == int(np.argmax(gap))
 
 
 def test_waves_double_from_the_seed_and_count_reused_samples():
@@ -29,6 +35,10 @@ def test_waves_double_from_the_seed_and_count_reused_samples():
     assert [len(w) for w in waves(np.arange(100), 50, 8)] == [50, 50]   # a resumed run
     assert np.array_equal(np.concatenate(waves(np.arange(30), 0, 8)), np.arange(30))
     assert waves(np.arange(0), 0, 8) == []
+    assert [len(w) for w in waves(np.arange(100), 0, 8, growth=1.5)] == [8, 8, 8, 12, 18, 27, 19]
+    assert [len(w) for w in waves(np.arange(40), 20, 8, growth=1.5)] == [10, 15, 15]   # resumed
+    with pytest.raises(ValueError, match="growth"):
+        waves(np.arange(10), 0, 8, growth=1.0)
 
 
 @pytest.fixture(scope="module")
