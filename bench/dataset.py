@@ -39,7 +39,7 @@ import numpy as np
 
 from pipelines import poses, samples, stages
 from pipelines.tasks import warm_start
-from pipelines.warmstart import coverage_order
+from pipelines.warmstart import solve_order
 from tetmesh.scene import load
 
 
@@ -76,11 +76,10 @@ def main(argv=None) -> dict:
     # them, so this measures the policy); same pose, same solver, only the start differs
     thetas = poses.training_poses(sc, model.skeleton, accept=stages.pose_filter(sc, model))
     done = {int(s): k for k, s in enumerate(sid)}
-    # stratified over the run's solve order (pipelines.stages._quasistatic_waves: coverage order,
-    # first wave nearest rest), so each wave is paired in proportion to its size; spreading
+    # stratified over the run's solve order (pipelines.stages._quasistatic_waves: inside out),
+    # so each wave is paired in proportion to its size; spreading
     # over sample ids instead (a random order) gave 0.449 and 0.633 on two runs of one code
-    seed = stages.warm_start_seed(a.workers)
-    run_order = [int(i) for i in coverage_order(thetas, inner=seed) if int(i) in done]
+    run_order = [int(i) for i in solve_order(thetas) if int(i) in done]
     pairs = [run_order[int(k)] for k in np.unique(np.linspace(0, len(run_order) - 1,
                                                              min(a.cold, len(run_order))).round())]
     cold_it, warm_it, cold_s, warm_s = [], [], [], []

@@ -137,9 +137,16 @@ def _safe_start(pot, contact, xs: np.ndarray, xw: np.ndarray) -> tuple[np.ndarra
     With contact and a skinned pose that is intersection-free, the warm start is first moved
     only as far as continuous collision detection allows, vertex by vertex (a prediction a
     millimetre off near the armpit would otherwise start inside the torso and cost a penalty
-    phase of ~8 Newton iterations), and the energies compared include the barrier."""
+    phase of ~8 Newton iterations), and the energies compared include the barrier. Where the
+    skinned pose interpenetrates and the warm start does not, the warm start is taken: the
+    skin's elastic energy is low because the flesh passes through the torso instead of being
+    pushed aside, and from it the solve needs a penalty phase first (on the arm's extreme poses
+    the skin won that comparison against a predicted start and took 30 Newton iterations)."""
     from fem.potentials import Sum
-    if contact is not None and not contact.penetrating(xs.ravel()):
+    if contact is not None and contact.penetrating(xs.ravel()):
+        if np.isfinite(xw).all() and not contact.penetrating(xw.ravel()) and np.isfinite(pot.energy(xw.ravel())):
+            return xw, True, xs.copy()
+    elif contact is not None:
         surf, dhat = contact.surface, contact.settings.dhat
         dx = xw - xs
         local = dx * surf.vertex_steps(xs, dx, min_distance=dhat)[:, None]

@@ -33,7 +33,7 @@ from pipelines.store import (DYNAMICS_SCHEMA, QUASISTATIC_SCHEMA, SampleStore, S
                              atomic_savez, atomic_write_text, common_attrs, h5_attr, open_h5, write_h5)
 from pipelines.tasks import (Physics, PoseChunk, Segment, default_physics, local_displacement, model_of,
                              simulate, solve_chunk, warm_start_order)
-from pipelines.warmstart import DisplacementPredictor, coverage_order, waves
+from pipelines.warmstart import DisplacementPredictor, solve_order, waves
 
 
 @dataclass(frozen=True)
@@ -289,12 +289,12 @@ def warm_start_seed(workers: int) -> int:
 
 def _quasistatic_waves(physics, scene, out, store, model, keys, thetas, todo, solved, workers, chunk):
     """Yield (tasks, progress label) per wave (``pipelines.warmstart``): the missing poses in
-    coverage order, each wave's starts predicted from every sample solved before it (``solved``,
+    solve order (inside out), each wave's starts predicted from every sample solved before it (``solved``,
     see ``_load_solved``, extended here with what the previous wave stored). Within a wave
     the poses of a task follow a nearest-neighbour path; a pose without a prediction (too few
     solved poses) starts from its solved predecessor in the task."""
     seed = warm_start_seed(workers)
-    order = coverage_order(thetas, inner=seed)
+    order = solve_order(thetas)
     groups = waves(order[todo[order]], len({keys[i] for i in range(len(keys)) if not todo[i]}),
                    seed, WAVE_GROWTH)
     for w, wave in enumerate(groups):

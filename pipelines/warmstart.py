@@ -6,9 +6,9 @@ A random pose's nearest solved neighbour is far away in a 6-D joint space (on th
 Interpolating the displacement field over *all* solved poses does far better, so the poses are
 solved in waves:
 
-1. ``coverage_order`` — the first wave's poses nearest the rest pose (cheap cold solves),
-   then farthest-point order in joint-angle space, so every prefix covers the pose space
-   evenly and later poses sit between earlier ones;
+1. ``solve_order`` — inside out: the poses by increasing distance from rest in joint-angle
+   space, so the first wave is cheap cold solves and each later wave a shell just beyond the
+   solved ones;
 2. ``waves`` — the first ``seed`` poses, then waves half as large as everything solved before
    them (growth 1.5: sizes 8, 8, 8, 12, 18, 27, ...: log1.5(P) synchronisation points);
 3. ``DisplacementPredictor`` — a cubic RBF (``scipy.interpolate.RBFInterpolator``) from
@@ -17,7 +17,8 @@ solved in waves:
    quadratic term; a wave's starts are its predictions, x0 = x_skin(θ) + R(θ) d(θ).
 
 Measured on the arm's 200 solved poses (6 varying angles; RMS distance of the start to the
-equilibrium over free nodes, median per wave of the schedule above): history 16 → 3.9 mm,
+equilibrium over free nodes, median per wave of a farthest-point order in doubling waves, the
+kernels compared on the same schedule): history 16 → 3.9 mm,
 32 → 1.8, 64 → 1.1, 128 → 0.36 mm. Thin-plate splines gave 3.8 / 1.9 / 1.3 / 0.55 mm, a linear
 kernel 4.0 / 2.1 / 1.5 / 0.73 mm; carrying the nearest solved neighbour's displacement
 (``tasks.warm_start``) 6.6 / 6.2 / 5.5 / 3.5 mm, plain skinning 6.8 mm. The starts of one wave depend only on
@@ -29,42 +30,34 @@ import numpy as np
 
 
 
-def coverage_order(thetas: np.ndarray, inner: int = 1) -> np.ndarray:
-    """(P,) permutation: the ``inner`` poses nearest the rest pose, then farthest-point order
-    of the poses ``thetas (P, b, 3)`` (Euclidean in θ): each next pose is the one farthest from
-    all chosen so far.
+def solve_order(thetas: np.ndarray) -> np.ndarray:
+    """(P,) permutation: the poses ``thetas (P, b, 3)`` inside out, by increasing distance
+    from the rest pose (Euclidean in θ; ties in input order).
 
-    The first wave has no prediction and starts from the skin. Farthest points from the
-    first pose on would make that wave the extremes, the hardest poses to solve cold (on the
-    arm, skinning leaves the 8 extremes 7.7 mm RMS from their equilibria, the 8 poses nearest
-    rest 3.2 mm); near-rest poses first are cheap cold solves, and the extremes come in a later
-    wave with a (linear-tail) prediction. Over the arm's 200 poses the mean start error fell
-    from 1.83 to 1.71 mm (first 32 poses: 5.8 to 4.9 mm)."""
-    t = np.asarray(thetas, np.float64).reshape(len(thetas), -1)
-    P = len(t)
-    if P == 0:
+    The first wave has no prediction and starts from the skin: near-rest poses are cheap cold
+    solves (on the arm skinning leaves the 8 nearest rest 3.2 mm RMS from their equilibria, the
+    8 extremes 7.7 mm). Every later wave is a shell just outside the poses solved before it, so
+    its predictions extrapolate a short way (the linear tail of the RBF) from a dense history,
+    and the extremes, the hardest poses, come last with the largest history. Start errors over
+    the arm's 200 poses with waves growing by 1.5 (mean / first 32 poses): inside out 1.47 /
+    2.68 mm; farthest-point order from rest (each next pose the farthest from those chosen:
+    every prefix covers the space, later poses interpolate) 1.71 / 5.5 mm, after the 8 nearest
+    rest 1.62 / 4.8 mm. Dataset runs: 6.5 against 6.8 Newton iterations a pose."""
+    if len(thetas) == 0:
         return np.zeros(0, np.int64)
-    k = int(min(max(int(inner), 1), P))
-    order = np.empty(P, np.int64)
-    order[:k] = np.argsort(np.linalg.norm(t, axis=1), kind="stable")[:k]
-    d = np.min(np.linalg.norm(t[:, None, :] - t[order[:k]][None], axis=2), axis=1)
-    d[order[:k]] = -1.0
-    for i in range(k, P):   # inherently sequential; each step is one vectorised update
-        j = int(np.argmax(d))
-        order[i] = j
-        d = np.minimum(d, np.linalg.norm(t - t[j], axis=1))
-        d[order[: i + 1]] = -1.0
-    return order
+    t = np.asarray(thetas, np.float64).reshape(len(thetas), -1)
+    return np.argsort(np.linalg.norm(t, axis=1), kind="stable").astype(np.int64)
 
 
 def waves(todo: np.ndarray, n_solved: int, seed: int, growth: float = 2.0) -> list[np.ndarray]:
-    """Split ``todo`` (poses to solve, in coverage order) into waves.
+    """Split ``todo`` (poses to solve, in ``solve_order``) into waves.
 
     Each wave is ``growth - 1`` times the number of poses solved before it (``n_solved``
     already on disk, plus the earlier waves; at least ``seed``): a wave's starts are predicted
     from all the samples solved before it. ``growth`` 2 gives sizes 8, 8, 16, 32, ...
     (log2 P synchronisation points), 1.5 gives 8, 8, 8, 12, 18, ... (more, smaller waves
-    whose poses are predicted from a history nearer their own index)."""
+    whose poses are predicted from a history nearer their own index; 6.8 against 7.0 Newton
+    iterations a pose over the arm's 200 poses)."""
     if not growth > 1:
         raise ValueError(f"wave growth must be > 1, got {growth}")
     todo = np.asarray(todo, np.int64)

@@ -71,3 +71,32 @@ def test_quasistatic_and_dynamic_ground_truth_sag_under_the_same_gravity(tmp_pat
     X, dst, _ = samples.simulate_segment(model, np.repeat(rest[None], 6, axis=0), fps=30.0)
     drift = np.abs(X - x[None]).max()
     assert drift < 0.02 * np.abs(sag).max(), (drift, np.abs(sag).max())
+
+
+def _cube_pair(gap):
+    """(16, 3) vertices of a unit cube and a 0.5 cube above it, its bottom ``gap`` over the top
+    (negative: inside), and their SelfContact."""
+    from fem.contact import ContactSettings, ContactSurface, SelfContact
+    V = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float)
+    F = np.array([[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4],
+                  [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]])
+    X = np.vstack([V, 0.5 * V + [0.2, 0.3, 1.0 + gap]])
+    surf = ContactSurface(np.vstack([F, F + 8]), [(np.arange(12), np.arange(12, 24))])
+    return X, SelfContact(surf, ContactSettings(dhat=0.01, stiffness=1.0, penalty_stiffness=10.0, depth=0.3))
+
+
+def test_a_penetration_free_start_beats_a_penetrating_skin():
+    """The skin interpenetrates with the lower elastic energy (springs to it); the offered start
+    is apart. The start must be the offered one: from the skin a penalty phase would come first."""
+    from fem.potentials import PinSprings
+    xs, contact = _cube_pair(-0.1)
+    xw, _ = _cube_pair(0.1)
+    assert contact.penetrating(xs.ravel()) and not contact.penetrating(xw.ravel())
+    pot = PinSprings(np.arange(16), xs, 1.0, 16)
+    assert pot.energy(xw.ravel()) > pot.energy(xs.ravel())
+    x, warm, other = samples._safe_start(pot, contact, xs, xw)
+    assert warm and np.array_equal(x, xw) and np.array_equal(other, xs)
+    # a penetrating offered start has to win on energy (here it loses to the skin)
+    xp, _ = _cube_pair(-0.2)
+    x, warm, _ = samples._safe_start(pot, contact, xs, xp)
+    assert not warm and np.array_equal(x, xs)

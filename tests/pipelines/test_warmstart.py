@@ -1,32 +1,20 @@
-"""Wave warm starts: coverage order, wave sizes, the displacement predictor."""
+"""Wave warm starts: solve order, wave sizes, the displacement predictor."""
 import numpy as np
 import pytest
 
 import pipeline_fakes as fakes
 from pipelines.tasks import local_displacement, skin_frames, start_from_displacement, warm_start
-from pipelines.warmstart import DisplacementPredictor, coverage_order, waves
+from pipelines.warmstart import DisplacementPredictor, solve_order, waves
 from tetmesh.scene import parse
 
 
-def test_coverage_order_spreads_every_prefix():
+def test_solve_order_goes_inside_out():
     th = np.random.default_rng(1).uniform(-1, 1, size=(60, 2, 3))
-    o = coverage_order(th)
+    o = solve_order(th)
     assert sorted(o.tolist()) == list(range(60))
-    flat = th.reshape(60, -1)
-    assert o[0] == int(np.argmin(np.linalg.norm(flat, axis=1)))
-    # the covering radius of a prefix (largest distance of any pose to the prefix) shrinks, and
-    # a farthest-point prefix covers better than the first poses of a random order
-    def radius(idx):
-        return np.linalg.norm(flat[:, None] - flat[idx][None], axis=2).min(1).max()
-    r = [radius(o[:k]) for k in (4, 8, 16, 32)]
-    assert all(a > b for a, b in zip(r, r[1:]))
-    assert radius(o[:8]) < radius(np.arange(8))
-    # the first wave nearest rest, then farthest points from it
-    oi = coverage_order(th, inner=5)
-    assert sorted(oi.tolist()) == list(range(60))
-    assert set(oi[:5].tolist()) == set(np.argsort(np.linalg.norm(flat, axis=1))[:5].tolist())
-    gap = np.linalg.norm(flat[:, None] - flat[oi[:5]][None], axis=2).min(1)
-    assert oi[5] == int(np.argmax(gap))
+    r = np.linalg.norm(th.reshape(60, -1), axis=1)[o]
+    assert np.all(np.diff(r) >= 0) and o[0] == int(np.argmin(r[np.argsort(o)]))
+    assert len(solve_order(np.zeros((0, 2, 3)))) == 0
 
 
 def test_waves_double_from_the_seed_and_count_reused_samples():
