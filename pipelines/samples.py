@@ -220,6 +220,91 @@ def solve_pose(model, theta: np.ndarray, x0: np.ndarray | None = None, settings=
     return r.x.reshape(-1, 3), st
 
 
+def sensitivity_columns(model) -> np.ndarray:
+    """(k,) indices into θ.ravel() of the angles the scene's random poses sample
+    (``tetmesh.rig.random_poses``: the bones of ``poses.joints``, or every bone with an
+    anatomical range; the axes whose range is not empty)."""
+    skel, joints = model.skeleton, model.scene.poses.joints
+    if len(joints):
+        bones = skel.indices(joints)
+    else:
+        bones = np.flatnonzero(~np.all(skel.limits[..., 1] - skel.limits[..., 0] >= 2 * np.pi - 1e-9, axis=1))
+    lim = skel.limits[bones]
+    b, a = np.nonzero(lim[..., 1] - lim[..., 0] > 1e-12)
+    return (3 * np.asarray(bones)[b] + a).astype(np.int64)
+
+
+def displacement_sensitivity(model, theta: np.ndarray, x: np.ndarray, eps: float = 1e-4):
+    """d D / d θ at a solved equilibrium: how the local-frame displacement field moves with the
+    sampled joint angles (``pipelines.warmstart`` fits it as gradient data).
+
+    Implicit-function theorem at the equilibrium x*(θ) of the free dofs f with the kinematic
+    dofs k on their skinned targets: H_ff dx_f = -H_fk dx_k, one solve per angle on the
+    exact Hessian (elastic + pins + gravity + the contact barrier); dx_k and the derivative of
+    D = R(θ)^T (x - x_skin(θ)) by central differences of the skinning (step ``eps`` rad).
+
+    Parameters
+    ----------
+    model : tetmesh.build.SceneModel; theta : (b, 3); x : (N, 3) equilibrium.
+
+    Returns
+    -------
+    (J (k, N, 3) float32, columns (k,) int64), or None when the equilibrium's Hessian is not
+    positive definite (no derivative to trust).
+    """
+    import scipy.sparse as sp
+    from fem.linear import PARDISO_POOL, LinearSolveError, factorisation
+    from fem.potentials import Sum
+    from pipelines.tasks import polar_rotations
+    cols = sensitivity_columns(model)
+    if len(cols) == 0:
+        return None
+    ph = _physics(model)
+    theta = np.asarray(theta, np.float64)
+    x = np.asarray(x, np.float64)
+    xs = model.skin(theta[None])[0]
+    pot = _internal(ph, xs, model.spring_nodes, model.scene.dynamics.gravity)
+    if ph.contact is not None:
+        pot = Sum([pot, ph.contact.barrier])
+    H = sp.csr_matrix(pot.hessian(x.ravel(), project=False))
+    free = ~ph.fixed
+    rows = H[free]
+    try:
+        lu = factorisation(rows[:, free].tocsr(), spd=True, single=True)
+    except LinearSolveError:
+        return None
+    k = len(cols)
+    plus = np.repeat(theta.ravel()[None], k + 1, axis=0)
+    plus[np.arange(k), cols] += eps
+    minus = plus[:k].copy()
+    minus[np.arange(k), cols] -= 2 * eps
+    both = np.concatenate([plus, minus]).reshape(2 * k + 1, *theta.shape)   # last of plus: θ itself
+    T = model.skin_transforms(both)                                      # (2k + 1, N, 3, 4)
+    x_skin = np.einsum("pnij,nj->pni", T[..., :3], model.mesh.X) + T[..., 3]
+    dxs = (x_skin[:k] - x_skin[k + 1:]) / (2 * eps)                      # (k, N, 3)
+    dA = (T[:k, ..., :3] - T[k + 1:, ..., :3]) / (2 * eps)               # (k, N, 3, 3)
+    H_fk = rows[:, ph.fixed].tocsr()
+    dx = dxs.copy()
+    for c in range(k):           # k (6 on the arm) solves with one factorisation
+        dx[c].reshape(-1)[free] = lu.solve(-(H_fk @ dxs[c].reshape(-1)[ph.fixed]))
+    PARDISO_POOL.give(lu)        # the next pose's sensitivity reuses the analysis
+    # D = R^T (x - x_skin) with R the polar rotation of the blended A = R S: dR = R [w]x with
+    # (tr S I - S) w = axial(R^T dA - dA^T R), so dD = -w x D + R^T (dx - dx_skin)
+    A = T[k, :, :, :3]
+    R = polar_rotations(A)
+    S = np.einsum("nji,njk->nik", R, A)
+    S = 0.5 * (S + np.swapaxes(S, 1, 2))
+    G = np.trace(S, axis1=1, axis2=2)[:, None, None] * np.eye(3) - S     # (N, 3, 3)
+    D = np.einsum("nji,nj->ni", R, x - x_skin[k])
+    M = np.einsum("nji,cnjk->cnik", R, dA)
+    axial = np.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]], -1)
+    w = np.linalg.solve(G[None], axial[..., None])[..., 0]               # (k, N, 3)
+    J = -np.cross(w, D[None]) + np.einsum("nji,cnj->cni", R, dx - dxs)
+    if not np.isfinite(J).all():
+        return None
+    return J.astype(np.float32), cols
+
+
 def simulate_segment(model, thetas: np.ndarray, fps: float, state: dict | None = None,
                      root_translation: np.ndarray | None = None):
     """Backward-Euler frames of one motion segment.

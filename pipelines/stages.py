@@ -243,8 +243,8 @@ def dataset(scene, out: Path, workers: int = 2, scheduler: str | None = None, pr
                                                        "code": code})
     # verify what is on disk (a file that does not read back is recomputed), keeping the solved
     # samples for the warm-start predictor
-    solved = {}
-    _load_solved(store, model, keys, thetas, solved)
+    solved, gradients = {}, {}
+    _load_solved(store, model, keys, thetas, solved, gradients)
     status = [store.has(k) for k in keys]
     todo = np.array([s is None for s in status])
     reused = int(P - todo.sum())
@@ -253,7 +253,7 @@ def dataset(scene, out: Path, workers: int = 2, scheduler: str | None = None, pr
         serial = workers == 0 and not scheduler
         with (contextlib.nullcontext() if serial else _client(workers, scheduler)) as c:
             for tasks, desc in _quasistatic_waves(physics, scene, out, store, model, keys, thetas, todo,
-                                                  solved, workers, chunk):
+                                                  solved, workers, chunk, gradients):
                 if serial:
                     res, fails = _run_serial(solve_chunk, tasks, progress, desc)
                 else:
@@ -287,20 +287,25 @@ def warm_start_seed(workers: int) -> int:
     return max(8, 2 * max(int(workers), 1))
 
 
-def _quasistatic_waves(physics, scene, out, store, model, keys, thetas, todo, solved, workers, chunk):
+def _quasistatic_waves(physics, scene, out, store, model, keys, thetas, todo, solved, workers, chunk,
+                       gradients=None):
     """Yield (tasks, progress label) per wave (``pipelines.warmstart``): the missing poses in
     solve order (inside out), each wave's starts predicted from every sample solved before it (``solved``,
     see ``_load_solved``, extended here with what the previous wave stored). Within a wave
     the poses of a task follow a nearest-neighbour path; a pose without a prediction (too few
-    solved poses) starts from its solved predecessor in the task."""
+    solved poses) starts from its solved predecessor in the task. ``gradients`` (key -> the
+    stored sensitivity or None): where every solved sample has one, the predictor is
+    gradient-enhanced."""
+    gradients = {} if gradients is None else gradients
     seed = warm_start_seed(workers)
     order = solve_order(thetas)
     groups = waves(order[todo[order]], len({keys[i] for i in range(len(keys)) if not todo[i]}),
                    seed, WAVE_GROWTH)
     for w, wave in enumerate(groups):
-        _load_solved(store, model, keys, thetas, solved)           # what the previous waves stored
+        _load_solved(store, model, keys, thetas, solved, gradients)   # what the previous waves stored
         hist = sorted({k: i for i, k in enumerate(keys) if k in solved}.values())   # one row a sample
-        pred = (DisplacementPredictor(thetas[hist], np.stack([solved[keys[i]] for i in hist]))
+        pred = (DisplacementPredictor(thetas[hist], np.stack([solved[keys[i]] for i in hist]),
+                                      gradients=[gradients.get(keys[i]) for i in hist])
                 .predict(thetas[wave]) if hist else None)
         path = wave[warm_start_order(thetas[wave])]
         pos = {int(i): k for k, i in enumerate(wave)}
@@ -315,14 +320,17 @@ def _quasistatic_waves(physics, scene, out, store, model, keys, thetas, todo, so
                       + (f"starts predicted from {len(hist)} solved)" if pred is not None else "no predictor yet)"))
 
 
-def _load_solved(store, model, keys, thetas, solved: dict) -> None:
+def _load_solved(store, model, keys, thetas, solved: dict, gradients: dict | None = None) -> None:
     """Add to ``solved`` (key -> (N, 3) local-frame displacement, ``tasks.local_displacement``)
-    every stored sample not in it yet; a file that does not read back is left to recompute."""
+    every stored sample not in it yet, and to ``gradients`` (key -> (J, columns) or None) its
+    stored sensitivity; a file that does not read back is left to recompute."""
     for i, k in enumerate(keys):
         if k not in solved and store.has(k) == "done":
             smp = store.load(k)
             if smp is not None:
                 solved[k] = local_displacement(model, thetas[i], smp["x"])
+                if gradients is not None:
+                    gradients[k] = ((smp["dD_dtheta"], smp["dD_columns"]) if "dD_dtheta" in smp else None)
 
 
 def _converged_prefix(bad) -> int:

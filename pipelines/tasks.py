@@ -30,10 +30,14 @@ class Physics:
     solve : ``(model, theta (b, 3), x0 (N, 3) | None) -> (x (N, 3), stats dict)``.
     simulate : ``(model, thetas (F, b, 3), fps, state | None, root_translation (F, 3) | None)
         -> (X (F, N, 3), stats dict of (F,) lists, state)``.
+    sensitivity : ``(model, theta, x) -> (J (k, N, 3), columns (k,)) | None``, the derivative of
+        a solved sample's local displacement in its sampled angles, stored with the sample for
+        the gradient-enhanced warm starts (``pipelines.warmstart``); "" for none.
     """
     model: str = "pipelines.samples:load_model"
     solve: str = "pipelines.samples:solve_pose"
     simulate: str = "pipelines.samples:simulate_segment"
+    sensitivity: str = "pipelines.samples:displacement_sensitivity"
 
 
 def resolve(name: str):
@@ -151,7 +155,9 @@ class PoseChunk:
 
 
 def sample_arrays(model, theta: np.ndarray, x: np.ndarray) -> dict:
-    """What one stored quasistatic sample holds (see ``pipelines.store``)."""
+    """What one stored quasistatic sample holds (see ``pipelines.store``); ``solve_chunk`` adds
+    ``dD_dtheta`` (k, N, 3) float32 and ``dD_columns`` (k,) where the physics has a
+    sensitivity (the warm-start predictor's gradients; not in the published HDF5)."""
     n = model.mesh.n_surface
     xs, R = skin_frames(model, theta)
     d_local = np.einsum("nji,nj->ni", R[:n], x[:n] - xs[:n])
@@ -197,7 +203,14 @@ def solve_chunk(task: PoseChunk) -> list[dict]:
             stats["converged"] = False
             store.save(key, {"theta": np.asarray(theta, np.float64)}, stats, failed=True)
         else:
-            store.save(key, sample_arrays(model, theta, x), stats)
+            arrays = sample_arrays(model, theta, x)
+            if task.physics.sensitivity:
+                t1 = time.perf_counter()
+                grad = resolve(task.physics.sensitivity)(model, theta, x)
+                stats["sensitivity_seconds"] = time.perf_counter() - t1
+                if grad is not None:
+                    arrays.update(dD_dtheta=grad[0], dD_columns=np.asarray(grad[1], np.int64))
+            store.save(key, arrays, stats)
             prev = (theta, x)
         out.append({"key": key, "id": sid, "status": "computed" if ok else "failed",
                     "iterations": int(stats.get("iterations", 0)), "warm": warm, "start": stats["start"],

@@ -77,19 +77,38 @@ class DisplacementPredictor:
     ----------
     thetas : (n, b, 3) solved poses; D : (n, N, 3) their equilibria as local-frame
         displacements (``tasks.local_displacement``).
-    min_per_dim : the fit needs at least this many solved poses per varying angle (plus one);
-        fewer (an early wave) and ``predict`` returns None: a linear fit through a handful of
-        poses in 6-D predicts worse than plain skinning (10.6 vs 6.8 mm RMS from 8 poses).
+    min_per_dim : without gradients the fit needs at least this many solved poses per varying
+        angle (plus one); fewer (an early wave) and ``predict`` returns None: a linear fit
+        through a handful of poses in 6-D predicts worse than plain skinning (10.6 vs 6.8 mm
+        RMS from 8 poses).
+    gradients : optional, one item per pose: None or (J (k, N, 3), columns (k,)) with
+        J[c] = dD/dθ.ravel()[columns[c]] (``pipelines.samples.displacement_sensitivity``).
+        When every pose has them, the fit is gradient-enhanced: each pose adds Taylor
+        pseudo-points D ± ``step`` J[c] at θ ± ``step`` along each angle, and the RBF runs on
+        the coordinates of D in an orthonormal basis of the history (the displacements, plus
+        the gradients while that is at most ``GRADIENT_BASIS`` vectors), with a linear tail.
+        On the arm's solved poses in solve order (mean start error, next 12 poses):
+        history 8 → 0.92 mm (no plain fit there), 16 → 0.44 (plain 1.22), 32 → 0.72 (1.39),
+        64 → 0.53 (1.12), 128 → 0.33 (0.83), 180 → 0.52 mm (1.01); the basis of the
+        displacements alone gave 1.45 / 0.73 mm at 8 / 16 poses, the same from 32 on.
+    step : pseudo-point offset (rad).
     """
+    GRADIENT_BASIS = 256
 
-    def __init__(self, thetas: np.ndarray, D: np.ndarray, min_per_dim: int = 2):
+    def __init__(self, thetas: np.ndarray, D: np.ndarray, min_per_dim: int = 2, gradients=None,
+                 step: float = 0.15):
         th = np.asarray(thetas, np.float64)
         self.n = len(th)
         flat = th.reshape(self.n, -1) if self.n else np.zeros((0, 0))
         # only the angles that vary: constant columns make the polynomial tail singular
         self.columns = np.flatnonzero(np.ptp(flat, axis=0) > 1e-9) if self.n else np.zeros(0, np.int64)
         self.interp = None
-        if self.n and len(self.columns) and self.n >= min_per_dim * len(self.columns) + 1:
+        self._basis = None
+        self.gradient_enhanced = bool(self.n and gradients is not None and len(gradients) == self.n
+                                      and all(g is not None for g in gradients))
+        if self.gradient_enhanced:
+            self._fit_with_gradients(flat, np.asarray(D, np.float64), gradients, step)
+        elif self.n and len(self.columns) and self.n >= min_per_dim * len(self.columns) + 1:
             from scipy.interpolate import RBFInterpolator
             D = np.asarray(D, np.float64)
             d = len(self.columns)
@@ -100,6 +119,34 @@ class DisplacementPredictor:
             except (np.linalg.LinAlgError, ValueError):   # poses on a lower-dimensional set
                 self.interp = None
 
+    def _fit_with_gradients(self, flat, D, gradients, step):
+        from scipy.interpolate import RBFInterpolator
+        n = self.n
+        # the angles with gradient data vary through the pseudo-points even when the poses agree
+        self.columns = np.union1d(self.columns, np.concatenate([np.asarray(g[1]) for g in gradients]))
+        pos = {int(c): j for j, c in enumerate(self.columns)}
+        Dh = D.reshape(n, -1)
+        mu = Dh.mean(axis=0)
+        Js = [np.asarray(g[0], np.float64).reshape(len(g[1]), -1) for g in gradients]
+        vectors = [Dh - mu] + (Js if n + sum(len(J) for J in Js) <= self.GRADIENT_BASIS else [])
+        Q = np.linalg.qr(np.concatenate(vectors).T)[0]          # (3N, r) orthonormal
+        cD = (Dh - mu) @ Q
+        base = flat[:, self.columns]
+        pts, vals = [base], [cD]
+        for i, (J, (_, cols)) in enumerate(zip(Js, gradients)):
+            cJ = J @ Q
+            for r, c in enumerate(np.asarray(cols)):
+                for s in (1.0, -1.0):
+                    p = base[i].copy()
+                    p[pos[int(c)]] += s * step
+                    pts.append(p[None])
+                    vals.append((cD[i] + s * step * cJ[r])[None])
+        try:
+            self.interp = RBFInterpolator(np.concatenate(pts), np.concatenate(vals), kernel="cubic", degree=1)
+            self._basis = (Q, mu)
+        except (np.linalg.LinAlgError, ValueError):
+            self.interp = None
+
     def predict(self, thetas: np.ndarray) -> np.ndarray | None:
         """(q, N, 3) float64 predicted local displacements of poses ``thetas (q, b, 3)``, or
         None when there are too few solved poses to fit."""
@@ -107,4 +154,7 @@ class DisplacementPredictor:
             return None
         th = np.asarray(thetas, np.float64)
         d = self.interp(th.reshape(len(th), -1)[:, self.columns])
+        if self._basis is not None:
+            Q, mu = self._basis
+            d = d @ Q.T + mu
         return d.reshape(len(th), -1, 3)

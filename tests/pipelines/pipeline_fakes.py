@@ -26,7 +26,8 @@ from tetmesh.mesh import TetMesh
 from tetmesh.rig import Skeleton, bone_frames
 from pipelines.tasks import Physics
 
-PHYSICS = Physics(model="pipeline_fakes:model", solve="pipeline_fakes:solve", simulate="pipeline_fakes:simulate")
+PHYSICS = Physics(model="pipeline_fakes:model", solve="pipeline_fakes:solve", simulate="pipeline_fakes:simulate",
+                  sensitivity="")
 
 
 def _grid_mesh(nx=5, ny=3, nz=3, length=0.4, width=0.1) -> TetMesh:
@@ -152,6 +153,12 @@ def solve(m: FakeModel, theta, x0=None):
     conv = res[-1] < 1e-12 and not (cfg.get("fail_above") is not None and theta[1, 2] > cfg["fail_above"])
     return x, {"iterations": it, "residual": res[-1], "converged": bool(conv),
                "seconds": time.perf_counter() - t0, "message": "" if conv else "fake: no convergence"}
+
+
+def sensitivity(m: FakeModel, theta, x):
+    """A stand-in dD/dθ: a fixed field per sampled angle (the real one: pipelines.samples)."""
+    N = len(x)
+    return np.ones((2, N, 3), np.float32) * np.array([1.0, -1.0], np.float32)[:, None, None], np.array([0, 4])
 
 
 def simulate(m: FakeModel, thetas, fps, state=None, root_translation=None):

@@ -100,3 +100,33 @@ def test_a_penetration_free_start_beats_a_penetrating_skin():
     xp, _ = _cube_pair(-0.2)
     x, warm, _ = samples._safe_start(pot, contact, xs, xp)
     assert not warm and np.array_equal(x, xs)
+
+
+def test_displacement_sensitivity_matches_finite_differences_of_solves(bar):
+    """dD/dθ from one factorisation (implicit function theorem + the analytic derivative of the
+    polar frames) against central differences of tightly converged solves."""
+    from fem.newton import NewtonSettings
+    from pipelines.tasks import local_displacement
+    cols = samples.sensitivity_columns(bar)
+    assert len(cols) >= 1
+    theta = np.zeros((len(bar.skeleton.names), 3))
+    theta.ravel()[cols] = 0.35 * np.linspace(1.0, -0.6, len(cols))
+    tight = NewtonSettings(tol=1e-11, max_iters=80, raise_on_failure=False)
+    x, st = samples.solve_pose(bar, theta, settings=tight)
+    assert st["converged"]
+    J, jc = samples.displacement_sensitivity(bar, theta, x)
+    assert np.array_equal(jc, cols) and J.shape == (len(cols), bar.mesh.n_nodes, 3)
+    h = 1e-3
+    free = ~bar.kinematic
+    for c, col in enumerate(cols[:3]):
+        d = []
+        for s in (1, -1):
+            th = theta.copy()
+            th.ravel()[col] += s * h
+            xs_, st_ = samples.solve_pose(bar, th, x, settings=tight)
+            assert st_["converged"]
+            d.append(local_displacement(bar, th, xs_))
+        fd = (d[0] - d[1]) / (2 * h)
+        assert np.abs(fd[free]).max() > 1e-3          # the angle moves the flesh
+        # seen: 1e-7 (the differences' own truncation error)
+        assert np.abs(J[c][free] - fd[free]).max() <= 1e-5 * np.abs(fd[free]).max()

@@ -236,3 +236,27 @@ def test_a_changed_assembler_rewrites_the_file_from_the_stored_samples(tmp_path,
     with h5py.File(r1.path, "r") as f:
         assert f["x_qs_volume"].shape[0] == 16
     assert "nothing to do" in run(scene(), tmp_path).message
+
+
+def test_samples_store_their_sensitivity_and_later_waves_fit_it(tmp_path, monkeypatch):
+    import dataclasses
+    from pipelines.warmstart import DisplacementPredictor
+    fits = []
+
+    class Spy(DisplacementPredictor):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            fits.append(self.gradient_enhanced)
+    monkeypatch.setattr(stages, "DisplacementPredictor", Spy)
+    phys = dataclasses.replace(fakes.PHYSICS, sensitivity="pipeline_fakes:sensitivity")
+    r = stages.dataset(scene(n=16), tmp_path, physics=phys, progress=False, workers=0)
+    assert r.computed == 16
+    store = SampleStore(tmp_path / "fakebar" / "quasistatic")
+    smp = [store.load(p.stem) for p in sorted((store.root / "samples").glob("*.npz"))]
+    assert len(smp) == 16 and all(s["dD_dtheta"].shape == (2, len(s["x"]), 3) for s in smp)
+    assert np.array_equal(smp[0]["dD_columns"], [0, 4]) and "sensitivity_seconds" in smp[0]["stats"]
+    assert fits and all(fits)          # every wave after the first fitted the gradients
+    # without a sensitivity the samples hold none and the fits are plain
+    fits.clear()
+    stages.dataset(scene(n=16), tmp_path / "plain", physics=fakes.PHYSICS, progress=False, workers=0)
+    assert fits and not any(fits)

@@ -72,3 +72,40 @@ def test_predictor_declines_with_too_few_poses(fake):
 
 def _local(model, thetas, xs):
     return np.stack([local_displacement(model, t, x) for t, x in zip(thetas, xs)])
+
+
+def _field(th, N=40, seed=2):
+    """A smooth nonlinear (N, 3) field of 4 angles and its exact gradient (4, N, 3)."""
+    rng = np.random.default_rng(seed)
+    a, B, C = rng.standard_normal((N * 3,)), rng.standard_normal((4, N * 3)), rng.standard_normal((4, N * 3))
+    t = th.reshape(len(th), -1)[:, :4]
+    D = a + t @ B + np.sin(t) @ C
+    J = B[None] + np.cos(t)[:, :, None] * C[None]
+    return D.reshape(len(th), N, 3), J.reshape(len(th), 4, N, 3)
+
+
+def test_gradient_enhanced_predictor_is_exact_on_linear_fields_and_better_on_smooth_ones():
+    rng = np.random.default_rng(4)
+    th = np.zeros((60, 3, 3))
+    th[:, :2].reshape(60, -1)[:, :4] = rng.uniform(-1, 1, (60, 4))      # angles 0-3 vary
+    cols = np.arange(4)
+    # a linear field: reproduced exactly from two poses (the linear tail + pseudo-points)
+    rngl = np.random.default_rng(5)
+    a, B = rngl.standard_normal(30), rngl.standard_normal((4, 30))
+    lin = (a + th.reshape(60, -1)[:, :4] @ B).reshape(60, 10, 3)
+    g = [(B.reshape(4, 10, 3), cols)] * 2
+    p = DisplacementPredictor(th[:2], lin[:2], gradients=g)
+    assert p.gradient_enhanced and np.abs(p.predict(th[10:20]) - lin[10:20]).max() < 1e-8
+    assert DisplacementPredictor(th[:2], lin[:2]).predict(th[10:20]) is None   # no plain fit from 2
+    # a smooth nonlinear field from 24 poses: the gradients cut the error (0.031 against 0.055)
+    D, J = _field(th)
+    err = {}
+    for ge in (False, True):
+        grads = [(J[i], cols) for i in range(24)] if ge else None
+        pr = DisplacementPredictor(th[:24], D[:24], min_per_dim=1, gradients=grads).predict(th[30:])
+        err[ge] = float(np.sqrt(((pr - D[30:]) ** 2).mean()))
+    assert err[True] < 0.7 * err[False], err
+    # one pose without a gradient: the plain fit
+    grads = [(J[i], cols) for i in range(12)]
+    grads[3] = None
+    assert not DisplacementPredictor(th[:12], D[:12], min_per_dim=1, gradients=grads).gradient_enhanced
