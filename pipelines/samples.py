@@ -285,9 +285,13 @@ def displacement_sensitivity(model, theta: np.ndarray, x: np.ndarray, eps: float
     dA = (T[:k, ..., :3] - T[k + 1:, ..., :3]) / (2 * eps)               # (k, N, 3, 3)
     H_fk = rows[:, ph.fixed].tocsr()
     dx = dxs.copy()
-    for c in range(k):           # k (6 on the arm) solves with one factorisation
-        dx[c].reshape(-1)[free] = lu.solve(-(H_fk @ dxs[c].reshape(-1)[ph.fixed]))
-    PARDISO_POOL.give(lu)        # the next pose's sensitivity reuses the analysis
+    try:
+        for c in range(k):       # k (6 on the arm) solves with one factorisation
+            dx[c].reshape(-1)[free] = lu.solve(-(H_fk @ dxs[c].reshape(-1)[ph.fixed]))
+    except LinearSolveError:     # too ill-conditioned to refine: no derivative to trust
+        return None
+    finally:
+        PARDISO_POOL.give(lu)    # the next pose's sensitivity reuses the analysis
     # D = R^T (x - x_skin) with R the polar rotation of the blended A = R S: dR = R [w]x with
     # (tr S I - S) w = axial(R^T dA - dA^T R), so dD = -w x D + R^T (dx - dx_skin)
     A = T[k, :, :, :3]

@@ -130,3 +130,24 @@ def test_displacement_sensitivity_matches_finite_differences_of_solves(bar):
         assert np.abs(fd[free]).max() > 1e-3          # the angle moves the flesh
         # seen: 1e-7 (the differences' own truncation error)
         assert np.abs(J[c][free] - fd[free]).max() <= 1e-5 * np.abs(fd[free]).max()
+
+
+def test_no_sensitivity_where_the_equilibrium_hessian_cannot_be_trusted(bar, monkeypatch):
+    """An indefinite Hessian (Cholesky rejects it) or one too ill-conditioned to refine gives no
+    derivative (None: the predictor fits that history without gradients), not an exception."""
+    import fem.linear as L
+    rest = np.zeros((len(bar.skeleton.names), 3))
+    x, st = samples.solve_pose(bar, rest)
+    assert st["converged"] and samples.displacement_sensitivity(bar, rest, x) is not None
+
+    def indefinite(*a, **k):
+        raise L.NotPositiveDefiniteError("test: not positive definite")
+    monkeypatch.setattr(L, "factorisation", indefinite)
+    assert samples.displacement_sensitivity(bar, rest, x) is None
+    monkeypatch.undo()
+
+    class Stalls:
+        def solve(self, b):
+            raise L.PrecisionError("test: refinement stalled")
+    monkeypatch.setattr(L, "factorisation", lambda *a, **k: Stalls())
+    assert samples.displacement_sensitivity(bar, rest, x) is None
