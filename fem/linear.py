@@ -267,15 +267,18 @@ class PardisoFactor:
                 and np.array_equal(A.indptr, self._pattern[0]) and np.array_equal(A.indices, self._pattern[1]))
 
     def _call(self, phase: int, b: np.ndarray) -> np.ndarray:
+        """PARDISO phase on right-hand sides b: (n,) or (nrhs, n), one right-hand side a row (C
+        order: PARDISO's column-major n x nrhs)."""
         i32 = ctypes.c_int32
         b = np.ascontiguousarray(b, dtype=self._dtype)
+        nrhs = 1 if b.ndim == 1 else b.shape[0]
         x = np.empty_like(b)
         err = i32(0)
         ptr = ctypes.POINTER(i32)
         self._f(self._pt.ctypes.data, ctypes.byref(i32(1)), ctypes.byref(i32(1)),
                 ctypes.byref(i32(self._MTYPE)), ctypes.byref(i32(phase)), ctypes.byref(i32(self._n)),
                 self._data.ctypes.data, self._ia.ctypes.data_as(ptr), self._ja.ctypes.data_as(ptr),
-                None, ctypes.byref(i32(1)), self._iparm.ctypes.data_as(ptr), ctypes.byref(i32(0)),
+                None, ctypes.byref(i32(nrhs)), self._iparm.ctypes.data_as(ptr), ctypes.byref(i32(0)),
                 b.ctypes.data, x.ctypes.data, ctypes.byref(err))
         if err.value != 0:
             # a numeric factorisation (22) that fails keeps the analysis for the next refactor
@@ -288,30 +291,37 @@ class PardisoFactor:
         return x
 
     def solve(self, b: np.ndarray, refine: bool = True) -> np.ndarray:
-        """x (k,) float64 with A x = b (k,). Single-precision factors: refined in double to
-        ``REFINE_RTOL`` unless ``refine`` is False (a preconditioner application, where the raw
-        single-precision solve is enough)."""
+        """x float64 with A x = b: b (k,), or (k, m) for m right-hand sides in one PARDISO call.
+        Single-precision factors: refined in double to ``REFINE_RTOL`` (every column) unless
+        ``refine`` is False (a preconditioner application, where the raw single-precision solve
+        is enough)."""
         if not self._valid:
             raise LinearSolveError("PARDISO factors were released or the last refactor was singular; "
                                    "refactor a nonsingular matrix first")
-        x = self._call(33, b).astype(np.float64)
-        if not (self.single and refine):
-            return x
         b = np.asarray(b, dtype=np.float64)
-        nb = float(np.linalg.norm(b))
-        if nb == 0.0:
-            return x
+        rows = b.T if b.ndim == 2 else b               # (m, k): a right-hand side a row
+        x = self._call(33, rows).astype(np.float64)
+        if self.single and refine:
+            x = self._refine(rows, x)
+        return x.T if b.ndim == 2 else x
+
+    def _refine(self, b: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """Iterative refinement of single-precision solutions x of A x = b (rows: right-hand sides)."""
+        B, X = np.atleast_2d(b), np.atleast_2d(x)
+        nb = np.linalg.norm(B, axis=1)
+        nb = np.where(nb > 0, nb, 1.0)
         rel_old = np.inf
         for _ in range(self.REFINE_MAX + 1):
-            r = b - self._A @ x
-            rel = float(np.linalg.norm(r)) / nb
+            R = B - (self._A @ X.T).T
+            nr = np.linalg.norm(R, axis=1)
+            rel = float(np.max(nr / nb))
             if rel <= self.REFINE_RTOL:
-                return x
+                return X.reshape(x.shape)
             if not rel < 0.5 * rel_old:      # not converging (or NaN)
                 break
             rel_old = rel
-            nr = float(np.linalg.norm(r))
-            x += nr * self._call(33, r / nr)    # unit right-hand side: no float32 underflow
+            scale = np.where(nr > 0, nr, 1.0)[:, None]
+            X = X + scale * self._call(33, R / scale)  # unit right-hand sides: no float32 underflow
         raise PrecisionError(f"single-precision PARDISO factors: iterative refinement stalled at "
                              f"relative residual {rel:.2e} (the matrix is too ill-conditioned); "
                              "factor in double precision (precision='double')")

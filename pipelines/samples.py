@@ -285,9 +285,9 @@ def displacement_sensitivity(model, theta: np.ndarray, x: np.ndarray, eps: float
     dA = (T[:k, ..., :3] - T[k + 1:, ..., :3]) / (2 * eps)               # (k, N, 3, 3)
     H_fk = rows[:, ph.fixed].tocsr()
     dx = dxs.copy()
-    try:
-        for c in range(k):       # k (6 on the arm) solves with one factorisation
-            dx[c].reshape(-1)[free] = lu.solve(-(H_fk @ dxs[c].reshape(-1)[ph.fixed]))
+    try:                         # the k (6 on the arm) right-hand sides in one solve
+        rhs = -(H_fk @ dxs.reshape(k, -1)[:, ph.fixed].T)
+        dx.reshape(k, -1)[:, free] = np.asarray(lu.solve(rhs)).T
     except LinearSolveError:     # too ill-conditioned to refine: no derivative to trust
         return None
     finally:

@@ -216,6 +216,12 @@ def test_single_precision_cholesky_is_refined_to_double_accuracy():
     assert 1e-9 < rel(raw) < 1e-4          # single precision really was used ...
     assert rel(x) <= PardisoFactor.REFINE_RTOL and rel(ref) < 1e-13   # ... and refined away
     assert np.linalg.norm(x - ref) <= 1e-8 * np.linalg.norm(ref)
+    # several right-hand sides in one call: the same answers as one at a time
+    Bm = np.random.default_rng(8).standard_normal((H.shape[0], 3))
+    for f in (f32, f64):
+        Xm = f.solve(Bm)
+        assert Xm.shape == Bm.shape
+        assert all(np.linalg.norm(Xm[:, j] - f.solve(Bm[:, j])) <= 1e-9 * np.linalg.norm(Xm[:, j]) for j in range(3))
     with pytest.raises(ValueError, match="Cholesky only"):
         PardisoFactor(H, spd=False, single=True)
 
