@@ -207,6 +207,7 @@ class PardisoFactor:
         self._pattern = None     # (indptr, indices) of the A whose pattern PARDISO analysed
         self._valid = False
         self.analyses = 0        # symbolic analyses (phase 11) done by this handle
+        self.refinements = 0     # refinement steps of the last single-precision solve
         self.refactor(A)
 
     @property
@@ -311,6 +312,7 @@ class PardisoFactor:
         nb = np.linalg.norm(B, axis=1)
         nb = np.where(nb > 0, nb, 1.0)
         rel_old = np.inf
+        self.refinements = 0
         for _ in range(self.REFINE_MAX + 1):
             R = B - (self._A @ X.T).T
             nr = np.linalg.norm(R, axis=1)
@@ -322,6 +324,7 @@ class PardisoFactor:
             rel_old = rel
             scale = np.where(nr > 0, nr, 1.0)[:, None]
             X = X + scale * self._call(33, R / scale)  # unit right-hand sides: no float32 underflow
+            self.refinements += 1
         raise PrecisionError(f"single-precision PARDISO factors: iterative refinement stalled at "
                              f"relative residual {rel:.2e} (the matrix is too ill-conditioned); "
                              "factor in double precision (precision='double')")
@@ -557,7 +560,9 @@ class StepSolver:
         t2 = time.perf_counter()
         # a first factorisation includes the symbolic analysis (about half of it): count half
         self._factor_s = (t1 - t0) * (0.5 if self.builds == 1 else 1.0)
-        self._apply_s = t2 - t1       # one solve + one residual matvec ~ one PCG iteration
+        # one solve + one residual matvec ~ one PCG iteration; a refined single-precision solve
+        # did that 1 + refinements times (lagged CG applies the unrefined solve)
+        self._apply_s = (t2 - t1) / (1 + getattr(self._lu, "refinements", 0))
         return sol
 
     def _factor(self, A, definite):

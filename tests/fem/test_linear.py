@@ -43,7 +43,9 @@ def test_step_solver_reuses_the_hierarchy_and_stays_exact(method):
     from fem.linear import StepSolver
     p = twisted_bar((10, 3, 3))
     free = ~p.fixed
-    solver = StepSolver(method)
+    # double-precision factors: on this small matrix a single-precision refactorisation can cost
+    # less than one preconditioned CG iteration, and then iterating is rightly never worth it
+    solver = StepSolver(method, precision="double")
     rng = np.random.default_rng(1)
     lagged = 0
     for k in range(4):   # a sequence of slowly changing Hessians, as along a Newton solve
