@@ -18,12 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-# exact Hessians below residual 0.1 (fem's default 1e-2): with the residual guard of
-# NewtonSettings.exact_growth and the doubling waves, `make dataset SCENE=bar` converged 48/48
-# poses in 19.3 Newton iterations a pose against 47/48 in 25.0 at 1e-2 (1.0: 47/48, 17.6); with
-# the waves of pipelines.warmstart now 47/48 in 16.9. On 8 arm poses from the skin 82 against 89
-# iterations, from predicted starts 24 against 29 (6 poses). Without the guard 1.0 lost two bar
-# poses to the cap: exact steps slid along the bent elbow's soft mode
+# exact Hessians below residual 0.1 (fem's default 1e-2), guarded by NewtonSettings.exact_growth:
+# on `make dataset SCENE=bar` 48/48 poses converged in 19.3 Newton iterations a pose against 47/48
+# in 25.0 at 1e-2; on 8 arm poses from the skin 82 against 89 iterations
 SOLVER = {"tol": 1e-6, "max_iters": 60, "exact_below": 0.1}
 
 
@@ -224,14 +221,11 @@ def sensitivity_columns(model) -> np.ndarray:
     """(k,) indices into θ.ravel() of the angles the scene's random poses sample
     (``tetmesh.rig.random_poses``: the bones of ``poses.joints``, or every bone with an
     anatomical range; the axes whose range is not empty)."""
-    skel, joints = model.skeleton, model.scene.poses.joints
-    if len(joints):
-        bones = skel.indices(joints)
-    else:
-        bones = np.flatnonzero(~np.all(skel.limits[..., 1] - skel.limits[..., 0] >= 2 * np.pi - 1e-9, axis=1))
-    lim = skel.limits[bones]
+    from tetmesh.rig import sampled_bones
+    bones = sampled_bones(model.skeleton, model.scene.poses.joints)
+    lim = model.skeleton.limits[bones]
     b, a = np.nonzero(lim[..., 1] - lim[..., 0] > 1e-12)
-    return (3 * np.asarray(bones)[b] + a).astype(np.int64)
+    return (3 * bones[b] + a).astype(np.int64)
 
 
 def displacement_sensitivity(model, theta: np.ndarray, x: np.ndarray, eps: float = 1e-4):

@@ -288,7 +288,7 @@ def warm_start_seed(workers: int) -> int:
 
 
 def _quasistatic_waves(physics, scene, out, store, model, keys, thetas, todo, solved, workers, chunk,
-                       gradients=None):
+                       gradients):
     """Yield (tasks, progress label) per wave (``pipelines.warmstart``): the missing poses in
     solve order (inside out), each wave's starts predicted from every sample solved before it (``solved``,
     see ``_load_solved``, extended here with what the previous wave stored). Within a wave
@@ -296,7 +296,6 @@ def _quasistatic_waves(physics, scene, out, store, model, keys, thetas, todo, so
     solved poses) starts from its solved predecessor in the task. ``gradients`` (key -> the
     stored sensitivity or None): where every solved sample has one, the predictor is
     gradient-enhanced."""
-    gradients = {} if gradients is None else gradients
     seed = warm_start_seed(workers)
     order = solve_order(thetas)
     groups = waves(order[todo[order]], len({keys[i] for i in range(len(keys)) if not todo[i]}),
@@ -320,7 +319,7 @@ def _quasistatic_waves(physics, scene, out, store, model, keys, thetas, todo, so
                       + (f"starts predicted from {len(hist)} solved)" if pred is not None else "no predictor yet)"))
 
 
-def _load_solved(store, model, keys, thetas, solved: dict, gradients: dict | None = None) -> None:
+def _load_solved(store, model, keys, thetas, solved: dict, gradients: dict) -> None:
     """Add to ``solved`` (key -> (N, 3) local-frame displacement, ``tasks.local_displacement``)
     every stored sample not in it yet, and to ``gradients`` (key -> (J, columns) or None) its
     stored sensitivity; a file that does not read back is left to recompute."""
@@ -329,8 +328,7 @@ def _load_solved(store, model, keys, thetas, solved: dict, gradients: dict | Non
             smp = store.load(k)
             if smp is not None:
                 solved[k] = local_displacement(model, thetas[i], smp["x"])
-                if gradients is not None:
-                    gradients[k] = ((smp["dD_dtheta"], smp["dD_columns"]) if "dD_dtheta" in smp else None)
+                gradients[k] = (smp["dD_dtheta"], smp["dD_columns"]) if "dD_dtheta" in smp else None
 
 
 def _converged_prefix(bad) -> int:

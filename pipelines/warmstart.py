@@ -127,20 +127,26 @@ class DisplacementPredictor:
         pos = {int(c): j for j, c in enumerate(self.columns)}
         Dh = D.reshape(n, -1)
         mu = Dh.mean(axis=0)
-        Js = [np.asarray(g[0], np.float64).reshape(len(g[1]), -1) for g in gradients]
+        Js = []
+        for J, cols in gradients:
+            J = np.asarray(J, np.float64)
+            if J.shape != (len(cols),) + D.shape[1:]:
+                raise ValueError(f"a gradient has shape {J.shape}, expected (columns, N, 3) = "
+                                 f"({len(cols)}, {', '.join(map(str, D.shape[1:]))}): the stored sample's "
+                                 "sensitivity is of another mesh; delete the stage's samples to recompute")
+            Js.append(J.reshape(len(cols), -1))
         vectors = [Dh - mu] + (Js if n + sum(len(J) for J in Js) <= self.GRADIENT_BASIS else [])
         Q = np.linalg.qr(np.concatenate(vectors).T)[0]          # (3N, r) orthonormal
         cD = (Dh - mu) @ Q
         base = flat[:, self.columns]
+        sign = np.array([1.0, -1.0])[None, :, None]
         pts, vals = [base], [cD]
-        for i, (J, (_, cols)) in enumerate(zip(Js, gradients)):
-            cJ = J @ Q
-            for r, c in enumerate(np.asarray(cols)):
-                for s in (1.0, -1.0):
-                    p = base[i].copy()
-                    p[pos[int(c)]] += s * step
-                    pts.append(p[None])
-                    vals.append((cD[i] + s * step * cJ[r])[None])
+        for i, (J, (_, cols)) in enumerate(zip(Js, gradients)):   # pseudo-points at θ_i ± step e_c
+            k = len(cols)
+            e = np.zeros((k, 1, len(self.columns)))
+            e[np.arange(k), 0, [pos[int(c)] for c in cols]] = step
+            pts.append((base[i] + sign * e).reshape(2 * k, -1))
+            vals.append((cD[i] + sign * step * (J @ Q)[:, None, :]).reshape(2 * k, -1))
         try:
             self.interp = RBFInterpolator(np.concatenate(pts), np.concatenate(vals), kernel="cubic", degree=1)
             self._basis = (Q, mu)

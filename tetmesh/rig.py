@@ -309,6 +309,15 @@ def within_limits(skel: Skeleton, theta, atol: float = 1e-12) -> np.ndarray:
     return np.all((t >= lo - atol) & (t <= hi + atol), axis=(1, 2))
 
 
+def sampled_bones(skel: Skeleton, joints=()) -> np.ndarray:
+    """(k,) indices of the bones ``random_poses`` moves: ``joints``, or when empty every bone
+    with an anatomical range (all but those free, ±180°, on every axis)."""
+    if len(joints):
+        return np.asarray(skel.indices(joints))
+    free = np.all(skel.limits[..., 1] - skel.limits[..., 0] >= 2 * np.pi - 1e-9, axis=1)
+    return np.flatnonzero(~free)
+
+
 def random_poses(skel: Skeleton, n: int, joints=(), amplitude: float = 1.0, seed: int = 0) -> np.ndarray:
     """Seeded random poses, uniform within the (scaled) joint limits.
 
@@ -332,11 +341,7 @@ def random_poses(skel: Skeleton, n: int, joints=(), amplitude: float = 1.0, seed
         raise ValueError(f"n must be a non-negative integer, got {n!r}")
     if not (0.0 < amplitude <= 1.0):
         raise ValueError(f"amplitude must be in (0, 1] (fraction of the joint range), got {amplitude}")
-    if len(joints):
-        idx = skel.indices(joints)
-    else:
-        free = np.all(skel.limits[..., 1] - skel.limits[..., 0] >= 2 * np.pi - 1e-9, axis=1)
-        idx = np.flatnonzero(~free)
+    idx = sampled_bones(skel, joints)
     rng = np.random.default_rng(seed)
     lim = amplitude * skel.limits[idx]
     theta = np.zeros((int(n), skel.n_bones, 3))

@@ -109,3 +109,7 @@ def test_gradient_enhanced_predictor_is_exact_on_linear_fields_and_better_on_smo
     grads = [(J[i], cols) for i in range(12)]
     grads[3] = None
     assert not DisplacementPredictor(th[:12], D[:12], min_per_dim=1, gradients=grads).gradient_enhanced
+    # a gradient of another mesh (stale store) is an error that names the fix
+    bad = [(J[i][:, :-1], cols) for i in range(12)]
+    with pytest.raises(ValueError, match="another mesh"):
+        DisplacementPredictor(th[:12], D[:12], gradients=bad)
