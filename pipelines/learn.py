@@ -219,6 +219,13 @@ def motion_data(path: Path, name: str) -> MotionData:
             raise ValueError(f"{path} has no motion {name!r} (has {have}); add it to the scene's "
                              f"[dynamics] and rerun the dynamics stage")
         g = f[name]
+        if len(g["t"]) < 2:
+            cut = json.loads(f.attrs.get("truncated_motions", "{}")).get(name)
+            why = (f": only frames 0-{cut['frames'] - 1} of {cut['of']} converged ({cut['reason'][:200]})"
+                   if cut else "")
+            raise ValueError(f"{path}: motion {name!r} has {len(g['t'])} frame(s){why}; the springs need "
+                             "at least two: fix the motion or the scene as that message says and rerun "
+                             "`fleshforge dynamics`")
         fps = float(f.attrs.get("fps", 0.0)) or 1.0 / float(np.diff(g["t"][:2])[0])
         secs = g["stats/seconds"][:] if "stats" in g and "seconds" in g["stats"] else np.zeros(len(g["t"]))
         return MotionData(name, g["theta"][:].astype(np.float64), g["x_skin"][:].astype(np.float64),

@@ -166,7 +166,7 @@ def resample_positions(p: np.ndarray, src_fps: float, fps: float, n: int) -> np.
 
 def retarget_bvh(clip: BvhClip, skel, mapping: dict = CMU_TO_GAME_ENGINE, ignore=CMU_IGNORED,
                  fps: float | None = None, seconds: float | None = None, reference: int = 0,
-                 align_rest: bool = True, clamp: bool = True):
+                 start: int | None = None, align_rest: bool = True, clamp: bool = True):
     """A BVH clip as a ``pipelines.poses.Motion`` on ``skel``.
 
     Parameters
@@ -175,7 +175,10 @@ def retarget_bvh(clip: BvhClip, skel, mapping: dict = CMU_TO_GAME_ENGINE, ignore
     skel : target ``tetmesh.rig.Skeleton`` (Z-up, facing −Y).
     mapping : source joint → target bone; ``ignore``: source joints to drop.
     fps : output frame rate (default the clip's); ``seconds``: keep that much.
-    reference : frame whose pose counts as the source rest (CMU frame 1: T-pose).
+    reference : frame whose pose counts as the source rest (a CMU clip's first frame, its
+        T-pose reference).
+    start : source frame the motion begins at, default ``reference + 1``: the reference
+        frame aligns the skeletons and is never played as motion.
     align_rest : correct each bone for the rest-pose difference (A- vs T-pose);
         False transfers raw deltas (the reference frame then maps to θ = 0).
     clamp : clip θ into the rig's joint limits (the clipped share is reported).
@@ -186,13 +189,17 @@ def retarget_bvh(clip: BvhClip, skel, mapping: dict = CMU_TO_GAME_ENGINE, ignore
     if missing:
         raise RetargetError(f"mapping targets bones the rig lacks: {', '.join(missing)}; "
                             f"fix the mapping for the '{skel.n_bones}-bone' rig")
+    start = reference + 1 if start is None else int(start)
+    if not (0 <= reference < clip.n_frames and 0 <= start < clip.n_frames):
+        raise RetargetError(f"reference {reference} and start {start} must be frames of the clip "
+                            f"(0..{clip.n_frames - 1}); a clip needs its reference frame and one more")
     GR, Gt = world_transforms(clip)
     fps = float(fps or clip.fps)
-    n_all = int(np.floor((clip.n_frames - 1) * fps / clip.fps + 1e-9)) + 1   # frames inside the clip
+    n_all = int(np.floor((clip.n_frames - 1 - start) * fps / clip.fps + 1e-9)) + 1   # frames inside the clip
     n = max(1, n_all if seconds is None else min(int(round(seconds * fps)), n_all))
     C = BVH_TO_ZUP
     D = GR @ np.swapaxes(GR[reference], -1, -2)[None]            # world delta from the reference pose
-    D = resample_rotations(D, clip.fps, fps, n)
+    D = resample_rotations(D[start:], clip.fps, fps, n)
     D = C @ D @ C.T
     dirs = _source_directions(clip, GR[reference], Gt[reference], skel, mapping)
     b = skel.n_bones
@@ -215,7 +222,7 @@ def retarget_bvh(clip: BvhClip, skel, mapping: dict = CMU_TO_GAME_ENGINE, ignore
         clamped = float(np.mean(np.abs(c - theta)[:, mapped] > 1e-9))
         theta = c
     root = clip.names[0]
-    hips = resample_positions(Gt[:, 0] - Gt[reference, 0], clip.fps, fps, n) @ C.T
+    hips = resample_positions(Gt[start:, 0] - Gt[start, 0], clip.fps, fps, n) @ C.T   # from the first frame
     scale = _height_scale(clip, Gt[reference], skel, mapping.get(root))
     unmapped = tuple(nm for nm in clip.names if nm not in mapping)
     return Motion(name=Path(clip.path).stem if clip.path else "bvh", theta=theta, fps=fps,

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from pipelines import cache, cluster, poses
+from pipelines.motion_check import checked_motion
 from pipelines.store import (DYNAMICS_SCHEMA, QUASISTATIC_SCHEMA, SampleStore, StoreError,
                              atomic_savez, atomic_write_text, common_attrs, h5_attr, open_h5, write_h5)
 from pipelines.tasks import (Physics, PoseChunk, Segment, default_physics, local_displacement, model_of,
@@ -429,9 +430,12 @@ def dynamics(scene, out: Path, workers: int = 2, scheduler: str | None = None, p
     dyn = scene.dynamics
     inputs = cache.physics_inputs(scene, "dynamics")
     ih, code = cache.inputs_digest(inputs), cache.code_version("dynamics")
-    motions = {}
+    motions, corrections = {}, {}
     for name in dynamics_motions(scene):
         m = poses.motion(name, model.skeleton, fps=dyn.fps, seconds=dyn.seconds, joints=scene.poses.joints)
+        m, corr = checked_motion(model, scene, m)     # before any solve: refused or separated
+        if corr is not None:
+            corrections[name] = corr.to_dict()
         segs = []
         for s in cluster.chunks(len(m.theta), segment_frames):
             hist = np.concatenate([m.theta[: s.stop].ravel(), m.root_translation[: s.stop].ravel()])
@@ -475,7 +479,8 @@ def dynamics(scene, out: Path, workers: int = 2, scheduler: str | None = None, p
     computed = sum(r["status"] == "computed" for r in results.values())
     seg_failed = sum(store.has(k) == "failed" for k in keys)
     attrs = common_attrs(scene, model, DYNAMICS_SCHEMA, code, content)
-    attrs.update(fps=float(dyn.fps), substeps=int(dyn.substeps), motions=json.dumps(list(motions)))
+    attrs.update(fps=float(dyn.fps), substeps=int(dyn.substeps), motions=json.dumps(list(motions)),
+                 motion_corrections=json.dumps(corrections))
     groups, incomplete, truncated = {"surface": _surface(model)}, [], {}
     for name, (m, segs) in motions.items():
         parts = []
@@ -527,6 +532,9 @@ def dynamics(scene, out: Path, workers: int = 2, scheduler: str | None = None, p
            + (f"; incomplete: {', '.join(incomplete)} (rerun to resume)" if incomplete else "")
            + "".join(f"; {n}: published frames 0-{t['frames'] - 1} of {t['of']} (frame "
                      f"{t['frames']} did not converge: {t['reason'][:160]})" for n, t in truncated.items())
+           + "".join(f"; {n}: skinned contact separated on frames {c['frames'][0]}-{c['frames'][-1]} by up "
+                     f"to {c['max_angle_deg']:.2g} deg ({1000 * c['penetration_before_m']:.3g} -> "
+                     f"{1000 * c['penetration_after_m']:.3g} mm)" for n, c in corrections.items())
            + _changes_note(changed if computed else []) + f" -> {path}")
     return StageReport(computed, reused, seg_failed, time.perf_counter() - t0, path, msg,
                        corrupted=len(store.corrupted), changes=tuple(changed), task_failures=tuple(failures))

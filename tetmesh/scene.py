@@ -167,16 +167,21 @@ class PoseSpec:
 @dataclass(frozen=True)
 class DynamicsSpec:
     """Backward-Euler sequences: frame rate, sub-steps, the motion to fit the
-    springs on and the unseen one to evaluate on, and how many seconds of each."""
+    springs on and the unseen one to evaluate on, and how many seconds of each.
+    ``max_frame_step`` (metres) bounds how far a kinematic node may move in one frame:
+    a motion that jumps further is refused before any solve (resample it at a higher fps)."""
     fps: float = 30.0
     substeps: int = 1
     train_motion: str = ""
     test_motion: str = ""
     seconds: float = 2.0
     gravity: float = 0.0
+    max_frame_step: float = 0.1
 
     def _validate(self):
         yield math.isfinite(self.fps) and self.fps > 0, "fps must be a finite number > 0"
+        yield (math.isfinite(self.max_frame_step) and self.max_frame_step > 0,
+               "max_frame_step must be a finite distance in metres > 0")
         yield self.substeps >= 1, "substeps must be >= 1"
         yield self.seconds > 0, "seconds must be > 0"
         yield math.isfinite(self.gravity), "gravity must be finite"

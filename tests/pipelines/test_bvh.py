@@ -80,20 +80,50 @@ def test_retargeted_clip_is_finite_and_within_limits(name, rig):
 def test_resampling_hits_source_frames(jacks, rig):
     m120 = retarget_bvh(jacks, rig, clamp=False)
     m30 = retarget_bvh(jacks, rig, fps=30, clamp=False)
-    assert m120.theta.shape[0] == 900
+    assert m120.theta.shape[0] == 899                       # the reference frame is not played
     # "Frame Time: .0083333" is 1/120 rounded: frame 4k sits 4.8e-7·k frames off the source frame
     np.testing.assert_allclose(m30.theta, m120.theta[::4], atol=1e-3)
     assert np.abs(m30.theta - m120.theta[1::4]).max() > 10 * np.abs(m30.theta - m120.theta[::4]).max()
 
 
 def test_tpose_reference_maps_to_arms_out_and_raw_deltas_to_zero(jacks, rig):
-    m = retarget_bvh(jacks, rig, fps=120, seconds=0.1, clamp=False)
+    m = retarget_bvh(jacks, rig, fps=120, seconds=0.1, start=0, clamp=False)
     h, t = posed_joints(rig, forward_kinematics(rig, m.theta[:1]))
     k = rig.index("upperarm_l")
     d = (t - h)[0, k] / np.linalg.norm((t - h)[0, k])
     assert d[0] > 0.95                                # T-pose: the arm points out along +x
-    raw = retarget_bvh(jacks, rig, fps=120, seconds=0.1, align_rest=False, clamp=False)
+    raw = retarget_bvh(jacks, rig, fps=120, seconds=0.1, start=0, align_rest=False, clamp=False)
     np.testing.assert_allclose(raw.theta[0], 0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", CLIPS)
+def test_clips_start_at_their_first_real_frame(name, rig):
+    """The CMU reference T-pose aligns the skeletons but is not motion frame 0: the default
+    motion is the reference-included one shifted by one source frame, translation from there."""
+    clip = read_bvh(clip_path(name))
+    both = retarget_bvh(clip, rig, seconds=0.3, start=0, clamp=False)     # at the clip's own rate
+    m = retarget_bvh(clip, rig, seconds=0.2, clamp=False)
+    np.testing.assert_allclose(m.theta, both.theta[1:len(m.theta) + 1], atol=1e-9)
+    np.testing.assert_allclose(m.root_translation, both.root_translation[1:len(m.theta) + 1]
+                               - both.root_translation[1], atol=1e-9)
+    with pytest.raises(RetargetError, match="frames of the clip"):
+        retarget_bvh(clip, rig, start=clip.n_frames)
+
+
+@pytest.mark.parametrize("name", CLIPS)
+def test_retargeted_clips_have_no_jump(name, rig):
+    """Per-frame world motion of the left shoulder and elbow and the chest (what the arm
+    region's kinematic nodes follow) at 30 fps stays below 0.1 m, the default [dynamics]
+    max_frame_step; with the T-pose as frame 0 it is 0.19 m or more."""
+    upper = [rig.index(b) for b in ("clavicle_l", "upperarm_l", "spine_02", "spine_03")]
+
+    def step(m):
+        h, t = posed_joints(rig, forward_kinematics(rig, m.theta, m.root_translation))
+        return np.linalg.norm(np.diff(t[:, upper], axis=0), axis=2).max()
+
+    clip = read_bvh(clip_path(name))
+    assert step(retarget_bvh(clip, rig, fps=30, seconds=2.0)) < 0.1
+    assert step(retarget_bvh(clip, rig, fps=30, seconds=2.0, start=0)) > 0.19
 
 
 CHAIN = [("Hips", "pelvis", None), ("LowerBack", "spine_01", "Hips"), ("Spine", "spine_02", "LowerBack"),
@@ -137,7 +167,7 @@ def rig_as_bvh(rig, arm_deg=0.0) -> BvhClip:
 def test_rig_rest_written_as_bvh_retargets_to_zero_pose(rig):
     clip = rig_as_bvh(rig, arm_deg=40.0)
     mapping = {J: b for J, b, _ in CHAIN}
-    m = retarget_bvh(clip, rig, mapping=mapping, ignore=(), clamp=False)
+    m = retarget_bvh(clip, rig, mapping=mapping, ignore=(), start=0, clamp=False)
     np.testing.assert_allclose(m.theta[0], 0.0, atol=1e-9)
     # frame 1: the target arm points where the source arm points
     GR, Gt = world_transforms(clip)
