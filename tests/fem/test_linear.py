@@ -39,12 +39,10 @@ def test_auto_choice_and_stats_name_the_solver():
 @pytest.mark.parametrize("method", ["amg", "direct"])
 def test_step_solver_reuses_the_hierarchy_and_stays_exact(method):
     """AMG hierarchy / LU factors of an earlier Hessian precondition CG on later ones; the
-    direct solver iterates only while that costs less than refactoring (timed budget)."""
+    direct solver iterates only within its fixed budget of CG iterations."""
     from fem.linear import StepSolver
     p = twisted_bar((10, 3, 3))
     free = ~p.fixed
-    # double-precision factors: on this small matrix a single-precision refactorisation can cost
-    # less than one preconditioned CG iteration, and then iterating is rightly never worth it
     solver = StepSolver(method, precision="double")
     rng = np.random.default_rng(1)
     lagged = 0
@@ -63,7 +61,7 @@ def test_step_solver_reuses_the_hierarchy_and_stays_exact(method):
         assert solver.builds < 4
     else:
         assert solver.builds + lagged == 4 and solver.builds >= 1
-        assert 1 <= solver.lagged_budget() <= solver.lagged_max_iterations
+        assert solver.lagged_budget() == StepSolver.LAGGED_ITERATIONS[solver._lu.name]
 
 
 def test_direct_step_solver_refactors_when_lagged_cg_costs_more():
@@ -72,7 +70,7 @@ def test_direct_step_solver_refactors_when_lagged_cg_costs_more():
     from fem.linear import StepSolver
     p = twisted_bar((10, 3, 3))
     free = ~p.fixed
-    solver = StepSolver("direct", lagged_max_iterations=2)
+    solver = StepSolver("direct", lagged_iterations=2)
     H0 = p.potential.hessian(p.x0)[free][:, free]
     b = np.ones(free.sum())
     solver.solve(H0, b, None, rtol=1e-10)
@@ -242,7 +240,7 @@ def test_single_precision_fails_loudly_and_the_step_solver_falls_back_to_double(
     b = np.random.default_rng(1).standard_normal(A.shape[0])
     with pytest.raises((PrecisionError, NotPositiveDefiniteError)):
         PardisoFactor(A, spd=True, single=True).solve(b)
-    s = StepSolver("direct", lagged_max_iterations=0)
+    s = StepSolver("direct", lagged_iterations=0)
     sol = s.solve(A, b, None, 1e-10)           # a projected Hessian: definite
     assert s._single_failed and not s._lu.single
     xref = np.linalg.solve(A.toarray(), b)
@@ -271,7 +269,7 @@ def test_step_solver_cholesky_policy():
     from fem.linear import PardisoFactor, StepSolver
     _, _, H, Hi = _bar_hessians()
     b = np.ones(H.shape[0])
-    s = StepSolver("direct", lagged_max_iterations=0)
+    s = StepSolver("direct", lagged_iterations=0)
     sol = s.solve(H, b, None, 1e-10)
     assert s._lu.spd and np.linalg.norm(H @ sol.dx - b) <= 1e-9 * np.linalg.norm(b)
     calls = []
@@ -321,16 +319,16 @@ def test_newton_hands_its_factors_to_the_next_solve_of_the_same_mesh():
 def test_mkl_threading_layer_rule(monkeypatch):
     """MKL runs sequentially where one thread was asked for (Dask workers set MKL_NUM_THREADS=1:
     its TBB layer would ignore that and oversubscribe the cores), threaded elsewhere."""
-    from fem.linear import _one_thread
+    from fem.linear import one_thread
     monkeypatch.setenv("MKL_NUM_THREADS", "1")
-    assert _one_thread()
+    assert one_thread()
     monkeypatch.setenv("MKL_NUM_THREADS", "2")
     monkeypatch.setattr("os.cpu_count", lambda: 2)
-    assert not _one_thread()
+    assert not one_thread()
     monkeypatch.delenv("MKL_NUM_THREADS")
-    assert not _one_thread()
+    assert not one_thread()
     monkeypatch.setattr("os.cpu_count", lambda: 1)
-    assert _one_thread()
+    assert one_thread()
 
 
 def test_pardiso_as_the_first_threaded_call_of_a_process():
@@ -350,3 +348,29 @@ def test_pardiso_as_the_first_threaded_call_of_a_process():
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=root, timeout=120)
     assert p.returncode == 0, p.stderr[-500:]
     assert float(p.stdout.strip().splitlines()[-1]) < 1e-12
+
+
+def test_newton_iterates_do_not_depend_on_threads_or_the_clock(monkeypatch):
+    """The same Newton problem solved under 1 and 2 threads, and with clocks that make
+    factorisations look free or very dear, takes the same steps: no solver choice is timed."""
+    import time
+
+    from threadpoolctl import threadpool_limits
+
+    from fem.linear import StepSolver
+    # a budget lagged CG fits in on this bar, so the lagged-or-refactor choice is exercised
+    monkeypatch.setattr(StepSolver, "LAGGED_ITERATIONS", {"pardiso": 12, "superlu": 12})
+    p = twisted_bar((10, 3, 3), angle=0.2)
+    runs = []
+    for threads, seed in ((1, 0), (2, 1), (1, 2)):
+        rng = np.random.default_rng(seed)
+        clock = iter(np.cumsum(rng.exponential(rng.choice([1e-6, 1e3]), 100_000)))
+        monkeypatch.setattr(time, "perf_counter", lambda: float(next(clock)))
+        with threadpool_limits(threads):
+            runs.append(newton(p.potential, p.x0, p.fixed, NewtonSettings(tol=1e-9)))
+    base = runs[0].stats
+    assert base.iterations >= 3 and max(base.linear_iterations) >= 1     # lagged CG was used
+    for r in runs[1:]:
+        assert r.stats.iterations == base.iterations
+        assert r.stats.linear_iterations == base.linear_iterations
+        assert np.array_equal(r.x, runs[0].x)

@@ -213,5 +213,5 @@ def thread_env(_=None) -> str:
 
 def mkl_sequential(_=None) -> bool:
     """In a worker: does fem.linear run MKL on its sequential layer (one thread)?"""
-    from fem.linear import _one_thread
-    return _one_thread()
+    from fem.linear import one_thread
+    return one_thread()
