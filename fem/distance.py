@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 PP0, PP1, PP2, PE0, PE1, PE2, PT = range(7)
-_EDGES = np.array([[0, 1], [1, 2], [2, 0]])
+TRIANGLE_EDGES = np.array([[0, 1], [1, 2], [2, 0]])
 
 
 def _as_tri(p, t0, t1, t2):
@@ -30,7 +30,7 @@ def _as_tri(p, t0, t1, t2):
     return p, tri
 
 
-def _face_params(p, tri):
+def face_params(p, tri):
     """(P, 2) parameters (u, v) of the projection of p on the triangle's plane."""
     e1, e2, w = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], p - tri[:, 0]
     a, b, c = (e1 * e1).sum(1), (e1 * e2).sum(1), (e2 * e2).sum(1)
@@ -53,11 +53,11 @@ def point_triangle_distance_type(p, t0, t1, t2) -> np.ndarray:
     (P,) int64 region codes 0..6 (see module docstring).
     """
     p, tri = _as_tri(p, t0, t1, t2)
-    uv = _face_params(p, tri)
+    uv = face_params(p, tri)
     inside = (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv.sum(1) <= 1)
     best = np.full(len(p), np.inf)
     kind = np.full(len(p), PT, dtype=np.int64)
-    for k, (i, j) in enumerate(_EDGES):          # 3 edges, vectorised over pairs
+    for k, (i, j) in enumerate(TRIANGLE_EDGES):          # 3 edges, vectorised over pairs
         a, e = tri[:, i], tri[:, j] - tri[:, i]
         t = np.clip(((p - a) * e).sum(1) / np.maximum((e * e).sum(1), 1e-300), 0.0, 1.0)
         s = ((p - a - t[:, None] * e) ** 2).sum(1)
@@ -78,7 +78,7 @@ def _region_weights(p, tri, kind):
     w[pp, kind[pp]] = 1.0
     pe = (kind >= PE0) & (kind <= PE2)
     if pe.any():
-        ij = _EDGES[kind[pe] - PE0]
+        ij = TRIANGLE_EDGES[kind[pe] - PE0]
         rows = np.nonzero(pe)[0]
         a, b = tri[rows, ij[:, 0]], tri[rows, ij[:, 1]]
         e = b - a
@@ -88,7 +88,7 @@ def _region_weights(p, tri, kind):
         nparam[rows] = 1
     pt = kind == PT
     if pt.any():
-        uv = _face_params(p[pt], tri[pt])
+        uv = face_params(p[pt], tri[pt])
         w[pt] = np.stack([1.0 - uv.sum(1), uv[:, 0], uv[:, 1]], axis=1)
         D[pt, 0] = (-1.0, 1.0, 0.0)
         D[pt, 1] = (-1.0, 0.0, 1.0)
