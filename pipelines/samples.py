@@ -249,7 +249,7 @@ def displacement_sensitivity(model, theta: np.ndarray, x: np.ndarray, eps: float
     import scipy.sparse as sp
     from fem.linear import PARDISO_POOL, LinearSolveError, factorisation
     from fem.potentials import Sum
-    from pipelines.tasks import polar_rotations
+    from tetmesh.skinning import polar_rotations
     cols = sensitivity_columns(model)
     if len(cols) == 0:
         return None

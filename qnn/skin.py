@@ -38,18 +38,14 @@ def skinned_positions(A: np.ndarray, V: np.ndarray) -> np.ndarray:
 
 
 def local_frames(A: np.ndarray) -> np.ndarray:
-    """Local skinning frames: the rotation R of the polar decomposition
-    A_3x3 = R S of each blended transform (det R = +1), the frame the dataset
-    stage expresses d_local in (pipelines.store: d_local = Rᵀ (x_qs − x_skin)).
+    """Local skinning frames: the polar rotation R of each blended transform A = R S
+    (``tetmesh.skinning.polar_rotations``), the frame the dataset stage expresses d_local in
+    (pipelines.store: d_local = Rᵀ (x_qs − x_skin)).
 
     A : (..., 3, 3) or (..., 3, 4) -> (..., 3, 3) float64
     """
-    U, _, Vt = np.linalg.svd(np.asarray(A, np.float64)[..., :3, :3])
-    flip = np.linalg.det(U @ Vt) < 0
-    if np.any(flip):
-        U = U.copy()
-        U[flip, :, -1] *= -1
-    return U @ Vt
+    from tetmesh.skinning import polar_rotations
+    return polar_rotations(A)
 
 
 def world_displacements(R: np.ndarray, d_local: np.ndarray) -> np.ndarray:

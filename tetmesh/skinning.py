@@ -5,6 +5,10 @@
 LBS blends the matrices (x_skin = Σ_j w_j G_j x, the paper's skinned
 positions); DQS (Kavan et al. 2007) blends unit dual quaternions instead, which
 keeps a twisted joint from collapsing ("candy wrapper").
+
+The skinning frame of a vertex is the rotation R of the polar decomposition A = R S of its
+blended transform (``polar_rotations``; ``polar_rotation_derivative`` gives dR): the one place
+qnn, the dataset and the report take it from.
 """
 from __future__ import annotations
 
@@ -175,3 +179,91 @@ def dqs(V, W, G, max_block: int = 2 ** 22) -> np.ndarray:
         out[p0:p0 + step] = (v + 2.0 * np.cross(r0, np.cross(r0, v) + w0 * v)
                              + 2.0 * (w0 * re - we * r0 + np.cross(r0, re)))
     return out
+
+
+# --- the skinning frame: polar rotation of the blended transform ------------------
+
+def polar_rotations(A: np.ndarray, method: str = "svd", tol: float = 1e-13, max_iters: int = 30) -> np.ndarray:
+    """Rotation factor R (det +1) of the polar decomposition A = R S, S symmetric.
+
+    A : (..., 3, 3) or (..., 3, 4) float (an affine A: its 3x3 part) -> (..., 3, 3) float64.
+    method : 'svd' (any A; R = U V^T with the last singular vector flipped where det < 0) or
+        'newton' (Higham's iteration R <- (R + R^-T) / 2 in a compiled per-matrix loop, for
+        near-rotations such as blended skinning transforms: a few iterations, no batched SVD;
+        ``ValueError`` for det <= 0).
+    """
+    M = np.asarray(A, np.float64)[..., :3, :3]
+    if method == "newton":
+        return _polar_newton(M, tol, max_iters)
+    if method != "svd":
+        raise ValueError(f"polar_rotations method must be 'svd' or 'newton', got {method!r}")
+    U, _, Vt = np.linalg.svd(M)
+    flip = np.linalg.det(U @ Vt) < 0
+    if np.any(flip):
+        U = U.copy()
+        U[flip, :, -1] *= -1
+    return U @ Vt
+
+
+def polar_rotation_derivative(A: np.ndarray, dA: np.ndarray, R: np.ndarray | None = None) -> np.ndarray:
+    """Angular velocity w of the polar rotation along dA: dR = R [w]x.
+
+    From R^T dA - dA^T R = [w]x S + S [w]x with S = R^T A: (tr S I - S) w = axial(R^T dA - dA^T R).
+
+    A : (N, 3, 3) transforms; dA : (k, N, 3, 3) k directions; R : their polar rotations (computed
+    when None) -> w (k, N, 3) in the local frame.
+    """
+    A = np.asarray(A, np.float64)[..., :3, :3]
+    R = polar_rotations(A) if R is None else R
+    S = np.einsum("nji,njk->nik", R, A)
+    S = 0.5 * (S + np.swapaxes(S, 1, 2))
+    G = np.trace(S, axis1=1, axis2=2)[:, None, None] * np.eye(3) - S     # (N, 3, 3)
+    M = np.einsum("nji,cnjk->cnik", R, np.asarray(dA, np.float64)[..., :3, :3])
+    axial = np.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]], -1)
+    return np.linalg.solve(G[None], axial[..., None])[..., 0]
+
+
+_POLAR_KERNEL = []
+
+
+def _polar_kernel():
+    import numba
+
+    @numba.njit(cache=True)
+    def polar(M, out, tol, max_iters):   # per matrix: R <- (R + R^-T) / 2, R^-T = cofactor / det
+        ok = True
+        for k in range(M.shape[0]):
+            R = M[k].copy()
+            C = np.empty((3, 3))
+            for _ in range(max_iters):
+                for i in range(3):
+                    p, q = (i + 1) % 3, (i + 2) % 3
+                    for j in range(3):
+                        u, v = (j + 1) % 3, (j + 2) % 3
+                        C[i, j] = R[p, u] * R[q, v] - R[p, v] * R[q, u]
+                det = R[0, 0] * C[0, 0] + R[0, 1] * C[0, 1] + R[0, 2] * C[0, 2]
+                if det <= 0.0:
+                    ok = False
+                    break
+                change = 0.0
+                for i in range(3):
+                    for j in range(3):
+                        r = 0.5 * (R[i, j] + C[i, j] / det)
+                        change = max(change, abs(r - R[i, j]))
+                        R[i, j] = r
+                if change < tol:
+                    break
+            out[k] = R
+        return ok
+    return polar
+
+
+def _polar_newton(M: np.ndarray, tol: float, max_iters: int) -> np.ndarray:
+    if not _POLAR_KERNEL:
+        _POLAR_KERNEL.append(_polar_kernel())
+    flat = np.ascontiguousarray(M.reshape(-1, 3, 3))
+    out = np.empty_like(flat)
+    if not _POLAR_KERNEL[0](flat, out, tol, max_iters):
+        raise ValueError("polar_rotations: a transform with det <= 0 has no rotation factor; "
+                         "check the skinning weights")
+    return out.reshape(M.shape)

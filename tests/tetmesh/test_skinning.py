@@ -156,3 +156,35 @@ def test_skinning_shape_and_rigidity_errors():
     S[0, 1, :3, :3] *= 1.1
     with pytest.raises(ValueError, match="rigid"):
         skinning.dqs(c.V, c.W, S)
+
+
+def test_polar_rotations_newton_matches_svd_and_refuses_reflections():
+    from tetmesh.skinning import polar_rotations
+    rng = np.random.default_rng(0)
+    M = np.eye(3) + 0.3 * rng.normal(size=(2, 50, 3, 3))
+    M = M[np.linalg.det(M) > 0][None]
+    R = polar_rotations(M, method="newton")
+    assert np.abs(R - polar_rotations(M)).max() < 1e-10
+    assert np.abs(np.einsum("...ji,...jk->...ik", R, R) - np.eye(3)).max() < 1e-10
+    S = np.einsum("...ji,...jk->...ik", R, M)
+    assert np.abs(S - np.swapaxes(S, -1, -2)).max() < 1e-10          # A = R S, S symmetric
+    with pytest.raises(ValueError, match="det <= 0"):
+        polar_rotations(np.diag([1.0, 1.0, -1.0])[None], method="newton")
+    with pytest.raises(ValueError, match="'svd' or 'newton'"):
+        polar_rotations(M, method="qr")
+
+
+def test_polar_rotation_derivative_matches_finite_differences():
+    from tetmesh.skinning import polar_rotation_derivative, polar_rotations
+    rng = np.random.default_rng(3)
+    A = np.eye(3) + 0.4 * rng.normal(size=(20, 3, 3))
+    A = A[np.linalg.det(A) > 0]
+    dA = rng.normal(size=(2,) + A.shape)
+    w = polar_rotation_derivative(A, dA)
+    R = polar_rotations(A)
+    eps = 1e-6
+    dR = (polar_rotations(A + eps * dA) - polar_rotations(A - eps * dA)) / (2 * eps)   # (2, N, 3, 3)
+    RtdR = np.einsum("nji,cnjk->cnik", R, dR)                                          # = [w]x
+    fd = np.stack([RtdR[..., 2, 1], RtdR[..., 0, 2], RtdR[..., 1, 0]], -1)
+    assert np.abs(fd).max() > 1e-2                                                    # not trivial
+    assert np.abs(w - fd).max() < 1e-6 * np.abs(fd).max()
