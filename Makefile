@@ -15,7 +15,7 @@ FF      := $(PY) -m pipelines
 
 # Stage charts the report embeds: file targets, redrawn only when their producer changes.
 CHARTS := out/fem/qs_time_vs_accuracy.png out/springs/error_vs_cost.png out/fem/stability_dynamics.png \
-          out/qnn/error_vs_time.png
+          out/qnn/error_vs_time.png out/fem/stability.json
 
 help:  ## list targets
 	@grep -E '^[a-z]+:.*## ' $(MAKEFILE_LIST) | sed 's/:.*## /\t/'
@@ -65,6 +65,9 @@ out/fem/stability_dynamics.png: bench/dynamics.py
 
 out/qnn/error_vs_time.png: bench/qnn.py
 	$(PY) bench/qnn.py --quick
+
+out/fem/stability.json: bench/stability.py
+	$(PY) bench/stability.py
 
 bench:  ## every benchmark, JSON last line each
 	for b in bench/*.py; do echo "== $$b"; $(PY) $$b; done

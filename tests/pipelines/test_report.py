@@ -1,11 +1,29 @@
+import html
 import json
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from learn_fixtures import TINY_QNN, tiny_pipeline
 from pipelines import learn, report as rep
+
+
+def _load_bench(name):
+    """bench/<name>.py as a module (bench/ is scripts, not a package; on sys.path it would
+    shadow the packages of the same name)."""
+    import importlib.util
+    path = Path(__file__).resolve().parents[2] / "bench" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+bench_stability = _load_bench("stability")
 
 KEYS = ("scene", "tets", "lbs_err_mm", "qnn_err_mm", "springs_err_mm", "springs_gain",
         "runtime_ms_per_frame", "sim_s_per_frame")
@@ -14,6 +32,7 @@ KEYS = ("scene", "tets", "lbs_err_mm", "qnn_err_mm", "springs_err_mm", "springs_
 @pytest.fixture(scope="module")
 def written(tmp_path_factory):
     out = tmp_path_factory.mktemp("report")
+    bench_stability.main(["--out", str(out / "fem" / "stability.json")])     # the rows the report reads
     sc, model = tiny_pipeline(out)
     learn.train_qnn(sc, out, model=model, settings=TINY_QNN, verbose=False)
     learn.fit_springs(sc, out, model=model, verbose=False)
@@ -65,29 +84,6 @@ def test_springs_gain():
         rep.springs_gain(1.0, 0.0)
 
 
-def test_inverted_element_plain_fails_invertible_returns_to_rest():
-    c = rep.inverted_element_case()
-    assert c.numbers["J_start"] < 0
-    assert c.standard_failed and c.numbers["plain_failed"]
-    assert c.ours_succeeded and c.numbers["distance_to_rest_m"] < 1e-6
-
-
-def test_explicit_euler_diverges_backward_euler_bounded():
-    c = rep.explicit_step_case()
-    ex = c.numbers["explicit_max_displacement_m"]
-    assert c.standard_failed and (ex is None or ex > 1.0)
-    assert c.ours_succeeded and c.numbers["backward_max_displacement_m"] < 0.01
-    # below the explicit limit the same integrator is fine: the row is about the step size
-    ok = rep.explicit_step_case(omega_h=1.5, steps=60)
-    assert not ok.standard_failed
-
-
-def test_newton_needs_line_search_on_large_pose_change():
-    c = rep.newton_line_search_case()
-    assert c.standard_failed and not c.numbers["no_ls_converged"]
-    assert c.ours_succeeded and c.numbers["ls_residual"] < 1e-6
-
-
 def test_skinning_row_in_report(written):
     sc, model, out, _, _ = written
     r = json.loads((out / sc.name / "report.json").read_text())
@@ -96,22 +92,25 @@ def test_skinning_row_in_report(written):
     assert n["lbs_volume_error"] == pytest.approx(n["volume_lbs_m3"] / n["volume_fem_m3"] - 1)
 
 
+def test_stability_rows_come_from_the_benchmark(written):
+    """The report shows bench/stability.py's rows (then its own skinning row), read from the JSON
+    the benchmark wrote; the page names the command when the rows are missing."""
+    sc, model, out, path, _ = written
+    r = json.loads((out / sc.name / "report.json").read_text())
+    bench_rows = json.loads((out / "fem" / "stability.json").read_text())
+    assert len(bench_rows) == 3 and r["stability"][:3] == bench_rows
+    assert r["stability"][3]["case"].startswith("skinning")
+    assert all(row["case"] in html.unescape(path.read_text()) for row in bench_rows)
+    from pipelines.report import charts, page
+    rows, note = charts.stability_rows(out / "nowhere")
+    if not rows:                                   # the repository's out/ has none either
+        assert "bench/stability.py" in note
+        assert "bench/stability.py" in page.html(r | {"stability": r["stability"][3:]}, note)
+
+
 def test_surface_volume_of_a_unit_cube():
     V = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float)
     F = np.array([[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4],
                   [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]])
     assert rep.surface_volume(V, F) == pytest.approx(1.0)
     assert rep.surface_volume(2 * V, F) == pytest.approx(8.0)
-
-
-def test_runtime_polar_matches_svd_polar_and_refuses_reflections():
-    from qnn.skin import local_frames
-    rng = np.random.default_rng(0)
-    M = np.eye(3) + 0.3 * rng.normal(size=(2, 50, 3, 3))
-    M = M[np.linalg.det(M) > 0][None]
-    R = rep.polar_rotations_newton(M)
-    ref = local_frames(np.concatenate([M, np.zeros(M.shape[:-1] + (1,))], -1))
-    assert np.abs(R - ref).max() < 1e-10
-    assert np.abs(np.einsum("...ji,...jk->...ik", R, R) - np.eye(3)).max() < 1e-10
-    with pytest.raises(ValueError, match="det <= 0"):
-        rep.polar_rotations_newton(np.diag([1.0, 1.0, -1.0])[None])

@@ -1,0 +1,61 @@
+"""Measured cost per frame of the runtime paths (skinning, + QNN, + springs)."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+
+def median_ms(fn, repeats: int = 7, inner: int = 10) -> float:
+    """Median over ``repeats`` of the mean wall time of ``inner`` calls of ``fn``, ms."""
+    fn()  # warm up (numba compile, caches)
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        for _ in range(inner):
+            fn()
+        ts.append((time.perf_counter() - t) / inner)
+    return 1000.0 * float(np.median(ts))
+
+
+def frame_costs(model, qnn, params, theta: np.ndarray) -> dict:
+    """Measured ms per frame: skinning, skinning + QNN, + springs update, on one pose."""
+    from qnn.skin import local_frames, world_displacements
+    from springs.runtime import FrameStepper
+    from tetmesh.rig import forward_kinematics
+    from tetmesh.skinning import lbs, lbs_transforms, polar_rotations
+    n = model.mesh.n_surface
+    th = theta[len(theta) // 2][None]
+    X, W = model.mesh.X[:n], model.W[:n]
+
+    def skin():   # the runtime skins only the region surface
+        return lbs(X, W, forward_kinematics(model.skeleton, th))
+    def newton_frames(M):   # the runtime's polar rotations
+        return polar_rotations(M, method="newton")
+
+    def with_qnn(frames=newton_frames):   # transforms once: positions and frames from A
+        A = lbs_transforms(W, forward_kinematics(model.skeleton, th))
+        xs = np.einsum("pnij,nj->pni", A[..., :3], X) + A[..., 3]
+        return xs + world_displacements(frames(A[..., :3]), qnn.d_local(th))
+
+    # the timed runtime path gives the evaluated positions (SVD polar frames) to round-off
+    dev = float(np.abs(with_qnn() - with_qnn(local_frames)).max())
+    if dev > 1e-9:
+        raise RuntimeError(f"runtime QNN path deviates {dev:.3g} m from the evaluated one")
+
+    st = FrameStepper(params.ks, params.kd, 1.0 / 30.0)
+    x, v = np.zeros((n, 3)), np.zeros((n, 3))
+    w = [np.ascontiguousarray(np.random.default_rng(i).normal(size=(n, 3)) * 1e-3) for i in range(4)]
+    def step():
+        st.advance(x, v, *w)
+
+    import torch
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)          # one core per character at runtime
+    try:
+        t_skin = median_ms(skin)
+        t_qnn = median_ms(with_qnn)
+        t_spr = median_ms(step, inner=200)
+    finally:
+        torch.set_num_threads(threads)
+    return {"skinning_ms": t_skin, "qnn_ms": t_qnn, "springs_step_ms": t_spr, "qnn_springs_ms": t_qnn + t_spr}
