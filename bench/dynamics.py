@@ -34,7 +34,7 @@ from fem.dynamics import DynamicsSettings, backward_euler, highest_frequency, lu
 from fem.materials import InvertibleNeoHookean
 from fem.newton import NewtonSettings
 from fem.potentials import Elastic
-from fem.problem import grid_bar
+from fem.problem import grid_bar, grid_tets
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -66,19 +66,7 @@ def arm_problem(scene: str, frames: int, fps: float):
 def bar_problem(frames: int, fps: float):
     """Procedural fallback: a 0.4 m square bar of 8 boxes, left end fixed, right end swung."""
     n = 8
-    g = np.array([[i, j, k] for k in range(3) for j in range(3) for i in range(n + 1)], float)
-    X = g * [0.4 / n, 0.025, 0.025]
-    idx = {tuple(p.astype(int)): q for q, p in enumerate(g)}
-    T = []
-    for i in range(n):
-        for j in range(2):
-            for k in range(2):
-                c = [idx[(i + a, j + b, k + d)] for d in (0, 1) for b in (0, 1) for a in (0, 1)]
-                for tet in ([0, 1, 3, 7], [0, 3, 2, 7], [0, 2, 6, 7], [0, 6, 4, 7], [0, 4, 5, 7], [0, 5, 1, 7]):
-                    T.append([c[q] for q in tet])
-    T = np.array(T)
-    v = np.linalg.det(X[T[:, 1:]] - X[T[:, :1]])
-    T[v < 0] = T[v < 0][:, [0, 2, 1, 3]]
+    X, T = grid_tets((np.arange(n + 1) * (0.4 / n), np.arange(3) * 0.025, np.arange(3) * 0.025), x_fastest=True)
     faces = np.sort(T[:, [[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]]].reshape(-1, 3), axis=1)
     u, c = np.unique(faces, axis=0, return_counts=True)
     F = u[c == 1]

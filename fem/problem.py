@@ -1,7 +1,10 @@
 """Procedural meshes and reference problems for verification, CI and benchmarks.
 
-``box_mesh`` is a structured box, each hex cell split into six positively
-oriented tets sharing the cell diagonal (conforming, exact for affine fields).
+``grid_tets`` is the one box-to-tet mesher: a tensor grid of nodes, each hex cell split into
+the six positively oriented tets sharing its (0,0,0)-(1,1,1) diagonal (the Kuhn split:
+conforming, exact for affine fields). ``box_mesh`` adds the outward boundary faces and puts the
+surface nodes first (``BoxMesh``: the arrays of the mesh conventions of ``tetmesh.mesh``, which
+fem does not import).
 The reference problems are small quasistatic solves with known behaviour:
 used by the tests, ``python3 -m fem.convergence`` and the benchmarks.
 """
@@ -10,8 +13,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from tetmesh.mesh import TetMesh
 
 from .materials import InvertibleNeoHookean
 from .potentials import Elastic, Sum, Traction
@@ -28,41 +29,75 @@ def boundary_faces(T: np.ndarray) -> np.ndarray:
     return faces[count[inv.ravel()] == 1]
 
 
-def box_mesh(cells=(4, 4, 4), size=(1.0, 1.0, 1.0), origin=(0.0, 0.0, 0.0)) -> TetMesh:
-    """Structured tet mesh of the box [origin, origin + size] with ``cells`` (nx, ny, nz) hex cells.
+@dataclass(frozen=True, eq=False)
+class BoxMesh:
+    """X : (n, 3) float64 nodes; T : (m, 4) int64 positively oriented tets; F : (k, 3) int64
+    outward boundary faces; the first ``n_surface`` nodes are the boundary nodes."""
+    X: np.ndarray
+    T: np.ndarray
+    F: np.ndarray
+    n_surface: int
 
-    Returns a TetMesh whose first ``n_surface`` nodes are the boundary nodes.
+    @property
+    def n_nodes(self) -> int:
+        return len(self.X)
+
+    @property
+    def n_tets(self) -> int:
+        return len(self.T)
+
+
+def grid_tets(axes, x_fastest: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Tets of the tensor grid of node coordinates ``axes = (xs, ys, zs)``, six a hex cell.
+
+    x_fastest : node numbering with x fastest (else x slowest, numpy's C order of (x, y, z)).
+    Returns X (N, 3) float64, N = len(xs) len(ys) len(zs), and T (6 cells, 4) int64 positively
+    oriented, cells in C order of (x, y, z).
     """
+    axes = [np.asarray(a, dtype=np.float64) for a in axes]
+    shape = tuple(len(a) for a in axes)
+    if len(axes) != 3 or min(shape) < 2:
+        raise ValueError(f"axes must be three coordinate arrays of >= 2 nodes each, got lengths {shape}")
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)          # (nx, ny, nz, 3)
+    if x_fastest:
+        X = grid.transpose(2, 1, 0, 3).reshape(-1, 3)
+        idx = np.arange(len(X)).reshape(shape[::-1]).transpose(2, 1, 0)
+    else:
+        X = grid.reshape(-1, 3)
+        idx = np.arange(len(X)).reshape(shape)
+    corners = np.stack([idx[:-1, :-1, :-1], idx[1:, :-1, :-1], idx[1:, 1:, :-1], idx[:-1, 1:, :-1],
+                        idx[:-1, :-1, 1:], idx[1:, :-1, 1:], idx[1:, 1:, 1:], idx[:-1, 1:, 1:]], axis=-1)
+    T = corners.reshape(-1, 8)[:, _CUBE_TETS].reshape(-1, 4).astype(np.int64)
+    neg = np.linalg.det(X[T[:, 1:]] - X[T[:, :1]]) < 0
+    T[neg] = T[neg][:, [0, 2, 1, 3]]
+    return X, T
+
+
+def box_mesh(cells=(4, 4, 4), size=(1.0, 1.0, 1.0), origin=(0.0, 0.0, 0.0)) -> BoxMesh:
+    """Structured tet mesh of the box [origin, origin + size] with ``cells`` (nx, ny, nz) hex cells,
+    boundary nodes first."""
     nx, ny, nz = (int(c) for c in cells)
     if min(nx, ny, nz) < 1:
         raise ValueError(f"cells must be >= 1 in every direction, got {cells}")
-    axes = [np.linspace(o, o + s, n + 1) for o, s, n in zip(origin, size, (nx, ny, nz))]
-    X = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-    idx = np.arange(len(X)).reshape(nx + 1, ny + 1, nz + 1)
-    corners = np.stack([idx[:-1, :-1, :-1], idx[1:, :-1, :-1], idx[1:, 1:, :-1], idx[:-1, 1:, :-1],
-                        idx[:-1, :-1, 1:], idx[1:, :-1, 1:], idx[1:, 1:, 1:], idx[:-1, 1:, 1:]], axis=-1)
-    T = corners.reshape(-1, 8)[:, _CUBE_TETS].reshape(-1, 4)
-    e = X[T[:, 1:]] - X[T[:, :1]]
-    neg = np.linalg.det(e) < 0
-    T[neg] = T[neg][:, [0, 2, 1, 3]]
+    X, T = grid_tets([np.linspace(o, o + s, n + 1) for o, s, n in zip(origin, size, (nx, ny, nz))])
     F = boundary_faces(T)
     on_surface = np.zeros(len(X), dtype=bool)
     on_surface[F.ravel()] = True
     order = np.concatenate([np.flatnonzero(on_surface), np.flatnonzero(~on_surface)])
     new = np.empty(len(X), dtype=np.int64)
     new[order] = np.arange(len(X))
-    return TetMesh(X[order], new[T], new[F], int(on_surface.sum()))
+    return BoxMesh(X[order], new[T], new[F], int(on_surface.sum()))
 
 
 @dataclass(frozen=True, eq=False)
 class ReferenceProblem:
     """A quasistatic solve: minimise ``potential`` from ``x0`` with ``fixed`` dofs held.
 
-    mesh : TetMesh; potential : Sum; x0 : (3n,) start (fixed dofs at their targets);
+    mesh : BoxMesh; potential : Sum; x0 : (3n,) start (fixed dofs at their targets);
     fixed : (3n,) bool; rest : (3n,) rest positions.
     """
     name: str
-    mesh: TetMesh
+    mesh: BoxMesh
     potential: Sum
     x0: np.ndarray
     fixed: np.ndarray
@@ -141,16 +176,5 @@ def bending_bar(cells=(16, 4, 4), load=0.02, material=None) -> ReferenceProblem:
 
 
 def grid_bar(n: int = 3, h: float = 0.1):
-    """A (n x 1 x 1)-cell bar of 6n positively oriented tets: X (.., 3), T (6n, 4)."""
-    g = np.array([[i, j, k] for k in range(2) for j in range(2) for i in range(n + 1)], float)
-    X = g * h
-    idx = {tuple(p.astype(int)): q for q, p in enumerate(g)}
-    T = []
-    for i in range(n):
-        c = [idx[(i + a, b, d)] for d in (0, 1) for b in (0, 1) for a in (0, 1)]
-        for tet in ([0, 1, 3, 7], [0, 3, 2, 7], [0, 2, 6, 7], [0, 6, 4, 7], [0, 4, 5, 7], [0, 5, 1, 7]):
-            T.append([c[q] for q in tet])
-    T = np.array(T)
-    v = np.linalg.det(X[T[:, 1:]] - X[T[:, :1]])
-    T[v < 0] = T[v < 0][:, [0, 2, 1, 3]]
-    return X, T
+    """A (n x 1 x 1)-cell bar of cube side h, 6n tets, nodes numbered x fastest: X (4(n+1), 3), T (6n, 4)."""
+    return grid_tets((np.arange(n + 1) * h, np.array([0.0, h]), np.array([0.0, h])), x_fastest=True)

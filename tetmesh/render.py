@@ -17,6 +17,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.collections import PolyCollection  # noqa: E402
 
+from tetmesh.tetgen import boundary_faces  # noqa: E402
+
 
 def view_basis(up: np.ndarray, azimuth_deg: float = 0.0) -> np.ndarray:
     """(3, 3) rows: screen-right, screen-up, towards-viewer, for a camera
@@ -51,15 +53,6 @@ def draw_surface(ax, V: np.ndarray, F: np.ndarray, colors: np.ndarray, basis: np
     ax.set_ylim(P[:, 1].min(), P[:, 1].max())
     ax.set_aspect("equal")
     ax.axis("off")
-
-
-def boundary_faces(T: np.ndarray) -> np.ndarray:
-    """(k, 3) faces that belong to exactly one tet of ``T (m, 4)``, outward
-    for positively oriented tets."""
-    f = T[:, [[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]]].reshape(-1, 3)
-    key = np.sort(f, axis=1)
-    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    return f[cnt[inv.ravel()] == 1]
 
 
 def cutaway(X: np.ndarray, T: np.ndarray, normal: np.ndarray, offset: float | None = None) -> np.ndarray:

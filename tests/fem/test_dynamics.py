@@ -1,5 +1,4 @@
 """Backward Euler: convergence order, exact oscillator damping, stability, contact at rest, bad input."""
-import itertools
 
 import numpy as np
 import pytest
@@ -11,36 +10,17 @@ from fem.dynamics import (DynamicsSettings, Inertia, MotionError, backward_euler
 from fem.materials import InvertibleNeoHookean, NeoHookean
 from fem.newton import NewtonSettings
 from fem.potentials import Elastic, PinSprings
+from fem.problem import boundary_faces, grid_tets
 
 G = (0.0, 0.0, -9.81)
 
 
 def _block(origin, size, nx=1):
-    """Box of nx x 1 x 1 cubes, 6 tets each; returns X, T, outward boundary faces F."""
+    """Box of nx x 1 x 1 cubes, 6 tets each, nodes x fastest; returns X, T, outward boundary faces F."""
     size = np.broadcast_to(np.asarray(size, float), (3,))
-    grid = np.array([[i, j, k] for k in range(2) for j in range(2) for i in range(nx + 1)], float)
-    X = origin + grid * size / [nx, 1, 1]
-    idx = {tuple(p.astype(int)): n for n, p in enumerate(grid)}
-    T = []
-    for c in range(nx):
-        for perm in itertools.permutations(range(3)):
-            p = np.array([c, 0, 0])
-            tet = [idx[tuple(p)]]
-            for a in perm:
-                p = p.copy()
-                p[a] += 1
-                tet.append(idx[tuple(p)])
-            T.append(tet)
-    T = np.array(T)
-    vol = np.linalg.det(X[T[:, 1:]] - X[T[:, :1]])
-    T[vol < 0] = T[vol < 0][:, [0, 2, 1, 3]]
-    faces = np.sort(T[:, [[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]]].reshape(-1, 3), axis=1)
-    uniq, counts = np.unique(faces, axis=0, return_counts=True)
-    F = uniq[counts == 1]
-    n = np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]])
-    out = ((X[F].mean(1) - X.mean(0)) * n).sum(1) > 0
-    F[~out] = F[~out][:, [0, 2, 1]]
-    return X, T, F
+    X, T = grid_tets([origin[0] + np.arange(nx + 1) * size[0] / nx, origin[1] + np.array([0.0, size[1]]),
+                      origin[2] + np.array([0.0, size[2]])], x_fastest=True)
+    return X, T, boundary_faces(T)
 
 
 def test_single_tet_converges_first_order_in_h():

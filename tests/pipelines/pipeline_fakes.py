@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fem.problem import box_mesh
 from tetmesh.mesh import TetMesh
 from tetmesh.rig import Skeleton, bone_frames
 from pipelines.tasks import Physics
@@ -31,29 +32,9 @@ PHYSICS = Physics(model="pipeline_fakes:model", solve="pipeline_fakes:solve", si
 
 
 def _grid_mesh(nx=5, ny=3, nz=3, length=0.4, width=0.1) -> TetMesh:
-    g = np.stack(np.meshgrid(np.linspace(0, length, nx), np.linspace(-width / 2, width / 2, ny),
-                             np.linspace(-width / 2, width / 2, nz), indexing="ij"), -1).reshape(-1, 3)
-    idx = np.arange(len(g)).reshape(nx, ny, nz)
-    tets = []
-    kuhn = [(0, 1, 3, 7), (0, 1, 5, 7), (0, 2, 3, 7), (0, 2, 6, 7), (0, 4, 5, 7), (0, 4, 6, 7)]
-    for i in range(nx - 1):
-        for j in range(ny - 1):
-            for k in range(nz - 1):
-                c = [idx[i + a, j + b, k + d] for a in (0, 1) for b in (0, 1) for d in (0, 1)]
-                tets += [[c[q] for q in t] for t in kuhn]
-    T = np.array(tets)
-    e = g[T[:, 1:]] - g[T[:, :1]]
-    neg = np.linalg.det(e) < 0
-    T[neg] = T[neg][:, [0, 2, 1, 3]]
-    faces = np.sort(T[:, [[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]]].reshape(-1, 3), axis=1)
-    u, cnt = np.unique(faces, axis=0, return_counts=True)
-    F = u[cnt == 1]
-    surf = np.unique(F)
-    inner = np.setdiff1d(np.arange(len(g)), surf)
-    perm = np.r_[surf, inner]
-    inv = np.empty_like(perm)
-    inv[perm] = np.arange(len(perm))
-    return TetMesh(g[perm], inv[T], inv[F], len(surf))
+    """An nx x ny x nz-node bar along x, boundary nodes first."""
+    m = box_mesh((nx - 1, ny - 1, nz - 1), (length, width, width), (0.0, -width / 2, -width / 2))
+    return TetMesh(m.X, m.T, m.F, m.n_surface)
 
 
 @dataclass(frozen=True, eq=False)

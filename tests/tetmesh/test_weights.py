@@ -2,30 +2,15 @@ import numpy as np
 import pytest
 import trimesh
 
+from fem.problem import box_mesh
 from tetmesh.mesh import TetMesh
 from tetmesh.tetgen import TetgenSettings, tetrahedralize
 from tetmesh.weights import harmonic_extension, laplacian, propagate_weights
 
-# the 6 tets of the Kuhn (Freudenthal) split of a unit cube, all positively oriented
-KUHN = np.array([[0, 1, 3, 7], [0, 1, 5, 7], [0, 2, 3, 7], [0, 2, 6, 7], [0, 4, 5, 7], [0, 4, 6, 7]])
-
-
 def cube_mesh(n: int) -> TetMesh:
     """Structured tet mesh of [0, 1]^3 with n^3 cubes, boundary nodes first."""
-    g = np.linspace(0.0, 1.0, n + 1)
-    X = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
-    i, j, k = np.meshgrid(np.arange(n), np.arange(n), np.arange(n), indexing="ij")
-    base = (i * (n + 1) + j) * (n + 1) + k
-    corner = np.array([0, 1, n + 1, n + 2, (n + 1) ** 2, (n + 1) ** 2 + 1,
-                       (n + 1) ** 2 + n + 1, (n + 1) ** 2 + n + 2])  # bit order (x, y, z) -> (4, 2, 1)
-    T = (base.reshape(-1, 1, 1) + corner[KUHN][None]).reshape(-1, 4)
-    vol = np.linalg.det(X[T[:, 1:]] - X[T[:, :1]])
-    T[vol < 0] = T[vol < 0][:, [0, 2, 1, 3]]
-    on_b = np.any((X == 0) | (X == 1), axis=1)
-    order = np.r_[np.flatnonzero(on_b), np.flatnonzero(~on_b)]
-    inv = np.empty_like(order)
-    inv[order] = np.arange(len(order))
-    return TetMesh(X[order], inv[T], np.zeros((0, 3), int), int(on_b.sum()))
+    m = box_mesh((n, n, n))
+    return TetMesh(m.X, m.T, m.F, m.n_surface)
 
 
 @pytest.fixture(scope="module")
