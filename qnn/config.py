@@ -9,8 +9,9 @@ so a typo in a config file never silently falls back to a default.
 from __future__ import annotations
 
 import dataclasses
+import os
 import typing
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 #: bumped when the checkpoint layout changes; a newer checkpoint is refused.
 CHECKPOINT_FORMAT = 1
@@ -104,6 +105,14 @@ class PCAMLPConfig(_FromDict):
             "hidden must be a non-empty list of positive layer widths"
 
 
+def available_cores() -> int:
+    """Cores this process may run on (its CPU affinity: a worker's share, not the machine's)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:                       # no sched_getaffinity (macOS, Windows)
+        return os.cpu_count() or 1
+
+
 @dataclass(frozen=True)
 class TrainConfig(_FromDict):
     """Optimisation: Adam at ``lr`` on the L2 loss of normalised local
@@ -111,7 +120,8 @@ class TrainConfig(_FromDict):
     after ``patience`` epochs without validation improvement or after
     ``max_seconds`` of training (0 = no limit). ``joints``: the
     bones whose rotations feed the network (empty = the dataset's ``joints``
-    attribute, else every bone)."""
+    attribute, else every bone). ``threads``: torch threads, by default every core this
+    process may run on (``available_cores``)."""
     seed: int = 0
     lr: float = 1e-3
     batch_size: int = 64
@@ -119,7 +129,7 @@ class TrainConfig(_FromDict):
     patience: int = 20
     fractions: tuple = (0.8, 0.1, 0.1)
     weight_decay: float = 0.0
-    threads: int = 1
+    threads: int = field(default_factory=lambda: available_cores())
     progress: bool = True
     joints: tuple = ()
     max_seconds: float = 0.0
@@ -132,6 +142,7 @@ class TrainConfig(_FromDict):
         yield len(self.fractions) == 3 and all(f > 0 for f in self.fractions) \
             and abs(sum(self.fractions) - 1.0) < 1e-9, "fractions must be three positive numbers summing to 1"
         yield self.weight_decay >= 0, "weight_decay must be >= 0"
-        yield 1 <= self.threads <= 2, "threads must be 1 or 2 (this machine has two cores)"
+        yield isinstance(self.threads, int) and self.threads >= 1, \
+            f"threads must be an int >= 1 (default: the {available_cores()} cores this process may use)"
         yield all(isinstance(j, str) for j in self.joints), "joints must be a list of bone names"
         yield self.max_seconds >= 0, "max_seconds must be >= 0 (0 = no limit)"

@@ -30,3 +30,15 @@ def test_round_trip_through_dict():
     assert PCAMLPConfig.from_dict(c.to_dict()) == c
     t = TrainConfig.from_dict({"joints": ["a", "b"], "lr": 1})
     assert t.joints == ("a", "b") and isinstance(t.lr, float)
+
+
+def test_threads_default_to_the_process_cores_and_have_no_cap(monkeypatch):
+    import os
+
+    import qnn.config as C
+    assert TrainConfig().threads == len(os.sched_getaffinity(0))
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(64)))   # a 64-core node
+    assert TrainConfig().threads == 64 == C.available_cores()
+    assert TrainConfig.from_dict({"threads": 48}).threads == 48
+    with pytest.raises(ConfigError, match="threads"):
+        TrainConfig.from_dict({"threads": 0})
