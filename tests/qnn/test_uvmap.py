@@ -83,11 +83,9 @@ def test_read_back_points_are_distinct_vertex_uv_pairs():
         uvmap.vertex_average(np.ones((2, 1)), np.array([0, 0]), 2)
 
 
-def test_rasterising_a_large_layout_is_fast():
-    import time
-    s = bar_surface(110)                              # ~31k triangles
+def test_rasterising_a_large_layout():
+    """A ~31k-triangle layout rasterises (its speed: bench/fast_paths.py)."""
+    s = bar_surface(110)
     assert len(s.F) > 26000
-    t = time.perf_counter()
     r = uvmap.rasterise(s.uv, s.face_uv, 128)
-    assert time.perf_counter() - t < 3.0
     assert r.covered.sum() > 0.5 * 128 * 128

@@ -1,5 +1,3 @@
-import time
-
 import numpy as np
 import pytest
 
@@ -104,13 +102,11 @@ def test_uvs_cover_every_corner_with_seams():
     assert per_vertex.min() >= 1 and np.mean(per_vertex == 1) > 0.85
 
 
-def test_load_is_fast_and_cached():
-    t0 = time.perf_counter()
+def test_load_parses_and_is_cached():
+    """The OBJ parses with its counts (its speed: bench/fast_paths.py) and loads are cached."""
     obj = read_obj(character.anny_data_dir() / "3dobjs" / "base.obj")
-    parse_s = time.perf_counter() - t0
     assert obj.v.shape == (19158, 3) and obj.vt.shape == (21334, 2)
     assert obj.groups["body"][0].shape == (13378, 4)
-    assert parse_s < 1.0                                 # measured 0.08-0.13 s
     a = load_anny("cmu_mb")
     assert load_anny("cmu_mb") is a and load_anny(rig="cmu_mb") is a
     with pytest.raises(ValueError):
