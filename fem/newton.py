@@ -49,8 +49,8 @@ class NewtonSettings:
     exact_growth : an exact-Hessian step after which the residual is more than this factor larger
         is undone and the solve goes on with the projected Hessian. Far from the equilibrium
         (a larger ``exact_below``) an indefinite exact Hessian can still give a descent
-        direction that slides along a soft mode: on a bent elbow the energy fell while the
-        residual went 5e-3 -> 4, and the projected steps took 50 iterations to come back.
+        direction that slides along a soft mode (the energy falls while the residual grows by
+        orders of magnitude, and the projected steps take many iterations to come back).
     precision : 'mixed' | 'double': direct solves with single-precision Cholesky factors refined
         in double precision (``fem.linear.PardisoFactor``; double-precision factors where
         single precision fails) or double-precision factors throughout.

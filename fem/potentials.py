@@ -88,7 +88,7 @@ class Sum:
         return np.unique(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.int64)
 
 
-PARALLEL_MIN_TETS = 512     # fused threaded kernel from here: 2 threads 0.46 vs 0.86 ms at 576 tets, 22.6 vs 46.2 ms at 28k
+PARALLEL_MIN_TETS = 512     # fused threaded kernel from here: below it thread start-up outweighs the split
 
 
 class Elastic:

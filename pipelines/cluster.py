@@ -1,8 +1,8 @@
 """Dask: a local cluster by default, an existing scheduler when given; no home-made scheduler.
 
 Workers are single-threaded processes with BLAS/OpenMP pinned to one thread:
-on this kind of machine two BLAS threads were often slower than one, and the
-parallelism is across tasks (poses, motions), not inside a solve.
+the parallelism is across tasks (poses, motions), not inside a solve, and
+threads inside a worker would compete with the other workers for the cores.
 """
 from __future__ import annotations
 

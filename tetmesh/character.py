@@ -267,8 +267,8 @@ def load_anny(rig: str = "game_engine") -> Character:
     -------
     Character with 13,380 vertices and 26,756 triangles (quads split along
     the shorter diagonal); weights restricted to body vertices and renormalised.
-    Cached per rig (one object however it is called): the arrays are read-only.
-    Measured here: 0.08 s to parse base.obj, 0.12-0.38 s per rig in all.
+    Cached per rig (one object however it is called): the arrays are read-only (parse time:
+    ``bench/fast_paths.py``).
     """
     if rig not in RIGS:
         raise ValueError(f"unknown rig {rig!r}: choose one of {', '.join(RIGS)}")

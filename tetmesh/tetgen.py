@@ -87,7 +87,7 @@ class TetgenSettings:
             raise ValueError(f"min_dihedral={self.min_dihedral} must be in [0, 30) degrees")
         if self.max_volume < 0:
             raise ValueError(f"max_volume={self.max_volume} must be >= 0 (0 disables the bound)")
-        # -F: no .face/.edge output (F is derived from the tets; saves TetGen ~10 %)
+        # -F: no .face/.edge output (F is derived from the tets; TetGen writes less)
         s = f"-pYzFq{self.radius_edge:g}/{self.min_dihedral:g}"
         if self.max_volume > 0:
             s += f"a{self.max_volume:.6g}"

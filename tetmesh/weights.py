@@ -87,7 +87,7 @@ def harmonic_extension(mesh: TetMesh, U_surface: np.ndarray, solver: str = "auto
 def _solve(A: sp.csc_matrix, B: np.ndarray, solver: str) -> np.ndarray:
     if solver == "splu":
         # K_II is SPD: a symmetric ordering, symmetric mode and no pivoting (not needed
-        # for SPD) keep the fill ~40 % below COLAMD's
+        # for SPD) keep the fill well below COLAMD's
         lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                        options={"SymmetricMode": True})
         return lu.solve(B)

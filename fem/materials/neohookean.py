@@ -54,8 +54,7 @@ def cofactors(F: np.ndarray) -> np.ndarray:
     return _cofactors(np.ascontiguousarray(F, dtype=np.float64))
 
 
-# numba loops: numpy's cross on (m, 3) column slices cost ~0.6 ms a call on 20k elements,
-# 24 ms of a 0.44 s arm-scene Newton solve
+# numba loops: numpy's cross on strided (m, 3) column slices is a hot spot of every Newton solve
 @numba.njit(cache=True)
 def _determinants(F):
     m = F.shape[0]

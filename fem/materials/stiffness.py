@@ -231,8 +231,7 @@ def _element_block(e, F, G, vol, mu, h1, h2, project, U, V, s, A, B, Qe, w, lam,
 
     Where the 3x3 scaling block A needs no projection (``_diagonal_modes(keep_block=True)``),
     its three modes are replaced by A on the basis e_i e_i^T: He += vol_e sum_ij A_ij p_i p_j^T
-    with p_i = G (u_i v_i^T)^T (rows of ``P``), no eigen-decomposition (serial arm-scene
-    assembly 30 -> 26 ms)."""
+    with p_i = G (u_i v_i^T)^T (rows of ``P``): no eigen-decomposition."""
     _rotation_svd(F[e], U, s, V, A)
     coupled = _diagonal_modes(s, mu, h1[e], h2[e], project, lam, D, A, B, w, Qe, True)
     for a in range(4):
@@ -381,8 +380,7 @@ def assemble_hessian(F, G, vol, mu, h1, h2, project, T, indptr, block_slot, nnz)
 def assemble_hessian_threads(F, G, vol, mu, h1, h2, project, T, indptr, block_slot, nnz, n_parts):
     """``assemble_hessian`` on ``n_parts`` threads: each takes a contiguous range of elements,
     fused (compute + scatter) into its own (nnz,) accumulator, and the parts are summed at the
-    end (n_parts x nnz memory, no (m, 12, 12) buffer, no write conflicts). 2 threads on the
-    arm scene (19,799 tets): 21 ms against 41 ms serial."""
+    end (n_parts x nnz memory, no (m, 12, 12) buffer, no write conflicts)."""
     m = F.shape[0]
     size = (m + n_parts - 1) // n_parts
     acc = np.zeros((n_parts, nnz))
