@@ -7,6 +7,7 @@ code 2 (a traceback is for bugs, not for bad input).
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -31,16 +32,26 @@ def _cmd_weights(a):
     scene_model(a.scene, a.out)
 
 
+def _finished(rep) -> int:
+    """Print a stage's report; exit code 1 when a task failed or samples are missing."""
+    print(rep.message)
+    if not rep.complete:
+        print("fleshforge: error: the run is incomplete (a task failed or samples are missing); "
+              "fix the error above and rerun to resume", file=sys.stderr)
+        return 1
+    return 0
+
+
 def _cmd_dataset(a):
     from pipelines import stages
     from tetmesh.scene import load
-    print(stages.dataset(load(a.scene), a.out, workers=a.workers, scheduler=a.scheduler).message)
+    return _finished(stages.dataset(load(a.scene), a.out, workers=a.workers, scheduler=a.scheduler))
 
 
 def _cmd_dynamics(a):
     from pipelines import stages
     from tetmesh.scene import load
-    print(stages.dynamics(load(a.scene), a.out, workers=a.workers, scheduler=a.scheduler).message)
+    return _finished(stages.dynamics(load(a.scene), a.out, workers=a.workers, scheduler=a.scheduler))
 
 
 def _cmd_validate(a):
@@ -86,6 +97,25 @@ COMMANDS = {
 }
 
 
+def _check_args(a) -> None:
+    """Bad options as one-line errors naming the option and the fix, before any work."""
+    out = Path(a.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is not a directory; pass a directory (it is created if missing)")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".fleshforge-write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise ValueError(f"--out {out} is not writable ({e.strerror}); pass a directory you can write to") from None
+    if getattr(a, "workers", 0) < 0:
+        raise ValueError(f"--workers {a.workers}: pass 0 (run in this process) or more")
+    if getattr(a, "scheduler", None):
+        from pipelines.cluster import scheduler_address
+        scheduler_address(a.scheduler)
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="fleshforge", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True, metavar="STAGE")
@@ -99,6 +129,7 @@ def parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     try:
+        _check_args(args)
         rc = args.fn(args)
     except (SceneError, ValueError, FileNotFoundError, RuntimeError) as e:
         print(f"fleshforge {args.command}: error: {e}", file=sys.stderr)

@@ -23,6 +23,24 @@ class TaskFailure:
     error: str
 
 
+# seconds to wait for an existing scheduler: it answers in milliseconds when it is there
+CONNECT_TIMEOUT = 5
+
+
+def scheduler_address(address: str) -> str:
+    """``address`` checked as "[tcp://]host:port" (port an integer in 1..65535), with the
+    protocol; a malformed one is a ``ValueError`` naming ``--scheduler`` and the form."""
+    a = str(address).strip()
+    proto, sep, rest = a.rpartition("://")
+    proto = proto if sep else "tcp"
+    host, colon, port = rest.rpartition(":")
+    if proto not in ("tcp", "tls", "ws", "wss") or not colon or not host or not port.isdigit() \
+            or not 0 < int(port) < 65536:
+        raise ValueError(f"--scheduler {address!r} is not a scheduler address; use tcp://HOST:PORT "
+                         f"(e.g. tcp://127.0.0.1:8786)")
+    return f"{proto}://{host}:{port}"
+
+
 @contextlib.contextmanager
 def client(workers: int = 2, scheduler: str | None = None, quiet: bool = True):
     """A ``distributed.Client``: on ``scheduler`` if given, else on a fresh local cluster.
@@ -35,7 +53,13 @@ def client(workers: int = 2, scheduler: str | None = None, quiet: bool = True):
     """
     from distributed import Client, LocalCluster
     if scheduler:
-        c = Client(scheduler, timeout="20s")
+        address = scheduler_address(scheduler)
+        try:
+            c = Client(address, timeout=f"{CONNECT_TIMEOUT}s")
+        except (OSError, TimeoutError) as e:
+            raise RuntimeError(f"--scheduler {scheduler}: no Dask scheduler answered within {CONNECT_TIMEOUT} s "
+                               f"({type(e).__name__}); start one (`dask scheduler`) and its workers, or drop "
+                               f"--scheduler to use local workers") from None
         try:
             yield c
         finally:

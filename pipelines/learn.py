@@ -16,7 +16,6 @@ whose outputs exist) returns at once with ``reused=True`` and trains nothing.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from dataclasses import asdict, dataclass, field
@@ -24,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipelines import manifest
 from pipelines.store import atomic_savez, atomic_write_text
 
 #: bumped when what the stages compute changes (invalidates every cache)
@@ -66,14 +66,6 @@ class LearnReport:
     seconds: float
     message: str
     info: dict
-
-
-def _key(*parts) -> str:
-    h = hashlib.sha256()
-    for p in parts:
-        h.update(json.dumps(p, sort_keys=True, default=str).encode())
-        h.update(b"\0")
-    return h.hexdigest()[:24]
 
 
 def _read_json(p: Path) -> dict | None:
@@ -135,7 +127,7 @@ def train_qnn(scene, out: Path, model=None, settings: QNNSettings = QNNSettings(
     from qnn.config import CODE_VERSION
     src = Path(out) / scene.name / "quasistatic.h5"
     d = qnn_dir(scene.name, out)
-    key = _key(LEARN_VERSION, CODE_VERSION, _scene_hash(src), asdict(settings))
+    key = manifest.key(LEARN_VERSION, CODE_VERSION, _scene_hash(src), asdict(settings))
     man = _read_json(d / "manifest.json")
     if man and man.get("key") == key and (d / "qnn.pt").exists() and all(
             (d / f"{k}.pt").exists() for k in settings.kinds):
@@ -260,7 +252,7 @@ def fit_springs(scene, out: Path, motion: str | None = None, model=None,
     qman = _read_json(qnn_dir(scene.name, out) / "manifest.json")
     if not qman:
         raise FileNotFoundError(f"no QNN manifest in {qnn_dir(scene.name, out)}: run train_qnn first")
-    key = _key(LEARN_VERSION, _scene_hash(dyn), qman["key"], name, asdict(settings))
+    key = manifest.key(LEARN_VERSION, _scene_hash(dyn), qman["key"], name, asdict(settings))
     path, mpath = d / "springs.npz", d / "springs.json"
     man = _read_json(mpath)
     if man and man.get("key") == key and path.exists():

@@ -175,10 +175,12 @@ def solve_pose(model, theta: np.ndarray, x0: np.ndarray | None = None, settings=
     x : (N, 3) float64 equilibrium (the last iterate if not converged).
     stats : dict with iterations (of every attempt), residual, converged, message, seconds,
         line_search_steps, linear_iterations, linear_solver, warm_used (the start that produced
-        the answer), retried (the first start did not converge and the other one was tried).
+        the answer), retried (the first start did not converge and the other one was tried),
+        energy (the total potential at the answer, contact barrier included).
     """
     from fem.contact import PenetrationError, solve_with_contact
     from fem.newton import NewtonError, NewtonSettings, newton
+    from fem.potentials import Sum
     t0 = time.perf_counter()
     ph = _physics(model)
     settings = settings or NewtonSettings(**SOLVER, raise_on_failure=False)
@@ -212,7 +214,10 @@ def solve_pose(model, theta: np.ndarray, x0: np.ndarray | None = None, settings=
         done += r.stats.iterations
         if r.stats.converged:
             break
-    st = dict(_stats(r, time.perf_counter() - t0), warm_used=warm, retried=k > 0)
+    # the energy the equilibrium is judged by (with the contact barrier where there is contact)
+    total = pot if ph.contact is None else Sum([pot, ph.contact.barrier])
+    st = dict(_stats(r, time.perf_counter() - t0), warm_used=warm, retried=k > 0,
+              energy=float(total.energy(r.x)))
     st["iterations"] = done
     return r.x.reshape(-1, 3), st
 

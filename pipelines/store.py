@@ -7,8 +7,14 @@ Nothing is lost and nothing half-written is ever visible:
   in the same directory, fsyncs it and ``os.replace``s it into place; a killed
   run leaves complete files or none. A file that does not read back (truncated,
   wrong key, missing field) is moved to ``corrupt/`` and recomputed.
-- the HDF5 file a stage publishes is written to ``<name>.h5.tmp`` and renamed
-  over the old one only when complete, so readers see the old or the new file.
+- the HDF5 file a stage publishes is written to a uniquely named temporary file and
+  renamed over the old one only when complete, so readers see the old or the new file.
+- every chunk of a published file carries HDF5's ``fletcher32`` checksum and the file a
+  ``digest`` attribute (sha256 of every dataset's bytes); ``verify_h5`` checks both, and
+  a stage reuses a file only when they hold (a damaged file is rewritten from the samples,
+  whose ``.npz`` members carry zip CRC-32s checked on every read).
+- a stage holds ``OUT/<scene>/.lock`` (``tetmesh.io.locked``) and the directory belongs
+  to one scene file (``claim_output``).
 
 HDF5 schema
 -----------
@@ -31,9 +37,14 @@ HDF5 schema
     sample_id   (P,) int64          index of the pose in the stage's pose list
     stats/iterations (P,) int64, stats/residual (P,) float64,
     stats/seconds (P,) float64, stats/warm (P,) bool, stats/start (P,) S9:
-                                    what the solve started from: "skin",
-                                    "neighbour" (the solved pose before it in
-                                    its task) or "predicted" (pipelines.warmstart)
+                                    the start whose equilibrium is kept: "skin",
+                                    "neighbour" (the nearest pose of the earlier
+                                    waves) or "predicted" (pipelines.warmstart)
+    stats/energy (P,) float64       total potential energy at that equilibrium
+    stats/retried (P,) bool         the first start did not converge; the other won
+    stats/compared (P,) bool        also solved from the skin ([poses] compare_every)
+    stats/other_energy (P,) float64 that solve's energy (NaN where not compared)
+    stats/multi_equilibrium (P,) bool  it reached a different equilibrium
     /surface    F (k, 3) int64 into the n nodes, source (n,) int64 character
                 vertex of each node (-1 on caps), uv (u, 2) float64,
                 face_uv (k, 3) int64 into uv
@@ -65,7 +76,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tetmesh.io import atomic_savez, atomic_write_text  # noqa: F401 (the store's writers)
+from tetmesh.io import atomic_savez, atomic_write_text, locked, publish, temporary  # noqa: F401
 
 QUASISTATIC_SCHEMA = "fleshforge.quasistatic/1"
 DYNAMICS_SCHEMA = "fleshforge.dynamics/1"
@@ -158,12 +169,29 @@ def common_attrs(scene, model, schema: str, code: str, scene_hash: str) -> dict:
 
 def _dataset(g, name: str, a: np.ndarray, dtype, chunk_first: bool = True):
     a = np.asarray(a, dtype)
-    chunks = (1,) + a.shape[1:] if (chunk_first and a.ndim >= 2 and len(a)) else None
-    return g.create_dataset(name, data=a, chunks=chunks)
+    if not len(a) or a.ndim == 0:
+        return g.create_dataset(name, data=a)
+    chunks = (1,) + a.shape[1:] if (chunk_first and a.ndim >= 2) else a.shape
+    return g.create_dataset(name, data=a, chunks=chunks, fletcher32=True)
+
+
+def _digest(f) -> str:
+    """sha256 over every dataset of an open file (name, shape, dtype, bytes), in name order."""
+    import hashlib
+
+    import h5py
+    h = hashlib.sha256()
+    names = []
+    f.visititems(lambda n, o: names.append(n) if isinstance(o, h5py.Dataset) else None)
+    for n in sorted(names):
+        a = f[n][()]
+        h.update(f"{n}|{a.shape}|{a.dtype.str}|".encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()[:32]
 
 
 def write_h5(path: Path, attrs: dict, groups: dict[str, dict[str, tuple[np.ndarray, type]]]) -> Path:
-    """Write an HDF5 file atomically.
+    """Write an HDF5 file atomically, every chunk checksummed, the content digest in ``digest``.
 
     Parameters
     ----------
@@ -173,8 +201,8 @@ def write_h5(path: Path, attrs: dict, groups: dict[str, dict[str, tuple[np.ndarr
     """
     import h5py
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
+    fd, tmp = temporary(path)
+    os.close(fd)
     try:
         with h5py.File(tmp, "w") as f:
             f.attrs.update(attrs)
@@ -183,13 +211,55 @@ def write_h5(path: Path, attrs: dict, groups: dict[str, dict[str, tuple[np.ndarr
                 for name, (a, dtype) in items.items():
                     _dataset(g, name, a, dtype)
             f.flush()
-        with open(tmp, "rb") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
+            f.attrs["digest"] = _digest(f)
+        publish(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
     return path
+
+
+def verify_h5(path: Path) -> str | None:
+    """None when a published file reads back whole (every chunk's checksum, the ``digest``
+    attribute), else what is wrong, in a few words."""
+    try:
+        with open_h5(path) as f:
+            want = f.attrs.get("digest")
+            if want is None:
+                return "no content digest (written before checksums)"
+            if _digest(f) != str(want):
+                return "content digest mismatch"
+    except StoreError as e:
+        return str(e).split(" (")[0]
+    except (OSError, RuntimeError, KeyError, ValueError) as e:
+        return f"checksum error: {type(e).__name__}: {str(e)[:120]}"
+    return None
+
+
+def stage_lock(d: Path, stage: str):
+    """Hold ``d`` for one stage run (``tetmesh.io.locked``): a second run on the same output
+    directory stops with a message naming the first instead of destroying its work."""
+    return locked(d, f"fleshforge {stage}")
+
+
+def claim_output(d: Path, scene) -> None:
+    """Keep ``d`` for the scene file that first wrote it (``d/scene.source``): another file with
+    the same ``name`` would overwrite its results. Scenes built in memory (no file) are not
+    checked."""
+    src = getattr(scene, "path", "")
+    if not src:
+        return
+    src = str(Path(src).resolve())
+    mark = Path(d) / "scene.source"
+    try:
+        held = mark.read_text().strip()
+    except OSError:
+        held = ""
+    if held and held != src:
+        raise StoreError(f"scene file {src} is named '{scene.name}', but {d} holds the results of {held}: "
+                         f"give it its own `name = ...`, or run it with another --out")
+    if not held:
+        atomic_write_text(mark, src + "\n")
 
 
 def open_h5(path: Path):

@@ -1,9 +1,10 @@
 """What runs on a worker: a chunk of poses, or one segment of a motion.
 
 A task loads the scene model once per worker process (memoised by key),
-solves its samples in order — each pose warm-started from the previous solved
-pose of its chunk — and stores every finished sample atomically before the
-next one starts, so a killed worker loses at most the sample in flight.
+solves its samples, each from the start the stage gave it (``pipelines.warmstart``:
+never from what another pose of the task did, so a result does not depend on how
+the poses were cut into tasks), and stores every finished sample atomically
+before the next one starts, so a killed worker loses at most the sample in flight.
 
 The physics is named by ``Physics`` (importable "module:function" strings, so
 tasks pickle by reference and a test can swap in a fake solver, also in a
@@ -111,38 +112,18 @@ def start_from_displacement(model, theta: np.ndarray, d_local: np.ndarray) -> np
     return xs + np.einsum("nij,nj->ni", R, np.asarray(d_local, np.float64))
 
 
-def warm_start_order(thetas: np.ndarray) -> np.ndarray:
-    """(P,) permutation: a greedy nearest-neighbour path through the poses.
-
-    Starts at the pose nearest the rest pose; each next pose is the closest
-    unvisited one (Euclidean in θ), so consecutive solves start close.
-    """
-    t = np.asarray(thetas, np.float64).reshape(len(thetas), -1)
-    P = len(t)
-    if P == 0:
-        return np.zeros(0, np.int64)
-    D = np.linalg.norm(t[:, None, :] - t[None, :, :], axis=2)
-    order = np.empty(P, np.int64)
-    visited = np.zeros(P, bool)
-    cur = int(np.argmin(np.linalg.norm(t, axis=1)))
-    for i in range(P):  # inherently sequential; each step is one vectorised argmin
-        order[i] = cur
-        visited[cur] = True
-        if i + 1 < P:
-            d = np.where(visited, np.inf, D[cur])
-            cur = int(np.argmin(d))
-    return order
-
-
 # --- quasistatic chunks ----------------------------------------------------
 
 @dataclass(frozen=True, eq=False)
 class PoseChunk:
-    """Poses solved in sequence by one task (already in warm-start order).
+    """Poses solved by one task, each from its own start.
 
     keys : (c,) content keys; ids : (c,) sample ids; thetas : (c, b, 3).
-    d_pred : () or (c,) predicted local displacements (N, 3) float32 (``pipelines.warmstart``),
-        None for a pose without one; a pose without starts from its solved predecessor in the chunk.
+    d_start : () or (c,) local displacements (N, 3) float32 to start from
+        (``pipelines.warmstart.wave_starts``), None to start from the skin.
+    sources : () or (c,) what each start is: "predicted", "neighbour" or "skin".
+    compare : () or (c,) bools: also solve from the other start (the skin for an offered
+        start) and record whether it reaches another equilibrium (``[poses] compare_starts``).
     """
     physics: Physics
     scene: object
@@ -151,7 +132,17 @@ class PoseChunk:
     keys: tuple
     ids: tuple
     thetas: np.ndarray
-    d_pred: tuple = ()
+    d_start: tuple = ()
+    sources: tuple = ()
+    compare: tuple = ()
+
+
+def same_equilibrium(model, x: np.ndarray, y: np.ndarray) -> bool:
+    """Whether two converged solves ``x, y (N, 3)`` are one equilibrium: no node apart by more
+    than 1e-4 of the rest mesh's extent (far above Newton's tolerance, far below a basin)."""
+    X = np.asarray(model.mesh.X)
+    extent = float(np.linalg.norm(X.max(axis=0) - X.min(axis=0)))
+    return bool(np.max(np.linalg.norm(np.asarray(x) - np.asarray(y), axis=1)) <= 1e-4 * extent)
 
 
 def sample_arrays(model, theta: np.ndarray, x: np.ndarray) -> dict:
@@ -167,38 +158,43 @@ def sample_arrays(model, theta: np.ndarray, x: np.ndarray) -> dict:
 
 
 def solve_chunk(task: PoseChunk) -> list[dict]:
-    """Solve the missing samples of a chunk; return one summary dict per sample."""
+    """Solve the missing samples of a chunk; return one summary dict per sample.
+
+    The equilibrium kept is the one the solver reaches from the pose's start (its retry from
+    the other start where that fails, ``pipelines.samples.solve_pose``); ``stats`` records the
+    start that won, its energy, and ``multi_equilibrium``: the other start, where it was also
+    solved, converged to a different equilibrium (its energy in ``other_energy``).
+    """
     model = model_of(task.physics, task.scene, task.out)
     solve = resolve(task.physics.solve)
     store = SampleStore(Path(task.root))
-    prev = None
     out = []
-    preds = task.d_pred or (None,) * len(task.keys)
-    for key, sid, theta, pred in zip(task.keys, task.ids, task.thetas, preds):
+    c = len(task.keys)
+    starts, sources, compare = task.d_start or (None,) * c, task.sources or ("skin",) * c, task.compare or (False,) * c
+    for key, sid, theta, d0, source, cmp in zip(task.keys, task.ids, task.thetas, starts, sources, compare):
         state = store.has(key)
-        if state == "done":
-            s = store.load(key)
-            if s is not None:
-                prev = (theta, s["x"])
-                out.append({"key": key, "id": sid, "status": "reused"})
-                continue
-        elif state == "failed":
+        if state == "done" and store.load(key) is not None:
+            out.append({"key": key, "id": sid, "status": "reused"})
+            continue
+        if state == "failed":
             out.append({"key": key, "id": sid, "status": "failed-reused"})
             continue
-        if pred is not None:
-            x0, source = start_from_displacement(model, theta, pred), "predicted"
-        elif prev is not None:
-            x0, source = warm_start(model, theta, *prev), "neighbour"
-        else:
-            x0, source = None, "skin"
+        x0 = None if d0 is None else start_from_displacement(model, theta, d0)
         t0 = time.perf_counter()
         x, stats = solve(model, theta, x0)
         # "warm": the solve started from the offered start (a solver may decline a poor one)
         warm = bool(stats.get("warm_used", x0 is not None))
         stats = dict(stats, seconds=float(stats.get("seconds", time.perf_counter() - t0)),
                      warm=warm, warm_offered=x0 is not None, start=source if warm else "skin",
-                     sample_id=int(sid))
+                     sample_id=int(sid), multi_equilibrium=False)
         ok = bool(stats.get("converged")) and bool(np.all(np.isfinite(x)))
+        if ok and cmp and x0 is not None and not stats.get("retried"):
+            y, other = solve(model, theta, None)
+            stats["compare_seconds"] = float(other.get("seconds", 0.0))
+            stats["other_converged"] = bool(other.get("converged"))
+            if other.get("converged") and np.all(np.isfinite(y)):
+                stats["other_energy"] = float(other.get("energy", np.nan))
+                stats["multi_equilibrium"] = not same_equilibrium(model, x, y)
         if not ok:
             stats["converged"] = False
             store.save(key, {"theta": np.asarray(theta, np.float64)}, stats, failed=True)
@@ -211,7 +207,6 @@ def solve_chunk(task: PoseChunk) -> list[dict]:
                 if grad is not None:
                     arrays.update(dD_dtheta=grad[0], dD_columns=np.asarray(grad[1], np.int64))
             store.save(key, arrays, stats)
-            prev = (theta, x)
         out.append({"key": key, "id": sid, "status": "computed" if ok else "failed",
                     "iterations": int(stats.get("iterations", 0)), "warm": warm, "start": stats["start"],
                     "seconds": stats["seconds"]})

@@ -23,10 +23,68 @@ kernels compared on the same schedule): history 16 → 3.9 mm,
 kernel 4.0 / 2.1 / 1.5 / 0.73 mm; carrying the nearest solved neighbour's displacement
 (``tasks.warm_start``) 6.6 / 6.2 / 5.5 / 3.5 mm, plain skinning 6.8 mm. The starts of one wave depend only on
 the samples solved before it, not on which worker finished first, so a run is reproducible.
+
+Determinism: the waves are a function of the pose set alone (``plan``: a fixed first wave of
+``SEED`` and growth ``WAVE_GROWTH``, whatever the worker count and whatever is already
+stored), and a wave's starts are predicted from exactly the samples of the waves before it,
+in the order of their keys (``wave_starts``); each sample's key names that history
+(``history_digest``), so a resumed run recomputes a missing sample from the predictor an
+uninterrupted run used, and a stored sample never stands for another history.
 """
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
+
+# the first wave (cold solves from the skin) and the growth of the later ones; constants, so
+# that the waves do not depend on the number of workers
+SEED = 8
+# waves grow by half of what is solved: more synchronisation points than doubling, for starts
+# predicted from a longer history
+WAVE_GROWTH = 1.5
+
+
+def plan(thetas: np.ndarray) -> list[np.ndarray]:
+    """The waves of the poses ``thetas (P, b, 3)``: lists of pose indices in ``solve_order``,
+    sizes ``SEED``, then growing by ``WAVE_GROWTH`` (a function of the poses alone)."""
+    return waves(solve_order(thetas), 0, SEED, WAVE_GROWTH)
+
+
+def history_digest(keys) -> str:
+    """Hash of the set of sample keys a wave's starts are predicted from (order-free)."""
+    h = hashlib.sha256()
+    for k in sorted(set(keys)):
+        h.update(k.encode())
+        h.update(b"\0")
+    return h.hexdigest()[:24]
+
+
+def wave_starts(thetas: np.ndarray, hist_thetas: np.ndarray, hist_D: np.ndarray, hist_gradients: list):
+    """Starts of one wave's poses from the solved samples of the waves before it.
+
+    Parameters
+    ----------
+    thetas : (q, b, 3) the wave's poses.
+    hist_thetas : (h, b, 3), hist_D : (h, N, 3) local displacements, hist_gradients : h items
+        (None or (J, columns)), of the history in the order of their keys.
+
+    Returns
+    -------
+    (starts, sources): q items each, a (N, 3) float32 local displacement or None (start from
+    the skin), and "predicted" (``DisplacementPredictor``), "neighbour" (the nearest solved
+    pose's displacement, where the history is too small to fit) or "skin" (no history).
+    """
+    q, h = len(thetas), len(hist_thetas)
+    if h == 0:
+        return [None] * q, ["skin"] * q
+    pred = DisplacementPredictor(hist_thetas, hist_D, gradients=list(hist_gradients)).predict(thetas)
+    if pred is not None:
+        return [p.astype(np.float32) for p in pred], ["predicted"] * q
+    a = np.asarray(thetas, np.float64).reshape(q, -1)
+    b = np.asarray(hist_thetas, np.float64).reshape(h, -1)
+    near = np.argmin(np.linalg.norm(a[:, None] - b[None], axis=2), axis=1)   # ties: first in key order
+    return [np.asarray(hist_D[j], np.float32) for j in near], ["neighbour"] * q
 
 
 

@@ -149,16 +149,22 @@ class PoseSpec:
     skinned surface puts one contact part deeper than this inside the other:
     joint limits are per joint, so uniform sampling also draws arms driven
     centimetres through the torso — poses no body takes and no contact solve
-    can separate. Rejected draws are replaced by later draws of the same seed."""
+    can separate. Rejected draws are replaced by later draws of the same seed.
+
+    ``compare_every`` (0 = never): about one pose in this many (chosen by its content key) is
+    also solved from the skin, and ``stats/multi_equilibrium`` says whether that reached a
+    different equilibrium than the kept one (the cost: one cold solve per compared pose)."""
     random: int = 64
     seed: int = 0
     joints: tuple[str, ...] = ()
     amplitude: float = 1.0
     motions: tuple[str, ...] = ()
     max_skin_penetration: float = 0.0
+    compare_every: int = 0
 
     def _validate(self):
         yield self.random >= 0, "random must be >= 0"
+        yield self.compare_every >= 0, "compare_every must be >= 0 (0 = never)"
         yield 0.0 < self.amplitude <= 1.0, "amplitude must be in (0, 1] (fraction of the joint range)"
         yield (math.isfinite(self.max_skin_penetration) and self.max_skin_penetration >= 0,
                "max_skin_penetration must be a finite depth in metres >= 0 (0 = keep every pose)")
@@ -194,9 +200,13 @@ class Scene:
     contact: ContactSpec = field(default_factory=ContactSpec)
     poses: PoseSpec = field(default_factory=PoseSpec)
     dynamics: DynamicsSpec = field(default_factory=DynamicsSpec)
+    # the file it was read from ("" when built in memory): where its outputs belong, not a setting
+    path: str = field(default="", compare=False, repr=False)
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        d.pop("path")
+        return d
 
     def digest(self, *parts: str) -> str:
         """Content hash of the named tables (all when none): cache keys."""
@@ -236,6 +246,8 @@ def _coerce(cls, table: dict, where: str, scene: str):
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise SceneError(f"scene '{scene}': {key} must be a number, got {v!r}")
             v = float(v)
+            if not math.isfinite(v):    # TOML allows inf and nan; no setting means them
+                raise SceneError(f"scene '{scene}': {key} must be a finite number, got {v!r}")
         elif t is int:
             if isinstance(v, bool) or not isinstance(v, int):
                 raise SceneError(f"scene '{scene}': {key} must be an integer, got {v!r}")
@@ -260,7 +272,7 @@ def _coerce(cls, table: dict, where: str, scene: str):
 
 def parse(data: dict, name: str = "<memory>") -> Scene:
     """Build a validated ``Scene`` from a parsed TOML dict."""
-    tables = {f.name: f.type for f in dataclasses.fields(Scene)}
+    tables = {f.name: f.type for f in dataclasses.fields(Scene) if f.name != "path"}
     hints = typing.get_type_hints(Scene)
     unknown = sorted(set(data) - set(tables))
     if unknown:
@@ -293,14 +305,18 @@ def path_of(name_or_path: str | Path) -> Path:
 def load(name_or_path: str | Path) -> Scene:
     """Load ``scenes/<name>.toml`` (or a path to a TOML file)."""
     p = path_of(name_or_path)
+    known = ", ".join(sorted(q.stem for q in SCENE_DIR.glob("*.toml")))
+    if p.is_dir():
+        raise SceneError(f"--scene {p} is a directory: pass a scene name ({known}) or a .toml file")
     if not p.exists():
-        known = ", ".join(sorted(q.stem for q in SCENE_DIR.glob("*.toml")))
         raise SceneError(f"no scene file {p} (shipped scenes: {known})")
     try:
         data = tomllib.loads(p.read_text())
     except tomllib.TOMLDecodeError as e:
         raise SceneError(f"scene file {p} is not valid TOML: {e}") from None
-    return parse(data, p.stem)
+    except (OSError, UnicodeDecodeError) as e:
+        raise SceneError(f"scene file {p} cannot be read ({e}); pass a readable .toml file") from None
+    return dataclasses.replace(parse(data, p.stem), path=str(p.resolve()))
 
 
 def available() -> list[str]:

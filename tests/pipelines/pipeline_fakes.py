@@ -10,7 +10,8 @@ Behaviour switches live in ``OUT/fake.json`` (read by every worker):
 ``sleep`` seconds per solve, ``fail_above`` (poses with θ[1, 2] above it do not
 converge), ``crash_dir`` (kill the worker process the first time each sample is
 solved), ``raise_dir`` (raise the first time), ``dyn_fail_above`` (dynamics frames with
-θ[1, 2] above it do not converge).
+θ[1, 2] above it do not converge), ``bistable`` (a solve from the skin lands in a second
+equilibrium, this far below the first, on poses with θ[1, 2] > 0).
 """
 from __future__ import annotations
 
@@ -139,6 +140,8 @@ def solve(m: FakeModel, theta, x0=None):
                 os._exit(13)
             raise RuntimeError("injected task failure")
     xs, xt = _target(m, theta)
+    if cfg.get("bistable") and x0 is None and theta[1, 2] > 0:
+        xt = xt - np.array([0.0, 0.0, cfg["bistable"]]) * (~m.kinematic)[:, None]
     x = xs.copy() if x0 is None else np.array(x0, float)
     x[m.kinematic] = xs[m.kinematic]
     free = ~m.kinematic
@@ -151,7 +154,9 @@ def solve(m: FakeModel, theta, x0=None):
             break
         x[free] -= r / (1 + 3 * ALPHA * e**2)
     conv = res[-1] < 1e-12 and not (cfg.get("fail_above") is not None and theta[1, 2] > cfg["fail_above"])
+    e = x[free] - xt[free]
     return x, {"iterations": it, "residual": res[-1], "converged": bool(conv),
+               "energy": float(np.sum(e**2 / 2 + ALPHA * e**4 / 4)),
                "seconds": time.perf_counter() - t0, "message": "" if conv else "fake: no convergence"}
 
 

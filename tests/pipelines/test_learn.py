@@ -31,7 +31,7 @@ def test_train_qnn_trains_both_then_reuses(tiny, monkeypatch):
     assert first.path.stat().st_mtime_ns == mtime
     # a changed setting is a new key: it would retrain
     other = learn.QNNSettings(pca=TINY_QNN.pca, cnn=TINY_QNN.cnn, train={**TINY_QNN.train, "seed": 1})
-    assert learn._key(learn.LEARN_VERSION, "h", other.__dict__) != learn._key(learn.LEARN_VERSION, "h",
+    assert learn.manifest.key(learn.LEARN_VERSION, "h", other.__dict__) != learn.manifest.key(learn.LEARN_VERSION, "h",
                                                                               TINY_QNN.__dict__)
 
 

@@ -7,7 +7,6 @@ import pytest
 import pipeline_fakes as fakes
 from pipelines import cluster, stages
 from pipelines.store import SampleStore
-from pipelines.tasks import warm_start_order
 from tetmesh.scene import parse
 
 
@@ -73,10 +72,22 @@ def test_material_change_recomputes_all_and_says_so(tmp_path):
     assert c.computed == 0 and c.reused == 16
 
 
-def test_only_new_poses_are_computed(tmp_path):
-    run(scene(n=12), tmp_path)
-    r = run(scene(n=16), tmp_path)
-    assert (r.computed, r.reused) == (4, 12)
+def test_more_poses_reuse_the_samples_whose_history_is_unchanged_and_equal_a_fresh_run(tmp_path):
+    """A sample's key names the samples its start was predicted from: added poses change the
+    waves, so the poses whose wave history changed are solved again, the others (here the
+    first wave, from the skin) are reused, and the file is the file of a fresh run."""
+    run(scene(n=12), tmp_path / "grown")
+    r = run(scene(n=16), tmp_path / "grown")
+    th12 = stages.poses.training_poses(scene(n=12), fakes.skeleton())
+    th16 = stages.poses.training_poses(scene(n=16), fakes.skeleton())
+    from pipelines.warmstart import plan
+    first12 = {th12[i].tobytes() for i in plan(th12)[0]}
+    kept = sum(th16[i].tobytes() in first12 for i in plan(th16)[0])
+    assert 0 < kept and (r.computed, r.reused) == (16 - kept, kept)
+    fresh = run(scene(n=16), tmp_path / "fresh")
+    with h5py.File(r.path, "r") as a, h5py.File(fresh.path, "r") as b:
+        for k in ("theta", "x_qs_volume", "stats/start"):
+            np.testing.assert_array_equal(a[k][()], b[k][()])
 
 
 def test_corrupted_sample_is_recomputed(tmp_path):
@@ -125,26 +136,14 @@ def test_unmeshable_scene_is_a_clear_error(tmp_path):
         run(scene(), tmp_path)
 
 
-def test_warm_start_order_is_a_nearest_neighbour_path():
-    th = np.random.default_rng(0).normal(size=(40, 2, 3))
-    o = warm_start_order(th)
-    assert sorted(o.tolist()) == list(range(40))
-    step = np.linalg.norm(np.diff(th[o].reshape(40, -1), axis=0), axis=1).mean()
-    rand = np.linalg.norm(np.diff(th.reshape(40, -1), axis=0), axis=1).mean()
-    assert step < 0.7 * rand
-
-
 def test_warm_starts_save_iterations(tmp_path):
-    """Waves (pipelines.warmstart): only the very first pose starts from the skin; the rest of
-    the first wave from their task's previous pose; later waves from predictions over every
-    pose solved before them, which start closer than the neighbour."""
+    """Waves (pipelines.warmstart): the first wave starts from the skin, later waves from
+    predictions over every pose solved before them, which start closer."""
     r = run(scene(n=32), tmp_path, chunk=8)
     with h5py.File(r.path, "r") as f:
         it, warm, start = f["stats/iterations"][()], f["stats/warm"][()], f["stats/start"][()].astype(str)
-    assert (start == "skin").sum() == 1 and (start == "neighbour").sum() == 7     # wave 1: 8 poses, 1 task
-    assert (start == "predicted").sum() == 24 and warm.sum() == 31
-    assert it[start == "predicted"].mean() < 0.85 * it[start == "neighbour"].mean()
-    assert it[start == "neighbour"].mean() <= it[start == "skin"].mean()
+    assert (start == "skin").sum() == 8 and (start == "predicted").sum() == 24 and warm.sum() == 24
+    assert it[start == "predicted"].mean() < 0.85 * it[start == "skin"].mean()
 
 
 def test_dask_run_equals_serial_run(tmp_path, client):
@@ -211,7 +210,7 @@ def test_filtered_training_poses_are_kept_and_redrawn_only_when_their_inputs_cha
     def accept(th):
         calls.append(len(th))
         return th[:, 1, 2] > 0.0
-    monkeypatch.setattr(stages, "pose_filter", lambda scene, model: accept)
+    monkeypatch.setattr(stages.training, "pose_filter", lambda scene, model: accept)
     a = stages.training_thetas(sc, model, tmp_path)
     assert len(calls) >= 1 and (a[:, 1, 2] > 0).all() and a.shape == (6, 2, 3)
     n = len(calls)
@@ -228,9 +227,10 @@ def test_a_changed_assembler_rewrites_the_file_from_the_stored_samples(tmp_path,
     the file is written again from the stored samples, and no sample is recomputed."""
     r1 = run(scene(), tmp_path)
     assert "nothing to do" in run(scene(), tmp_path).message
-    real = stages.cache.source_digest
-    monkeypatch.setattr(stages.cache, "source_digest",
-                        lambda p: real(p) + ("x" if p.name == "stages.py" else ""))
+    from pipelines import manifest
+    real = manifest.source_digest
+    monkeypatch.setattr(manifest, "source_digest",
+                        lambda p: real(p) + ("x" if p.name == "assemble.py" else ""))
     r2 = run(scene(), tmp_path)
     assert r2.computed == 0 and r2.reused == 16 and "nothing to do" not in r2.message
     with h5py.File(r1.path, "r") as f:
@@ -240,6 +240,7 @@ def test_a_changed_assembler_rewrites_the_file_from_the_stored_samples(tmp_path,
 
 def test_samples_store_their_sensitivity_and_later_waves_fit_it(tmp_path, monkeypatch):
     import dataclasses
+    from pipelines import warmstart
     from pipelines.warmstart import DisplacementPredictor
     fits = []
 
@@ -247,7 +248,7 @@ def test_samples_store_their_sensitivity_and_later_waves_fit_it(tmp_path, monkey
         def __init__(self, *a, **k):
             super().__init__(*a, **k)
             fits.append(self.gradient_enhanced)
-    monkeypatch.setattr(stages, "DisplacementPredictor", Spy)
+    monkeypatch.setattr(warmstart, "DisplacementPredictor", Spy)
     phys = dataclasses.replace(fakes.PHYSICS, sensitivity="pipeline_fakes:sensitivity")
     r = stages.dataset(scene(n=16), tmp_path, physics=phys, progress=False, workers=0)
     assert r.computed == 16

@@ -1,15 +1,20 @@
-"""Content keys: a sample is recomputed exactly when something it depends on changed.
+"""The one content-key builder: the same key always means the same numbers.
 
-A quasistatic sample's key hashes the scene tables that enter its physics
-(``material``, ``pins``, ``contact``), the mesh key (itself a hash of the
-character, region, mesh, pins and contact tables and the build code), the
-bytes of its pose θ and the stage's code version (a hash of the source of the
-modules that compute a sample). A dynamics segment adds the ``dynamics`` table
-and every frame of the motion up to the segment's end, because its state
-depends on the whole history.
+Every stage, ``learn`` and ``report`` build their keys here:
 
-Each stage also keeps a small manifest of the inputs of its last run, so a
-rerun can say *what* changed ("material.youngs: 30000.0 -> 40000.0").
+- ``sample_key`` — one quasistatic sample or dynamics segment: the scene tables
+  that enter its physics (``physics_inputs``), the mesh key (``tetmesh.build.scene_key``:
+  character, region, mesh, pins, contact tables and the build code; tetmesh sits
+  below pipelines and keeps that one hash of its own), the pose bytes, the stage's
+  ``code_version`` and ``extra``: for a quasistatic pose the solver names and the keys
+  of the solved poses its start is predicted from (``pipelines.warmstart``), for a
+  dynamics segment every frame up to its end;
+- ``content_hash`` — a published file: its schema, its samples' keys and the code
+  that assembles it;
+- ``key`` — anything else (learn, report): a hash of JSON-able parts.
+
+Each stage also keeps the inputs of its last run (``write_inputs``), so a rerun can
+say *what* changed ("material.youngs: 30000.0 -> 40000.0", ``changes``).
 """
 from __future__ import annotations
 
@@ -24,10 +29,11 @@ ROOT = Path(__file__).resolve().parent.parent
 # Bump when a stage's output changes meaning without its source changing.
 STAGE_VERSION = {"quasistatic": "1", "dynamics": "1"}
 
-# Source trees whose text decides what a sample is (the mesh key covers tetmesh/).
+# Source trees whose text decides what a sample is (the mesh key covers tetmesh/): the solver,
+# the worker task (starts, frames) and the wave plan and predictor (which start a pose gets)
 _CODE = {
-    "quasistatic": ("pipelines/samples.py", "fem"),
-    "dynamics": ("pipelines/samples.py", "fem"),
+    "quasistatic": ("pipelines/samples.py", "pipelines/tasks.py", "pipelines/warmstart.py", "fem"),
+    "dynamics": ("pipelines/samples.py", "pipelines/tasks.py", "fem"),
 }
 
 PHYSICS_TABLES = {
@@ -112,6 +118,46 @@ def sample_key(inputs_hash: str, mesh_key: str, theta: np.ndarray, code: str, ex
 def sample_keys(inputs_hash: str, mesh_key: str, thetas: np.ndarray, code: str, extra: str = "") -> list[str]:
     """``sample_key`` of every pose of ``thetas (P, b, 3)``."""
     return [sample_key(inputs_hash, mesh_key, t, code, extra) for t in np.asarray(thetas, np.float64)]
+
+
+def key(*parts) -> str:
+    """Hash of JSON-able ``parts`` (in order): the key of a learn or report output."""
+    h = hashlib.sha256()
+    for p in parts:
+        h.update(json.dumps(p, sort_keys=True, default=str).encode())
+        h.update(b"\0")
+    return h.hexdigest()[:24]
+
+
+def content_hash(schema: str, keys: list[str], *modules: Path) -> str:
+    """Key of a published file: its ``schema``, its samples' ``keys`` (in file order) and the
+    code of the ``modules`` that assemble it (a changed assembler rewrites the file from the
+    stored samples without recomputing any)."""
+    h = hashlib.sha256(schema.encode())
+    for m in modules:
+        h.update(source_digest(Path(m)).encode())
+    for k in keys:
+        h.update(k.encode())
+    return h.hexdigest()[:24]
+
+
+def inputs_path(d: Path, stage: str) -> Path:
+    """``d/<stage>.inputs.json``: the inputs of the stage's last complete run."""
+    return Path(d) / f"{stage}.inputs.json"
+
+
+def read_inputs(p: Path) -> dict | None:
+    """The inputs manifest at ``p``, or None when missing or unreadable."""
+    try:
+        return json.loads(Path(p).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def write_inputs(p: Path, inputs: dict) -> None:
+    """Write an inputs manifest atomically."""
+    from tetmesh.io import atomic_write_text
+    atomic_write_text(p, json.dumps(inputs, indent=1, sort_keys=True, default=str))
 
 
 def _flat(d: dict, prefix: str = "") -> dict:

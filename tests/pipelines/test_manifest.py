@@ -1,6 +1,6 @@
 import numpy as np
 
-from pipelines import cache
+from pipelines import manifest as cache
 from tetmesh.scene import parse
 
 

@@ -1,0 +1,80 @@
+"""Assemble ``quasistatic.h5`` from the per-sample store (schema in ``pipelines.store``)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from pipelines.stages.surface import surface
+from pipelines.store import QUASISTATIC_SCHEMA, SampleStore, StoreError, common_attrs, open_h5, write_h5
+
+# the code the published file's content hash covers (a change rewrites it from the samples)
+CODE = (Path(__file__), Path(__file__).with_name("surface.py"))
+
+
+def failed_count(path: Path) -> int:
+    try:
+        with open_h5(path) as f:
+            return int(len(f["failed/sample_id"])) if "failed/sample_id" in f else 0
+    except StoreError:
+        return 0
+
+
+def quasistatic(scene, model, store: SampleStore, keys, thetas, content, code, path) -> dict:
+    """Gather the per-sample files into ``quasistatic.h5`` (atomically); returns the counts of
+    failed, missing and multi-equilibrium samples."""
+    good, bad, missing = [], [], 0
+    for i, k in enumerate(keys):
+        s = store.load(k)
+        if s is not None:
+            good.append((i, s))
+            continue
+        f = store.load(k, failed=True)
+        if f is not None:
+            bad.append((i, f))
+        else:
+            missing += 1
+    b = model.skeleton.n_bones
+    n, N = model.mesh.n_surface, model.mesh.n_nodes
+
+    def stack(items, name, shape, dtype):
+        return np.stack([s[name] for _, s in items]).astype(dtype) if items else np.zeros((0,) + shape, dtype)
+
+    def stat(items, name, dtype, default=0):
+        return np.array([s["stats"].get(name, default) for _, s in items], dtype)
+
+    secs = stat(good, "seconds", np.float64)
+    multi = stat(good, "multi_equilibrium", bool, False)
+    attrs = common_attrs(scene, model, QUASISTATIC_SCHEMA, code,
+                         content if not missing else "incomplete:" + content)
+    attrs.update(d_local_frame="R^T (x_qs - x_skin), R = polar rotation of the blended LBS 3x3",
+                 qs_solve_s=float(np.median(secs)) if len(secs) else 0.0,
+                 poses_total=len(keys), poses_missing=missing)
+    root = {"theta": (stack(good, "theta", (b, 3), np.float64), np.float64),
+            "x_skin": (stack(good, "x_skin", (n, 3), np.float32), np.float32),
+            "x_qs": (np.stack([s["x"][:n] for _, s in good]) if good else np.zeros((0, n, 3)), np.float32),
+            "d_local": (stack(good, "d_local", (n, 3), np.float32), np.float32),
+            "A_rot": (stack(good, "A_rot", (n, 3, 3), np.float32), np.float32),
+            "x_qs_volume": (stack(good, "x", (N, 3), np.float32), np.float32),
+            "converged": (np.ones(len(good), bool), bool),
+            "sample_id": (np.array([i for i, _ in good], np.int64), np.int64)}
+    stats = {"iterations": (stat(good, "iterations", np.int64), np.int64),
+             "residual": (stat(good, "residual", np.float64, np.nan), np.float64),
+             "seconds": (secs, np.float64), "warm": (stat(good, "warm", bool, False), bool),
+             "start": (np.array([str(s["stats"].get("start", "")) for _, s in good], dtype="S9"), "S9"),
+             "energy": (stat(good, "energy", np.float64, np.nan), np.float64),
+             "retried": (stat(good, "retried", bool, False), bool),
+             "compared": (np.array(["other_converged" in s["stats"] for _, s in good], bool), bool),
+             "other_energy": (stat(good, "other_energy", np.float64, np.nan), np.float64),
+             "multi_equilibrium": (multi, bool)}
+    failed = {"theta": (np.stack([thetas[i] for i, _ in bad]) if bad else np.zeros((0, b, 3)), np.float64),
+              "sample_id": (np.array([i for i, _ in bad], np.int64), np.int64)}
+    failed_stats = {"iterations": (stat(bad, "iterations", np.int64), np.int64),
+                    "residual": (stat(bad, "residual", np.float64, np.nan), np.float64),
+                    "seconds": (stat(bad, "seconds", np.float64), np.float64),
+                    "message": (np.array([str(s["stats"].get("message", "")) for _, s in bad], dtype="S"), "S")}
+    if not bad:
+        failed_stats["message"] = (np.zeros(0, "S1"), "S1")
+    write_h5(path, attrs, {"": root, "stats": stats, "surface": surface(model), "failed": failed,
+                           "failed/stats": failed_stats})
+    return {"failed": len(bad), "missing": missing, "multi": int(multi.sum())}

@@ -1,0 +1,103 @@
+"""What the data stages share: their reports, the serial runner, the Dask client, messages."""
+from __future__ import annotations
+
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from pipelines import cluster
+
+
+@dataclass(frozen=True)
+class StageReport:
+    """What a stage run did.
+
+    computed : samples solved in this run; reused : found up to date on disk;
+    failed : samples whose solve did not converge (stored in ``failed/``, not
+    ground truth); corrupted : sample files that did not read back and were
+    recomputed; changes : input settings that differ from the last run;
+    missing : samples neither stored nor recorded as failed (a task that failed,
+    or a wave that could not run after it): the run is incomplete.
+    """
+    computed: int
+    reused: int
+    failed: int
+    seconds: float
+    path: Path
+    message: str
+    corrupted: int = 0
+    changes: tuple = ()
+    task_failures: tuple = ()
+    missing: int = 0
+
+    @property
+    def complete(self) -> bool:
+        """No task failed and no sample is missing (the CLI exits non-zero otherwise)."""
+        return not self.task_failures and not self.missing
+
+
+@dataclass(frozen=True)
+class ValidationReport:
+    """Problems found in a scene's published files (``ok`` iff none)."""
+    ok: bool
+    problems: tuple
+    checked: tuple
+    message: str
+    multi_equilibrium: int = 0
+
+
+def changes_note(changes: list[str]) -> str:
+    if not changes:
+        return ""
+    shown = "; ".join(changes[:4]) + (f"; +{len(changes) - 4} more" if len(changes) > 4 else "")
+    return f" (inputs changed since the last run: {shown})"
+
+
+def machine_cores() -> int:
+    """Cores this process may run on (its CPU affinity)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:        # not Linux
+        return os.cpu_count() or 1
+
+
+def local_workers(workers: int) -> int:
+    """``workers`` capped at the machine's cores, saying so on stderr (more processes than
+    cores only add memory and contention)."""
+    cores = machine_cores()
+    if workers > cores:
+        print(f"fleshforge: --workers {workers} is more than the {cores} core(s) here: using {cores}",
+              file=sys.stderr)
+        return cores
+    return workers
+
+
+def client(workers, scheduler):
+    """A Dask client on ``scheduler``, or on a local cluster of ``workers`` (capped at the cores)."""
+    return cluster.client(workers=workers if scheduler else local_workers(workers), scheduler=scheduler)
+
+
+def task_slots(c, workers: int, scheduler) -> int:
+    """Threads the tasks run on: the cluster's own count on a scheduler (``--workers`` is then
+    only a cap), else the local workers. Decides task sizes only, never results."""
+    if not scheduler:
+        return local_workers(workers)
+    n = sum(c.nthreads().values()) or 1
+    if workers and workers > n:
+        print(f"fleshforge: --workers {workers} is more than the scheduler's {n} thread(s): using {n}",
+              file=sys.stderr)
+    return n
+
+
+def run_serial(fn, items, progress: bool, desc: str):
+    """``fn(item)`` for every item in this process; failures reported like a Dask task's."""
+    from tqdm import tqdm
+    results, failures = [], []
+    for i, it in enumerate(tqdm(items, desc=desc, disable=not progress, unit="task")):
+        try:
+            results.append(fn(it))
+        except Exception as e:  # noqa: BLE001 - reported like a Dask task failure
+            results.append(None)
+            failures.append(cluster.TaskFailure(i, f"{type(e).__name__}: {e}"))
+    return results, failures

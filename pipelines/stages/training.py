@@ -1,0 +1,45 @@
+"""The scene's training poses, with the skinned-interpenetration filter and its kept draws."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from pipelines import manifest, poses
+from pipelines.store import atomic_savez
+
+
+def pose_filter(scene, model):
+    """The ``accept`` test of ``poses.training_poses`` for a scene: skinned interpenetration
+    at most ``[poses] max_skin_penetration`` (None when the scene sets none or has no contact)."""
+    limit = scene.poses.max_skin_penetration
+    if not limit or not len(getattr(model, "contact_faces", ())):
+        return None
+    from pipelines.samples import skin_penetration
+    return lambda th: skin_penetration(model, th) <= limit
+
+
+def training_thetas(scene, model, d: Path) -> np.ndarray:
+    """(P, b, 3) the scene's training poses (``poses.training_poses`` with ``pose_filter``).
+
+    With a pose filter the accepted draws are kept in ``d/poses.npz`` under a key of what
+    decides them (the poses and contact tables, the mesh, the filter's code), so a re-run
+    does not skin and test the draws again."""
+    accept = pose_filter(scene, model)
+    if accept is None:
+        return poses.training_poses(scene, model.skeleton)
+    key = manifest.sample_key(manifest.inputs_digest({"poses": scene.digest("poses", "contact")}), model.key,
+                              np.zeros(0), manifest.code_version("quasistatic"),
+                              f"training_thetas|{manifest.source_digest(Path(poses.__file__))}")
+    path = Path(d) / "poses.npz"
+    if path.exists():
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if str(z["key"]) == key:
+                    return z["theta"]
+        except (OSError, ValueError, KeyError, EOFError):
+            pass                                  # unreadable: recompute and overwrite
+    thetas = poses.training_poses(scene, model.skeleton, accept=accept)
+    Path(d).mkdir(parents=True, exist_ok=True)
+    atomic_savez(path, theta=thetas, key=np.array(key))
+    return thetas
