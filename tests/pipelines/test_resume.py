@@ -1,4 +1,7 @@
-"""kill -9 a generation run mid-way, resume it, compare with an uninterrupted run."""
+"""kill -9 a generation run at several points, resume it, compare with an uninterrupted run;
+the same comparison across worker counts. The fake solver is bistable (a start from the skin
+lands in another equilibrium), so a pose that got another kind of start shows; and every array
+is compared bit for bit, so a start that differed in the last bit shows too."""
 import json
 import os
 import signal
@@ -9,6 +12,7 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+import pytest
 
 import pipeline_fakes as fakes
 from pipelines import stages
@@ -16,7 +20,8 @@ from tetmesh.scene import parse
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent.parent
-SCENE = {"name": "fakebar", "poses": {"random": 32, "joints": ["lower"], "seed": 5}}
+SCENE = {"name": "fakebar", "poses": {"random": 24, "joints": ["lower"], "seed": 5, "compare_every": 3}}
+FAKE = {"sleep": 0.1, "bistable": 0.01}
 SCRIPT = f"""
 import sys
 sys.path[:0] = [{str(REPO)!r}, {str(HERE)!r}]
@@ -26,42 +31,106 @@ from pipelines import stages
 from tetmesh.scene import parse
 if __name__ == "__main__":
     stages.dataset(parse({SCENE!r}), Path(sys.argv[1]), workers=2, physics=fakes.PHYSICS,
-                   progress=False, chunk=4)
+                   progress=False, chunk=3)
 """
+# timings differ between any two runs; the digest and the median solve time are made of them
+TIMING = {"stats/seconds", "failed/stats/seconds"}
 
 
-def test_sigkill_mid_run_then_resume_matches_uninterrupted(tmp_path):
-    killed, clean = tmp_path / "killed", tmp_path / "clean"
-    for d in (killed, clean):
-        d.mkdir()
-        (d / "fake.json").write_text(json.dumps({"sleep": 0.1}))
+def _arrays(path: Path) -> dict:
+    out = {}
+    with h5py.File(path, "r") as f:
+        f.visititems(lambda n, o: out.__setitem__(n, o[()]) if isinstance(o, h5py.Dataset) else None)
+        out["attrs"] = {k: str(v) for k, v in f.attrs.items() if k not in ("digest", "qs_solve_s")}
+    return {k: v for k, v in out.items() if k not in TIMING}
+
+
+def assert_same_file(a: Path, b: Path) -> None:
+    """Every array (and attribute) of two published files equal, bit for bit, timings aside."""
+    A, B = _arrays(a), _arrays(b)
+    assert sorted(A) == sorted(B)
+    for k in A:
+        if k == "attrs":
+            assert A[k] == B[k]
+        else:
+            np.testing.assert_array_equal(A[k], B[k], err_msg=k)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    d = tmp_path_factory.mktemp("clean")
+    (d / "fake.json").write_text(json.dumps(FAKE))
+    r = stages.dataset(parse(SCENE), d, workers=0, physics=fakes.PHYSICS, progress=False)
+    assert r.computed == 24 and r.complete
+    with h5py.File(r.path, "r") as f:
+        start = f["stats/start"][()].astype(str)
+        multi = f["stats/multi_equilibrium"][()]
+    assert (start == "skin").sum() == 8 and (start == "predicted").sum() == 16
+    assert 0 < multi.sum()               # the check sees the fake's second equilibrium
+    return r.path
+
+
+def _kill_when(tmp_path, name: str, ready) -> Path:
+    out = tmp_path / name
+    out.mkdir()
+    (out / "fake.json").write_text(json.dumps(FAKE))
     script = tmp_path / "run.py"
     script.write_text(SCRIPT)
-    proc = subprocess.Popen([sys.executable, str(script), str(killed)], start_new_session=True,
+    proc = subprocess.Popen([sys.executable, str(script), str(out)], start_new_session=True,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    samples = killed / "fakebar" / "quasistatic" / "samples"
+    samples = out / "fakebar" / "quasistatic" / "samples"
     t0 = time.time()
-    while len(list(samples.glob("*.npz"))) < 8:
+    while not ready(out, len(list(samples.glob("*.npz"))) if samples.exists() else 0):
         assert proc.poll() is None, "the run ended before it could be killed"
-        assert time.time() - t0 < 60, "no samples appeared within 60 s"
-        time.sleep(0.02)
+        assert time.time() - t0 < 90, "the kill point was not reached within 90 s"
+        time.sleep(0.01)
     os.killpg(proc.pid, signal.SIGKILL)          # the driver, its scheduler and both workers
     proc.wait()
-    time.sleep(0.3)
-    done = sorted(samples.glob("*.npz"))
-    assert 8 <= len(done) < 32
-    assert not (killed / "fakebar" / "quasistatic.h5").exists()
+    return out
+
+
+# before any sample is stored (the stage holds its lock), mid-wave (3 of the first wave's 8),
+# between waves (the first wave's 8 stored; the next solve sleeps, so none of wave 2 is), mid wave 3
+POINTS = {"before_first_sample": lambda out, n: (out / "fakebar" / ".lock").exists() and n == 0,
+          "mid_wave_1": lambda out, n: n >= 3,
+          "between_waves": lambda out, n: n >= 8,
+          "mid_wave_3": lambda out, n: n >= 18}
+
+
+@pytest.mark.parametrize("point", POINTS)
+def test_sigkill_then_resume_writes_the_uninterrupted_file(tmp_path, reference, point):
+    out = _kill_when(tmp_path, point, POINTS[point])
+    samples = out / "fakebar" / "quasistatic" / "samples"
+    done = sorted(samples.glob("*.npz")) if samples.exists() else []
+    assert len(done) < 24 and not (out / "fakebar" / "quasistatic.h5").exists()
     for p in done:                               # every visible sample is complete
         with np.load(p) as z:
             assert z["x"].shape == (45, 3) and str(z["key"]) == p.stem
+    resumed = stages.dataset(parse(SCENE), out, workers=0, physics=fakes.PHYSICS, progress=False)
+    assert resumed.complete and resumed.reused == len(done) and resumed.computed == 24 - len(done)
+    assert_same_file(resumed.path, reference)
+    assert stages.validate(parse(SCENE), out).ok
 
+
+@pytest.mark.parametrize("workers,chunk", [(1, None), (2, None), (2, 1)])
+def test_any_worker_count_and_task_size_writes_the_same_file(tmp_path, reference, workers, chunk):
+    (tmp_path / "fake.json").write_text(json.dumps(dict(FAKE, sleep=0)))
+    r = stages.dataset(parse(SCENE), tmp_path, workers=workers, chunk=chunk, physics=fakes.PHYSICS,
+                       progress=False)
+    assert r.computed == 24
+    assert_same_file(r.path, reference)
+
+
+def test_dynamics_killed_and_resumed_equals_uninterrupted(tmp_path):
     sc = parse(SCENE)
-    resumed = stages.dataset(sc, killed, workers=0, physics=fakes.PHYSICS, progress=False, chunk=4)
-    assert resumed.reused >= len(done) and resumed.computed == 32 - resumed.reused
-    ref = stages.dataset(sc, clean, workers=0, physics=fakes.PHYSICS, progress=False, chunk=4)
-    assert ref.computed == 32
-    with h5py.File(resumed.path, "r") as a, h5py.File(ref.path, "r") as b:
-        assert a["sample_id"][()].tolist() == list(range(32))          # no gaps, no duplicates
-        for k in ("theta", "x_qs", "x_qs_volume", "d_local"):
-            np.testing.assert_array_equal(a[k][()], b[k][()])          # bit-identical
-    assert stages.validate(sc, killed).ok
+    clean = stages.dynamics(sc, tmp_path / "clean", workers=0, physics=fakes.PHYSICS, progress=False,
+                            segment_frames=10)
+    part = tmp_path / "part"
+    stages.dynamics(sc, part, workers=0, physics=fakes.PHYSICS, progress=False, segment_frames=10)
+    segs = sorted((part / "fakebar" / "dynamics" / "samples").glob("*.npz"), key=lambda p: p.stat().st_mtime_ns)
+    for p in segs[2:]:                           # a run that stopped after two of six segments
+        p.unlink()
+    (part / "fakebar" / "dynamics.h5").unlink()
+    again = stages.dynamics(sc, part, workers=0, physics=fakes.PHYSICS, progress=False, segment_frames=10)
+    assert (again.computed, again.reused) == (4, 2)
+    assert_same_file(again.path, clean.path)
