@@ -72,3 +72,34 @@ def test_digest_tracks_material_only_when_asked():
 def test_bones_named_collects_every_table():
     s = scene.load("arm")
     assert {"upperarm_l", "spine_02", "clavicle_l", "spine_03"} <= s.bones_named()
+
+
+@pytest.mark.parametrize("table,key,value", [("material", "youngs", float("inf")),
+                                             ("dynamics", "seconds", float("inf")),
+                                             ("material", "poisson", float("nan")),
+                                             ("character", "length", float("-inf"))])
+def test_scene_numbers_must_be_finite(table, key, value):
+    with pytest.raises(SceneError, match=f"{table}.{key} must be a finite number"):
+        scene.parse({"name": "x", table: {key: value}})
+
+
+def test_a_toml_inf_is_refused_with_the_key(tmp_path):
+    p = tmp_path / "s.toml"
+    p.write_text('name = "s"\n[material]\nyoungs = inf\n')
+    with pytest.raises(SceneError, match="material.youngs must be a finite number"):
+        scene.load(p)
+
+
+def test_a_directory_is_not_a_scene(tmp_path):
+    with pytest.raises(SceneError, match="is a directory: pass a scene name"):
+        scene.load(tmp_path)
+
+
+def test_a_loaded_scene_knows_its_file_but_its_settings_do_not():
+    s = scene.load("bar")
+    assert s.path == str(scene.path_of("bar").resolve())
+    assert "path" not in s.to_dict()
+    import dataclasses
+    assert s.digest() == dataclasses.replace(s, path="/elsewhere/bar.toml").digest()
+    with pytest.raises(SceneError, match="unknown top-level key 'path'"):
+        scene.parse({"name": "x", "path": "/tmp/x.toml"})
