@@ -9,8 +9,8 @@ solved in waves:
 1. ``solve_order`` — inside out: the poses by increasing distance from rest in joint-angle
    space, so the first wave is cheap cold solves and each later wave a shell just beyond the
    solved ones;
-2. ``waves`` — the first ``seed`` poses, then waves half as large as everything solved before
-   them (growth 1.5: sizes 8, 8, 8, 12, 18, 27, ...: log1.5(P) synchronisation points);
+2. ``waves`` — the first ``seed`` poses one at a time (``plan``), then waves half as large as
+   everything solved before them (growth 1.5: sizes 8, 8, 12, 18, 27, ...);
 3. ``DisplacementPredictor`` — a cubic RBF (``scipy.interpolate.RBFInterpolator``) from
    the joint angles that vary to the per-node displacement in the local skinning frames of
    every solved pose, with a linear polynomial tail, quadratic once there are three poses per
@@ -24,9 +24,8 @@ kernel 4.0 / 2.1 / 1.5 / 0.73 mm; carrying the nearest solved neighbour's displa
 (``tasks.warm_start``) 6.6 / 6.2 / 5.5 / 3.5 mm, plain skinning 6.8 mm. The starts of one wave depend only on
 the samples solved before it, not on which worker finished first, so a run is reproducible.
 
-Determinism: the waves are a function of the pose set alone (``plan``: a fixed first wave of
-``SEED`` and growth ``WAVE_GROWTH``, whatever the worker count and whatever is already
-stored), and a wave's starts are predicted from exactly the samples of the waves before it,
+Determinism: the waves are a function of the pose set alone (``plan``: ``SEED`` single-pose
+waves, then growth ``WAVE_GROWTH``, whatever the worker count and whatever is already stored), and a wave's starts are predicted from exactly the samples of the waves before it,
 in the order of their keys (``wave_starts``); each sample's key names that history
 (``history_digest``), so a resumed run recomputes a missing sample from the predictor an
 uninterrupted run used, and a stored sample never stands for another history.
@@ -37,7 +36,7 @@ import hashlib
 
 import numpy as np
 
-# the first wave (cold solves from the skin) and the growth of the later ones; constants, so
+# the poses solved one at a time from rest, and the growth of the later waves; constants, so
 # that the waves do not depend on the number of workers
 SEED = 8
 # waves grow by half of what is solved: more synchronisation points than doubling, for starts
@@ -46,9 +45,12 @@ WAVE_GROWTH = 1.5
 
 
 def plan(thetas: np.ndarray) -> list[np.ndarray]:
-    """The waves of the poses ``thetas (P, b, 3)``: lists of pose indices in ``solve_order``,
-    sizes ``SEED``, then growing by ``WAVE_GROWTH`` (a function of the poses alone)."""
-    return waves(solve_order(thetas), 0, SEED, WAVE_GROWTH)
+    """The waves of the poses ``thetas (P, b, 3)``: lists of pose indices in ``solve_order``, a
+    function of the poses alone. The ``SEED`` poses nearest rest come one at a time (a
+    continuation path from rest: each starts from the ones before it, the first from the
+    skin), then waves of ``SEED`` growing by ``WAVE_GROWTH``."""
+    order = solve_order(thetas)
+    return [order[i:i + 1] for i in range(min(SEED, len(order)))] + waves(order[SEED:], SEED, SEED, WAVE_GROWTH)
 
 
 def history_digest(keys) -> str:

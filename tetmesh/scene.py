@@ -296,10 +296,13 @@ def parse(data: dict, name: str = "<memory>") -> Scene:
 
 
 def path_of(name_or_path: str | Path) -> Path:
+    """The scene file of a shipped scene's name or of a path (a directory is returned as is,
+    for ``load`` to refuse, unless a shipped scene has its name)."""
     p = Path(name_or_path)
-    if p.suffix == ".toml" or p.exists():
+    shipped = SCENE_DIR / f"{name_or_path}.toml"
+    if p.suffix == ".toml" or p.is_file() or (p.is_dir() and not shipped.exists()):
         return p
-    return SCENE_DIR / f"{name_or_path}.toml"
+    return shipped
 
 
 def load(name_or_path: str | Path) -> Scene:

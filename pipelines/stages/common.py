@@ -79,15 +79,11 @@ def client(workers, scheduler):
 
 
 def task_slots(c, workers: int, scheduler) -> int:
-    """Threads the tasks run on: the cluster's own count on a scheduler (``--workers`` is then
-    only a cap), else the local workers. Decides task sizes only, never results."""
+    """Threads the tasks run on: the cluster's own count on a scheduler (which starts no
+    workers of ours), else the local workers. Decides task sizes only, never results."""
     if not scheduler:
-        return local_workers(workers)
-    n = sum(c.nthreads().values()) or 1
-    if workers and workers > n:
-        print(f"fleshforge: --workers {workers} is more than the scheduler's {n} thread(s): using {n}",
-              file=sys.stderr)
-    return n
+        return min(max(workers, 1), machine_cores())
+    return sum(c.nthreads().values()) or 1
 
 
 def run_serial(fn, items, progress: bool, desc: str):

@@ -120,7 +120,7 @@ def test_multi_equilibrium_poses_are_recorded_and_counted(tmp_path):
         th, start = f["theta"][()], f["stats/start"][()].astype(str)
         cmp, multi, e = f["stats/compared"][()], f["stats/multi_equilibrium"][()], f["stats/energy"][()]
         other = f["stats/other_energy"][()]
-    assert np.array_equal(cmp, start == "predicted")        # every offered start also solved from the skin
+    assert np.array_equal(cmp, start != "skin")              # every offered start also solved from the skin
     assert np.array_equal(multi, cmp & (th[:, 1, 2] > 0))   # where the fake has a second equilibrium
     assert 0 < multi.sum() < cmp.sum() and np.isfinite(e).all() and np.isfinite(other[cmp]).all()
     v = stages.validate(scene(n=16, compare_every=1), tmp_path)

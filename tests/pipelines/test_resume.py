@@ -65,7 +65,8 @@ def reference(tmp_path_factory):
     with h5py.File(r.path, "r") as f:
         start = f["stats/start"][()].astype(str)
         multi = f["stats/multi_equilibrium"][()]
-    assert (start == "skin").sum() == 8 and (start == "predicted").sum() == 16
+    assert (start == "skin").sum() == 1 and (start == "neighbour").sum() == 6      # too few to fit
+    assert (start == "predicted").sum() == 17
     assert 0 < multi.sum()               # the check sees the fake's second equilibrium
     return r.path
 
@@ -89,12 +90,13 @@ def _kill_when(tmp_path, name: str, ready) -> Path:
     return out
 
 
-# before any sample is stored (the stage holds its lock), mid-wave (3 of the first wave's 8),
-# between waves (the first wave's 8 stored; the next solve sleeps, so none of wave 2 is), mid wave 3
+# waves (pipelines.warmstart.plan): 8 of one pose, then 8 and 8. Before any sample is stored
+# (the stage holds its lock), among the single-pose waves, between the 8-pose waves (the first's
+# 8 stored, the next solve sleeps, so none of the second is), in the middle of the last wave
 POINTS = {"before_first_sample": lambda out, n: (out / "fakebar" / ".lock").exists() and n == 0,
-          "mid_wave_1": lambda out, n: n >= 3,
-          "between_waves": lambda out, n: n >= 8,
-          "mid_wave_3": lambda out, n: n >= 18}
+          "single_pose_waves": lambda out, n: n >= 3,
+          "between_waves": lambda out, n: n >= 16,
+          "mid_wave": lambda out, n: n >= 19}
 
 
 @pytest.mark.parametrize("point", POINTS)

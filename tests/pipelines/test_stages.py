@@ -137,13 +137,16 @@ def test_unmeshable_scene_is_a_clear_error(tmp_path):
 
 
 def test_warm_starts_save_iterations(tmp_path):
-    """Waves (pipelines.warmstart): the first wave starts from the skin, later waves from
-    predictions over every pose solved before them, which start closer."""
+    """Waves (pipelines.warmstart): the pose nearest rest starts from the skin, the next ones
+    from the nearest solved pose until there are enough to fit, the rest from predictions over
+    every pose solved before them, which start closer than the neighbour."""
     r = run(scene(n=32), tmp_path, chunk=8)
     with h5py.File(r.path, "r") as f:
         it, warm, start = f["stats/iterations"][()], f["stats/warm"][()], f["stats/start"][()].astype(str)
-    assert (start == "skin").sum() == 8 and (start == "predicted").sum() == 24 and warm.sum() == 24
-    assert it[start == "predicted"].mean() < 0.85 * it[start == "skin"].mean()
+    assert (start == "skin").sum() == 1 and (start == "neighbour").sum() == 6    # 3 angles: 7 to fit
+    assert (start == "predicted").sum() == 25 and warm.sum() == 31
+    assert it[start == "predicted"].mean() < 0.9 * it[start == "neighbour"].mean()
+    assert it[start == "neighbour"].mean() <= it[start == "skin"].mean()
 
 
 def test_dask_run_equals_serial_run(tmp_path, client):

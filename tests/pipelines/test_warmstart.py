@@ -4,7 +4,8 @@ import pytest
 
 import pipeline_fakes as fakes
 from pipelines.tasks import local_displacement, skin_frames, start_from_displacement, warm_start
-from pipelines.warmstart import DisplacementPredictor, solve_order, waves
+from pipelines.warmstart import (SEED, DisplacementPredictor, history_digest, plan, solve_order, wave_starts,
+                                 waves)
 from tetmesh.scene import parse
 
 
@@ -113,3 +114,34 @@ def test_gradient_enhanced_predictor_is_exact_on_linear_fields_and_better_on_smo
     bad = [(J[i][:, :-1], cols) for i in range(12)]
     with pytest.raises(ValueError, match="another mesh"):
         DisplacementPredictor(th[:12], D[:12], gradients=bad)
+
+
+def test_plan_is_a_continuation_from_rest_then_growing_waves():
+    th = np.random.default_rng(2).uniform(-1, 1, size=(40, 2, 3))
+    g = plan(th)
+    assert [len(w) for w in g] == [1] * SEED + [8, 8, 12, 4]
+    assert np.array_equal(np.concatenate(g), solve_order(th))
+    assert [w.tolist() for w in plan(th)] == [w.tolist() for w in g]      # nothing else enters
+    assert plan(np.zeros((0, 2, 3))) == []
+
+
+def test_history_digest_is_a_function_of_the_set_of_keys():
+    assert history_digest(["b", "a"]) == history_digest(["a", "b", "a"]) != history_digest(["a"])
+    assert history_digest([]) != history_digest([""])
+
+
+def test_wave_starts_skin_then_neighbour_then_prediction(fake):
+    wave = _poses(3, 7)
+    starts, src = wave_starts(wave, np.zeros((0, 2, 3)), np.zeros((0, 45, 3)), [])
+    assert src == ["skin"] * 3 and starts == [None] * 3
+    hist = _poses(3, 8)
+    D = np.stack([local_displacement(fake, t, fakes.solve(fake, t)[0]) for t in hist])
+    starts, src = wave_starts(wave, hist, D, [None] * 3)       # 3 poses: too few to fit 3 angles
+    near = np.argmin(np.linalg.norm(wave.reshape(3, 1, -1) - hist.reshape(1, 3, -1), axis=2), axis=1)
+    assert src == ["neighbour"] * 3
+    for s, j in zip(starts, near):
+        np.testing.assert_array_equal(s, D[j].astype(np.float32))
+    hist = _poses(20, 9)
+    D = np.stack([local_displacement(fake, t, fakes.solve(fake, t)[0]) for t in hist])
+    starts, src = wave_starts(wave, hist, D, [None] * 20)
+    assert src == ["predicted"] * 3 and all(s.dtype == np.float32 and s.shape == (45, 3) for s in starts)
