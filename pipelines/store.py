@@ -68,6 +68,7 @@ Dynamics frames are chunked ``(1, n, 3)`` too (the spring fit reads frames).
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -236,10 +237,15 @@ def verify_h5(path: Path) -> str | None:
     return None
 
 
+@contextlib.contextmanager
 def stage_lock(d: Path, stage: str):
     """Hold ``d`` for one stage run (``tetmesh.io.locked``): a second run on the same output
-    directory stops with a message naming the first instead of destroying its work."""
-    return locked(d, f"fleshforge {stage}")
+    directory stops with a message naming the first instead of destroying its work. Temporary
+    files left by a killed run (``.<name>.*.tmp``) are removed once the lock is held."""
+    with locked(d, f"fleshforge {stage}") as lock:
+        for tmp in [*Path(d).glob(".*.tmp"), *Path(d).glob("*/*/.*.tmp")]:
+            tmp.unlink(missing_ok=True)
+        yield lock
 
 
 def claim_output(d: Path, scene) -> None:

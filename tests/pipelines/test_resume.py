@@ -21,7 +21,7 @@ from tetmesh.scene import parse
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent.parent
 SCENE = {"name": "fakebar", "poses": {"random": 24, "joints": ["lower"], "seed": 5, "compare_every": 3}}
-FAKE = {"sleep": 0.1, "bistable": 0.01}
+FAKE = {"sleep": 0.05, "bistable": 0.01}
 SCRIPT = f"""
 import sys
 sys.path[:0] = [{str(REPO)!r}, {str(HERE)!r}]
@@ -30,6 +30,12 @@ import pipeline_fakes as fakes
 from pipelines import stages
 from tetmesh.scene import parse
 if __name__ == "__main__":
+    if sys.argv[2:] == ["die_in_publish"]:       # SIGKILL while quasistatic.h5 is being written
+        import os, signal
+        from pipelines import store
+        real = store.publish
+        store.publish = lambda tmp, path: (os.kill(os.getpid(), signal.SIGKILL) if path.name ==
+                                           "quasistatic.h5" else real(tmp, path))
     stages.dataset(parse({SCENE!r}), Path(sys.argv[1]), workers=2, physics=fakes.PHYSICS,
                    progress=False, chunk=3)
 """
@@ -77,8 +83,11 @@ def _kill_when(tmp_path, name: str, ready) -> Path:
     (out / "fake.json").write_text(json.dumps(FAKE))
     script = tmp_path / "run.py"
     script.write_text(SCRIPT)
-    proc = subprocess.Popen([sys.executable, str(script), str(out)], start_new_session=True,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen([sys.executable, str(script), str(out)] + (["die_in_publish"] if ready is None else []),
+                            start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    if ready is None:                            # it kills itself
+        proc.wait()
+        return out
     samples = out / "fakebar" / "quasistatic" / "samples"
     t0 = time.time()
     while not ready(out, len(list(samples.glob("*.npz"))) if samples.exists() else 0):
@@ -96,7 +105,8 @@ def _kill_when(tmp_path, name: str, ready) -> Path:
 POINTS = {"before_first_sample": lambda out, n: (out / "fakebar" / ".lock").exists() and n == 0,
           "single_pose_waves": lambda out, n: n >= 3,
           "between_waves": lambda out, n: n >= 16,
-          "mid_wave": lambda out, n: n >= 19}
+          "mid_wave": lambda out, n: n >= 19,
+          "while_writing_the_h5": None}
 
 
 @pytest.mark.parametrize("point", POINTS)
@@ -104,7 +114,10 @@ def test_sigkill_then_resume_writes_the_uninterrupted_file(tmp_path, reference, 
     out = _kill_when(tmp_path, point, POINTS[point])
     samples = out / "fakebar" / "quasistatic" / "samples"
     done = sorted(samples.glob("*.npz")) if samples.exists() else []
-    assert len(done) < 24 and not (out / "fakebar" / "quasistatic.h5").exists()
+    assert len(done) < 24 or point == "while_writing_the_h5"
+    assert not (out / "fakebar" / "quasistatic.h5").exists()
+    if point == "while_writing_the_h5":          # the half-written file is a temporary one
+        assert list((out / "fakebar").glob(".quasistatic.h5.*.tmp"))
     for p in done:                               # every visible sample is complete
         with np.load(p) as z:
             assert z["x"].shape == (45, 3) and str(z["key"]) == p.stem
@@ -112,6 +125,7 @@ def test_sigkill_then_resume_writes_the_uninterrupted_file(tmp_path, reference, 
     assert resumed.complete and resumed.reused == len(done) and resumed.computed == 24 - len(done)
     assert_same_file(resumed.path, reference)
     assert stages.validate(parse(SCENE), out).ok
+    assert not list((out / "fakebar").glob(".*.tmp"))      # what the killed run left is cleaned up
 
 
 @pytest.mark.parametrize("workers,chunk", [(1, None), (2, None), (2, 1)])
