@@ -78,6 +78,21 @@ def client(workers: int = 2, scheduler: str | None = None, quiet: bool = True):
         cluster.close()
 
 
+@contextlib.contextmanager
+def one_thread():
+    """Run the block as a worker runs a task: numba's parallel kernels and BLAS on one thread,
+    so a serial run (``--workers 0``) sums in the same order and gives the same bits."""
+    import numba
+    from threadpoolctl import threadpool_limits
+    before = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        with threadpool_limits(1):
+            yield
+    finally:
+        numba.set_num_threads(before)
+
+
 def pin_threads() -> None:
     """Pin BLAS pools to one thread in this process (for workers not started by ``client``)."""
     for k, v in THREAD_ENV.items():

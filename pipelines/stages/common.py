@@ -87,12 +87,14 @@ def task_slots(c, workers: int, scheduler) -> int:
 
 
 def run_serial(fn, items, progress: bool, desc: str):
-    """``fn(item)`` for every item in this process; failures reported like a Dask task's."""
+    """``fn(item)`` for every item in this process, on one thread like a worker (the same
+    bits); failures reported like a Dask task's."""
     from tqdm import tqdm
     results, failures = [], []
     for i, it in enumerate(tqdm(items, desc=desc, disable=not progress, unit="task")):
         try:
-            results.append(fn(it))
+            with cluster.one_thread():
+                results.append(fn(it))
         except Exception as e:  # noqa: BLE001 - reported like a Dask task failure
             results.append(None)
             failures.append(cluster.TaskFailure(i, f"{type(e).__name__}: {e}"))

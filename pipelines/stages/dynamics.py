@@ -83,11 +83,12 @@ def _dynamics(scene, out, workers, scheduler, progress, physics, segment_frames)
                                 m.theta[s], m.root_translation[s], dyn.fps) for s, k in segs]
                  for name, (m, segs) in motions.items()}
         if workers == 0 and not scheduler:
-            for name, chain in tasks.items():
-                prev = None
-                for seg in chain:
-                    prev = simulate(seg, prev)
-                    results[seg.key] = prev
+            with cluster.one_thread():           # as a worker runs it: the same bits
+                for name, chain in tasks.items():
+                    prev = None
+                    for seg in chain:
+                        prev = simulate(seg, prev)
+                        results[seg.key] = prev
         else:
             with client(workers, scheduler) as c:
                 futs = []

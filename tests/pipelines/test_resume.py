@@ -150,3 +150,26 @@ def test_dynamics_killed_and_resumed_equals_uninterrupted(tmp_path):
     again = stages.dynamics(sc, part, workers=0, physics=fakes.PHYSICS, progress=False, segment_frames=10)
     assert (again.computed, again.reused) == (4, 2)
     assert_same_file(again.path, clean.path)
+
+
+def test_real_fem_in_this_process_and_on_two_workers_gives_the_same_bits(tmp_path):
+    """The real solver on a coarse procedural bar: a serial run (``--workers 0``, in this
+    process, one thread like a worker) and a run on two Dask workers with one-pose tasks."""
+    import shutil
+    sc = parse({"name": "coarsebar", "character": {"source": "procedural", "shape": "bar", "resolution": 12},
+                "mesh": {"max_volume": 1.5e-5, "radius_edge": 1.6}, "pins": {"radius_scale": 0.4},
+                "poses": {"random": 10, "seed": 0}})
+    a = stages.dataset(sc, tmp_path / "a", workers=0, progress=False)
+    (tmp_path / "b" / "coarsebar").mkdir(parents=True)
+    for f in (tmp_path / "a" / "coarsebar").glob("*.npz"):     # the built model, not rebuilt
+        shutil.copy(f, tmp_path / "b" / "coarsebar" / f.name)
+    env = os.environ.get("PYTHONPATH", "")
+    os.environ["PYTHONPATH"] = os.pathsep.join([str(REPO), env]) if env else str(REPO)   # workers: this tree
+    try:
+        b = stages.dataset(sc, tmp_path / "b", workers=2, chunk=1, progress=False)
+    finally:
+        os.environ["PYTHONPATH"] = env
+    assert a.computed == b.computed == 10 and a.failed == 0
+    with h5py.File(a.path, "r") as f:
+        assert (f["stats/start"][()] != b"skin").sum() >= 2      # warm starts were used
+    assert_same_file(a.path, b.path)
