@@ -137,18 +137,42 @@ def test_any_worker_count_and_task_size_writes_the_same_file(tmp_path, reference
     assert_same_file(r.path, reference)
 
 
-def test_dynamics_killed_and_resumed_equals_uninterrupted(tmp_path):
+DYN_SCRIPT = f"""
+import sys
+sys.path[:0] = [{str(REPO)!r}, {str(HERE)!r}]
+from pathlib import Path
+import pipeline_fakes as fakes
+from pipelines import stages
+from tetmesh.scene import parse
+if __name__ == "__main__":
+    stages.dynamics(parse({SCENE!r}), Path(sys.argv[1]), workers=2, physics=fakes.PHYSICS, progress=False,
+                    segment_frames=10)
+"""
+
+
+def test_dynamics_sigkilled_mid_motion_and_resumed_equals_uninterrupted(tmp_path):
     sc = parse(SCENE)
     clean = stages.dynamics(sc, tmp_path / "clean", workers=0, physics=fakes.PHYSICS, progress=False,
                             segment_frames=10)
-    part = tmp_path / "part"
-    stages.dynamics(sc, part, workers=0, physics=fakes.PHYSICS, progress=False, segment_frames=10)
-    segs = sorted((part / "fakebar" / "dynamics" / "samples").glob("*.npz"), key=lambda p: p.stat().st_mtime_ns)
-    for p in segs[2:]:                           # a run that stopped after two of six segments
-        p.unlink()
-    (part / "fakebar" / "dynamics.h5").unlink()
-    again = stages.dynamics(sc, part, workers=0, physics=fakes.PHYSICS, progress=False, segment_frames=10)
-    assert (again.computed, again.reused) == (4, 2)
+    out = tmp_path / "killed"
+    out.mkdir()
+    (out / "fake.json").write_text(json.dumps({"sleep": 0.3}))     # per segment
+    script = tmp_path / "dyn.py"
+    script.write_text(DYN_SCRIPT)
+    proc = subprocess.Popen([sys.executable, str(script), str(out)], start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    segs = out / "fakebar" / "dynamics" / "samples"
+    t0 = time.time()
+    while (len(list(segs.glob("*.npz"))) if segs.exists() else 0) < 2:
+        assert proc.poll() is None and time.time() - t0 < 90, "the run ended or stalled before the kill"
+        time.sleep(0.01)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    stored = len(list(segs.glob("*.npz")))
+    assert 2 <= stored < 6 and not (out / "fakebar" / "dynamics.h5").exists()
+    (out / "fake.json").write_text("{}")
+    again = stages.dynamics(sc, out, workers=0, physics=fakes.PHYSICS, progress=False, segment_frames=10)
+    assert again.complete and (again.computed, again.reused) == (6 - stored, stored)
     assert_same_file(again.path, clean.path)
 
 
