@@ -106,6 +106,11 @@ def scene_key(scene: Scene) -> str:
     h.update(BUILD_VERSION.encode())
     h.update(code_version().encode())
     h.update(scene.digest(*_KEY_TABLES).encode())
+    if scene.character.source == "gltf":      # the file's content and its reader, not only its name
+        import ast
+        from tetmesh.character import file_digest
+        h.update(file_digest(scene.character.path).encode())
+        h.update(ast.dump(ast.parse((Path(__file__).resolve().parent / "gltf.py").read_text())).encode())
     return h.hexdigest()[:16]
 
 

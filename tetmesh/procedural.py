@@ -194,7 +194,7 @@ def blob(length: float = 0.3, radius: float = 0.08, resolution: int = 24) -> Cha
 
 
 def from_scene(spec) -> Character:
-    """The character a ``tetmesh.scene.CharacterSpec`` names (procedural shape or anny rig)."""
+    """The character a ``tetmesh.scene.CharacterSpec`` names (procedural shape, anny rig or glTF file)."""
     if spec.source == "procedural":
         make = {"bar": bar, "blob": blob}.get(spec.shape)
         if make is None:
@@ -203,4 +203,7 @@ def from_scene(spec) -> Character:
     if spec.source == "anny":
         from tetmesh.character import load_anny
         return load_anny(spec.rig)
-    raise ValueError(f"unknown character source {spec.source!r}: choose 'procedural' or 'anny'")
+    if spec.source == "gltf":
+        from tetmesh.character import load_gltf
+        return load_gltf(spec.path)
+    raise ValueError(f"unknown character source {spec.source!r}: choose 'procedural', 'anny' or 'gltf'")

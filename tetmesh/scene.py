@@ -34,9 +34,11 @@ class CharacterSpec:
 
     ``source = "procedural"`` builds ``shape`` ("bar": a two-bone cylinder,
     "blob": a soft mass on one moving bone) from ``length``/``radius``;
-    ``source = "anny"`` reads the MakeHuman body with the named ``rig``.
+    ``source = "anny"`` reads the MakeHuman body with the named ``rig``;
+    ``source = "gltf"`` reads the skinned character of the glTF 2.0 file at ``path``.
     """
     source: str = "procedural"
+    path: str = ""
     shape: str = "bar"
     rig: str = "game_engine"
     length: float = 0.4
@@ -44,7 +46,8 @@ class CharacterSpec:
     resolution: int = 24
 
     def _validate(self):
-        yield self.source in ("procedural", "anny"), "source must be 'procedural' or 'anny'"
+        yield self.source in ("procedural", "anny", "gltf"), "source must be 'procedural', 'anny' or 'gltf'"
+        yield self.source != "gltf" or bool(self.path), "source 'gltf' needs path = '<file>.glb' (or .gltf)"
         yield self.shape in ("bar", "blob"), "shape must be 'bar' or 'blob'"
         yield self.rig in ("default", "game_engine", "cmu_mb"), "rig must be one of default, game_engine, cmu_mb"
         yield self.length > 0, "length must be > 0"
