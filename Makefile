@@ -25,7 +25,7 @@ install:  ## Debian tetgen + the Python package and its dependencies
 	# torch first, pinned: 2.13.0 is the CPU wheel on disk; anny only for its CC0 data (its torch code is never imported)
 	$(PY) -m pip install -q torch==2.13.0
 	$(PY) -m pip install -q --no-deps anny==0.6.2
-	$(PY) -m pip install -q -e '.[test,bench]'
+	$(PY) -m pip install -q -e '.[test,bench,export]'
 
 test:  ## unit tests, then the solver-convergence check
 	$(PY) -m pytest -q -p no:cacheprovider

@@ -11,7 +11,8 @@ shape for unseen poses.
 - ``models``    pixel CNN (Jin et al. 2020) and PCA + MLP behind ``model(rotmats) -> d_local``
 - ``train``     split by pose, Adam + early stopping, held-out evaluation in mm, interpenetration hook
 - ``infer``     ``QNN`` bundle: ``load``/``save``, ``d_local(θ)``, ``x_net(θ)``
-- ``export``    TorchScript export, verified against the eager model
+- ``export``    TorchScript and ONNX export, verified against the eager model
+- ``onnxrt``    the exported QNN in onnxruntime, no torch
 - ``synthetic`` a procedural bar with a known nonlinear pose -> displacement map
 - ``plots``     error vs time per pose
 """

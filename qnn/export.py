@@ -17,6 +17,7 @@ import torch
 import warnings
 
 from .infer import QNN
+from .onnxrt import ONNX_INPUT, ONNX_OUTPUT, onnx_d_local, onnx_session
 from .skin import euler_matrices
 
 
@@ -52,22 +53,7 @@ def load_torchscript(path) -> torch.jit.ScriptModule:
     return torch.jit.load(str(path), map_location="cpu")
 
 
-ONNX_INPUT, ONNX_OUTPUT = "rotations", "d_local"
 ONNX_OPSET = 17
-
-
-def onnx_session(path):
-    """An ``onnxruntime.InferenceSession`` (CPU, one thread) of an exported QNN."""
-    import onnxruntime as ort
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = 1
-    opts.inter_op_num_threads = 1
-    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-
-
-def onnx_d_local(session, rotations: np.ndarray) -> np.ndarray:
-    """(B, n, 3) float32 displacements of (B, J*9) rotation features through an ONNX session."""
-    return session.run([ONNX_OUTPUT], {ONNX_INPUT: np.ascontiguousarray(rotations, np.float32)})[0]
 
 
 class _ScatterReadback(torch.nn.Module):

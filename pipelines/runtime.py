@@ -1,0 +1,159 @@
+"""The reference runtime of an exported deformer: numpy + onnxruntime, no torch.
+
+It steps what an engine would, per frame: forward kinematics and linear blend
+skinning of the surface (``tetmesh.rig``, ``tetmesh.skinning``), the QNN in
+ONNX on the frame's joint rotations, ``x_net = x_skin + R d_net`` with R the
+polar rotation of each vertex's blended transform (``qnn.skin``), then the
+zero-restlength springs over the sequence (``springs.runtime.FrameStepper``,
+two frames of look-ahead for the cubic target). A bundle is the directory
+``pipelines.export.write_deformer`` writes (``manifest.json`` describes it).
+
+    python -m pipelines.runtime BUNDLE [--bvh CLIP.bvh] [--json]
+
+plays the bundle's reference motion (or a BVH, retargeted by the bundle's
+joint map) and prints the errors against the bundled ground truth.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+MANIFEST_FORMAT = "fleshforge.deformer/1"
+
+
+class BundleError(ValueError):
+    """A deformer bundle that cannot be used; the message names the fix."""
+
+
+@dataclass(frozen=True)
+class Playback:
+    """Positions of one motion: skinning, skinning + QNN, + springs, each (N, n, 3) float64;
+    ``seconds`` the wall time of the whole playback."""
+    skinning: np.ndarray
+    qnn: np.ndarray
+    springs: np.ndarray
+    seconds: float
+
+
+class Deformer:
+    """Skinning + ONNX QNN + springs of one exported scene.
+
+    Attributes
+    ----------
+    manifest : dict (``manifest.json``)
+    skeleton : tetmesh.rig.Skeleton of the rig (b bones)
+    V : (n, 3) rest surface; F : (k, 3) its triangles; W : (n, b) weights
+    ks, kd : (n,) spring parameters; joint_index : (J,) bones feeding the QNN
+    fps : frame rate the springs were fitted at
+    """
+
+    def __init__(self, path):
+        from tetmesh.rig import Skeleton
+        from qnn.onnxrt import onnx_session
+        self.path = Path(path)
+        mf = self.path / "manifest.json"
+        if not mf.is_file():
+            raise BundleError(f"{self.path} has no manifest.json: write the bundle with "
+                              "pipelines.export.write_deformer (or bench/export.py)")
+        self.manifest = json.loads(mf.read_text())
+        if self.manifest.get("format") != MANIFEST_FORMAT:
+            raise BundleError(f"{mf}: format {self.manifest.get('format')!r}, this runtime reads "
+                              f"{MANIFEST_FORMAT!r}; re-export the bundle with this version")
+        a = np.load(self.path / self.manifest["files"]["arrays"])
+        self.skeleton = Skeleton(names=tuple(self.manifest["bones"]), parents=a["parents"], heads=a["heads"],
+                                 tails=a["tails"], frames=a["frames"], limits=a["limits"])
+        self.V, self.F, self.W = a["rest"], a["F"], a["W"]
+        self.ks, self.kd, self.joint_index = a["ks"], a["kd"], a["joint_index"]
+        self.fps = float(self.manifest["fps"])
+        self.session = onnx_session(self.path / self.manifest["files"]["qnn"])
+
+    @property
+    def n_vertices(self) -> int:
+        return len(self.V)
+
+    def frame(self, theta, root_translation=None) -> tuple[np.ndarray, np.ndarray]:
+        """(skinned, skinned + QNN) positions, each (n, 3), of one pose theta (b, 3)."""
+        from qnn.onnxrt import onnx_d_local
+        from qnn.skin import local_frames, rotation_features
+        from tetmesh.rig import forward_kinematics
+        from tetmesh.skinning import lbs_transforms
+        th = np.asarray(theta, np.float64)[None]
+        tr = None if root_translation is None else np.asarray(root_translation, np.float64).reshape(1, 3)
+        A = lbs_transforms(self.W, forward_kinematics(self.skeleton, th, tr))[0]
+        x = np.einsum("nij,nj->ni", A[:, :, :3], self.V) + A[:, :, 3]
+        d = onnx_d_local(self.session, rotation_features(th, self.joint_index))[0].astype(np.float64)
+        return x, x + np.einsum("nij,nj->ni", local_frames(A), d)
+
+    def play(self, theta, root_translation=None, x0=None, v0=None) -> Playback:
+        """Every frame of a motion theta (N, b, 3), root_translation (N, 3) or None.
+
+        The springs start at ``x0`` (default the first QNN frame) with velocity
+        ``v0`` (default 0), the state the report's evaluation starts from.
+        """
+        from springs.runtime import FrameStepper, run
+        t0 = time.perf_counter()
+        theta = np.asarray(theta, np.float64)
+        if theta.ndim != 3 or theta.shape[1:] != (self.skeleton.n_bones, 3):
+            raise BundleError(f"theta must be (N, {self.skeleton.n_bones}, 3) Euler XYZ radians of the "
+                              f"bundle's bones, got {theta.shape}")
+        N, n = len(theta), self.n_vertices
+        skin, net = np.empty((N, n, 3)), np.empty((N, n, 3))
+        for i in range(N):
+            skin[i], net[i] = self.frame(theta[i], None if root_translation is None else root_translation[i])
+        x0 = net[0] if x0 is None else x0
+        spr = run(FrameStepper(self.ks, self.kd, 1.0 / self.fps), net, x0,
+                  np.zeros((n, 3)) if v0 is None else v0).x
+        return Playback(skin, net, spr, time.perf_counter() - t0)
+
+    def bvh_motion(self, path, seconds: float | None = None):
+        """A BVH clip retargeted onto the bundle's rig with its joint map (``pipelines.poses.Motion``)."""
+        from pipelines.bvh import read_bvh
+        from pipelines.retarget import retarget_bvh
+        jm = self.manifest.get("joint_map")
+        if not jm:
+            raise BundleError(f"{self.path}: the bundle has no joint_map (BVH joint -> bone); add one to "
+                              "manifest.json to play BVH clips")
+        return retarget_bvh(read_bvh(path), self.skeleton, mapping=jm["map"], ignore=tuple(jm.get("ignore", ())),
+                            fps=self.fps, seconds=seconds)
+
+    def reference(self) -> dict:
+        """The bundled test motion: theta (N, b, 3), root_translation (N, 3), x_D (N, n, 3) ground truth."""
+        r = np.load(self.path / self.manifest["files"]["reference"])
+        return {k: r[k] for k in r.files}
+
+
+def errors_mm(play: Playback, x_D: np.ndarray) -> dict:
+    """Mean vertex error (mm) over frames and vertices of each playback against x_D (N, n, 3)."""
+    return {k: float(1000.0 * np.linalg.norm(getattr(play, k) - x_D, axis=-1).mean())
+            for k in ("skinning", "qnn", "springs")}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m pipelines.runtime", description=__doc__.split("\n\n")[0])
+    ap.add_argument("bundle", type=Path)
+    ap.add_argument("--bvh", type=Path, help="play this clip instead of the bundled reference motion")
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args(argv)
+    d = Deformer(a.bundle)
+    if a.bvh:
+        m = d.bvh_motion(a.bvh)
+        p = d.play(m.theta, m.root_translation)
+        out = {"frames": len(m.theta), "ms_per_frame": 1000.0 * p.seconds / len(m.theta)}
+    else:
+        ref = d.reference()
+        p = d.play(ref["theta"], ref["root_translation"], ref["x_D"][0])
+        out = {"frames": len(ref["theta"]), "ms_per_frame": 1000.0 * p.seconds / len(ref["theta"]),
+               **{f"{k}_err_mm": v for k, v in errors_mm(p, ref["x_D"]).items()},
+               "expected": d.manifest.get("expected", {})}
+    print(json.dumps(out) if a.json else "\n".join(f"{k:>20}: {v}" for k, v in out.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
