@@ -4,8 +4,8 @@ It steps what an engine would, per frame: forward kinematics and linear blend
 skinning of the surface (``tetmesh.rig``, ``tetmesh.skinning``), the QNN in
 ONNX on the frame's joint rotations, ``x_net = x_skin + R d_net`` with R the
 polar rotation of each vertex's blended transform (``qnn.skin``), then the
-zero-restlength springs over the sequence (``springs.runtime.FrameStepper``,
-two frames of look-ahead for the cubic target). A bundle is the directory
+zero-restlength springs over the sequence (the closed form, two frames of
+look-ahead for the cubic target). A bundle is the directory
 ``pipelines.export.write_deformer`` writes (``manifest.json`` describes it).
 
     python -m pipelines.runtime BUNDLE [--bvh CLIP.bvh] [--json]
@@ -90,12 +90,18 @@ class Deformer:
         d = onnx_d_local(self.session, rotation_features(th, self.joint_index))[0].astype(np.float64)
         return x, x + np.einsum("nij,nj->ni", local_frames(A), d)
 
-    def play(self, theta, root_translation=None, x0=None, v0=None) -> Playback:
+    def play(self, theta, root_translation=None, x0=None, v0=None, stepper: bool = False) -> Playback:
         """Every frame of a motion theta (N, b, 3), root_translation (N, 3) or None.
 
         The springs start at ``x0`` (default the first QNN frame) with velocity
-        ``v0`` (default 0), the state the report's evaluation starts from.
+        ``v0`` (default 0), the state the report's evaluation starts from. They
+        advance by the closed form of ``springs.closed_form.simulate`` (the
+        report's evaluation), or with ``stepper`` by the precomputed per-frame
+        coefficients of ``springs.runtime.FrameStepper`` (the timed fast path;
+        the two part where ks ≪ kd², whose closed form is ill-conditioned).
         """
+        from springs.closed_form import simulate
+        from springs.cubic import cubic_target
         from springs.runtime import FrameStepper, run
         t0 = time.perf_counter()
         theta = np.asarray(theta, np.float64)
@@ -107,8 +113,11 @@ class Deformer:
         for i in range(N):
             skin[i], net[i] = self.frame(theta[i], None if root_translation is None else root_translation[i])
         x0 = net[0] if x0 is None else x0
-        spr = run(FrameStepper(self.ks, self.kd, 1.0 / self.fps), net, x0,
-                  np.zeros((n, 3)) if v0 is None else v0).x
+        v0 = np.zeros((n, 3)) if v0 is None else v0
+        if stepper:
+            spr = run(FrameStepper(self.ks, self.kd, 1.0 / self.fps), net, x0, v0).x
+        else:
+            spr = simulate(self.ks, self.kd, cubic_target(net, 1.0 / self.fps), x0, v0).x
         return Playback(skin, net, spr, time.perf_counter() - t0)
 
     def bvh_motion(self, path, seconds: float | None = None):

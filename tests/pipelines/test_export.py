@@ -36,6 +36,8 @@ def test_runtime_reproduces_the_in_process_evaluation(exported):
     assert np.abs(play.qnn - e.x["qnn"]).max() <= 1e-5                # ONNX vs torch
     assert np.abs(e.x["springs"] - e.x["qnn"]).max() > 1e-5          # the springs lag behind
     assert np.abs(play.springs - e.x["springs"]).max() <= 2e-5
+    fast = d.play(ref["theta"], ref["root_translation"], ref["x_D"][0], stepper=True)
+    assert np.abs(fast.springs - play.springs).max() <= 2e-5          # the per-frame fast path
     got = errors_mm(play, ref["x_D"])
     for k, v in d.manifest["expected"].items():
         assert got[k.removesuffix("_err_mm")] == pytest.approx(v, abs=1e-3)
