@@ -78,31 +78,39 @@ def _joint_map(skel):
     return None
 
 
-def write_deformer(ev: Evaluation, dest: Path) -> Path:
-    """Write the deformer bundle of an ``evaluation`` to the directory ``dest``; returns its manifest path."""
-    import scipy.sparse as sp
+def write_bundle(dest: Path, qnn, rest, F, W, skeleton, ks, kd, fps: float, reference: dict | None = None,
+                 expected: dict | None = None, reference_motion: str = "") -> Path:
+    """Write a deformer bundle to the directory ``dest``; returns its manifest path.
+
+    qnn : ``qnn.infer.QNN`` over the n surface vertices; rest (n, 3), F (k, 3),
+    W (n, b) dense weights over ``skeleton``'s bones; ks, kd (n,) springs;
+    fps the frame rate they were fitted at; reference : optional
+    {theta (N, b, 3), root_translation (N, 3), x_D (N, n, 3), ...} and the
+    ``expected`` errors (mm) the runtime should reproduce on it.
+    """
     from qnn.export import export_onnx
     from tetmesh.io import atomic_savez
     dest = Path(dest)
     dest.mkdir(parents=True, exist_ok=True)
-    model, sk = ev.model, ev.model.skeleton
-    n = model.mesh.n_surface
-    W = model.W[:n]
-    W = np.asarray(W.todense() if sp.issparse(W) else W, np.float64)
-    if tuple(ev.qnn.bones) != tuple(sk.names):
-        raise ValueError(f"the QNN was trained on bones {ev.qnn.bones[:4]}..., the scene's rig has "
-                         f"{sk.names[:4]}...: retrain the QNN (python -m pipelines demo)")
-    export_onnx(ev.qnn, dest / "qnn.onnx")
-    atomic_savez(dest / "deformer.npz", rest=model.mesh.X[:n], F=np.asarray(model.mesh.F), W=W,
-                 ks=ev.params.ks, kd=ev.params.kd, joint_index=np.asarray(ev.qnn.joint_index),
+    sk = skeleton
+    if tuple(qnn.bones) != tuple(sk.names):
+        raise ValueError(f"the QNN was trained on bones {qnn.bones[:4]}..., the rig has {sk.names[:4]}...: "
+                         "retrain the QNN (python -m pipelines demo)")
+    n = len(rest)
+    if qnn.n_vertices != n or np.shape(W) != (n, sk.n_bones) or np.shape(ks) != (n,) or np.shape(kd) != (n,):
+        raise ValueError(f"bundle shapes disagree: QNN n={qnn.n_vertices}, rest {np.shape(rest)}, W {np.shape(W)}, "
+                         f"ks {np.shape(ks)}, kd {np.shape(kd)} for {sk.n_bones} bones")
+    export_onnx(qnn, dest / "qnn.onnx")
+    atomic_savez(dest / "deformer.npz", rest=np.asarray(rest, np.float64), F=np.asarray(F), W=np.asarray(W, np.float64),
+                 ks=np.asarray(ks, np.float64), kd=np.asarray(kd, np.float64), joint_index=np.asarray(qnn.joint_index),
                  parents=sk.parents, heads=sk.heads, tails=sk.tails, frames=sk.frames, limits=sk.limits)
-    m = ev.motion
-    atomic_savez(dest / "reference.npz", theta=m.theta, root_translation=ev.root_translation,
-                 x_D=m.x_D, x_skin=m.x_skin, t=m.t)
-    files = {"qnn": "qnn.onnx", "arrays": "deformer.npz", "reference": "reference.npz"}
+    files = {"qnn": "qnn.onnx", "arrays": "deformer.npz"}
+    if reference is not None:
+        atomic_savez(dest / "reference.npz", **reference)
+        files["reference"] = "reference.npz"
     manifest = {
-        "format": MANIFEST_FORMAT, "scene": ev.scene.name, "rig": ev.qnn.rig, "fps": float(m.fps),
-        "n_vertices": int(n), "bones": list(sk.names), "qnn_joints": list(ev.qnn.joints), "qnn_kind": ev.qnn.kind,
+        "format": MANIFEST_FORMAT, "scene": qnn.scene, "rig": qnn.rig, "fps": float(fps),
+        "n_vertices": int(n), "bones": list(sk.names), "qnn_joints": list(qnn.joints), "qnn_kind": qnn.kind,
         "units": "metres, seconds, radians",
         "conventions": {
             "theta": "(b, 3) Euler XYZ radians per bone in its rest frame, R = Rz Ry Rx (tetmesh.rig)",
@@ -110,17 +118,31 @@ def write_deformer(ev: Evaluation, dest: Path) -> Path:
             "qnn": "rotations (B, 9J) float32 = row-major euler_xyz(theta[:, joint_index]) -> d_local (B, n, 3) m",
             "x_net": "x_skin + polar_rotation(A_3x3) d_local, A the blended transform of each vertex",
             "springs": "per-vertex zero-restlength spring x'' = ks (target - x) - kd x' towards the C1 cubic "
-                       "through x_net samples (2 frames look-ahead), closed form per frame (springs.runtime)"},
+                       "through x_net samples (2 frames look-ahead), closed form per frame (springs.closed_form)"},
         "arrays": {"rest": "(n, 3)", "F": "(k, 3) outward", "W": "(n, b)", "ks": "(n,) 1/s^2",
                    "kd": "(n,) 1/s", "joint_index": "(J,)", "parents": "(b,)", "heads": "(b, 3)",
                    "tails": "(b, 3)", "frames": "(b, 3, 3) columns x, y, z", "limits": "(b, 3, 2) radians"},
-        "reference_motion": m.name, "joint_map": _joint_map(sk),
-        "expected": {f"{k}_err_mm": float(v.mean()) for k, v in ev.errors.per_frame_mm.items()},
+        "reference_motion": reference_motion, "joint_map": _joint_map(sk), "expected": dict(expected or {}),
         "files": files, "sha256": {k: _sha(dest / f) for k, f in files.items()},
     }
     path = dest / "manifest.json"
     path.write_text(json.dumps(manifest, indent=1))
     return path
+
+
+def write_deformer(ev: Evaluation, dest: Path) -> Path:
+    """The bundle of an ``evaluation``: its region surface, the test motion as reference and
+    the report's errors on it as ``expected``; returns the manifest path."""
+    import scipy.sparse as sp
+    model = ev.model
+    n = model.mesh.n_surface
+    W = model.W[:n]
+    W = np.asarray(W.todense() if sp.issparse(W) else W, np.float64)
+    m = ev.motion
+    ref = {"theta": m.theta, "root_translation": ev.root_translation, "x_D": m.x_D, "x_skin": m.x_skin, "t": m.t}
+    expected = {f"{k}_err_mm": float(v.mean()) for k, v in ev.errors.per_frame_mm.items()}
+    return write_bundle(dest, ev.qnn, model.mesh.X[:n], model.mesh.F, W, model.skeleton, ev.params.ks,
+                        ev.params.kd, m.fps, ref, expected, m.name)
 
 
 def write_results_usd(path, F, fps: float, positions: dict, errors_mm: dict | None = None,

@@ -3,7 +3,7 @@
 It steps what an engine would, per frame: forward kinematics and linear blend
 skinning of the surface (``tetmesh.rig``, ``tetmesh.skinning``), the QNN in
 ONNX on the frame's joint rotations, ``x_net = x_skin + R d_net`` with R the
-polar rotation of each vertex's blended transform (``qnn.skin``), then the
+polar rotation of each vertex's blended transform (``polar_rotations``), then the
 zero-restlength springs over the sequence (the closed form, two frames of
 look-ahead for the cubic target). A bundle is the directory
 ``pipelines.export.write_deformer`` writes (``manifest.json`` describes it).
@@ -68,7 +68,8 @@ class Deformer:
         a = np.load(self.path / self.manifest["files"]["arrays"])
         self.skeleton = Skeleton(names=tuple(self.manifest["bones"]), parents=a["parents"], heads=a["heads"],
                                  tails=a["tails"], frames=a["frames"], limits=a["limits"])
-        self.V, self.F, self.W = a["rest"], a["F"], a["W"]
+        import scipy.sparse as sp
+        self.V, self.F, self.W = a["rest"], a["F"], sp.csr_matrix(a["W"])    # a few bones per vertex
         self.ks, self.kd, self.joint_index = a["ks"], a["kd"], a["joint_index"]
         self.fps = float(self.manifest["fps"])
         self.session = onnx_session(self.path / self.manifest["files"]["qnn"])
@@ -80,7 +81,7 @@ class Deformer:
     def frame(self, theta, root_translation=None) -> tuple[np.ndarray, np.ndarray]:
         """(skinned, skinned + QNN) positions, each (n, 3), of one pose theta (b, 3)."""
         from qnn.onnxrt import onnx_d_local
-        from qnn.skin import local_frames, rotation_features
+        from qnn.skin import rotation_features
         from tetmesh.rig import forward_kinematics
         from tetmesh.skinning import lbs_transforms
         th = np.asarray(theta, np.float64)[None]
@@ -88,7 +89,7 @@ class Deformer:
         A = lbs_transforms(self.W, forward_kinematics(self.skeleton, th, tr))[0]
         x = np.einsum("nij,nj->ni", A[:, :, :3], self.V) + A[:, :, 3]
         d = onnx_d_local(self.session, rotation_features(th, self.joint_index))[0].astype(np.float64)
-        return x, x + np.einsum("nij,nj->ni", local_frames(A), d)
+        return x, x + np.einsum("nij,nj->ni", polar_rotations(A[:, :, :3]), d)
 
     def play(self, theta, root_translation=None, x0=None, v0=None, stepper: bool = False) -> Playback:
         """Every frame of a motion theta (N, b, 3), root_translation (N, 3) or None.
@@ -133,8 +134,37 @@ class Deformer:
 
     def reference(self) -> dict:
         """The bundled test motion: theta (N, b, 3), root_translation (N, 3), x_D (N, n, 3) ground truth."""
+        if "reference" not in self.manifest["files"]:
+            raise BundleError(f"{self.path} carries no reference motion; play a BVH (--bvh) instead")
         r = np.load(self.path / self.manifest["files"]["reference"])
         return {k: r[k] for k in r.files}
+
+
+def polar_rotations(M, tol: float = 1e-13, max_iters: int = 30) -> np.ndarray:
+    """(..., 3, 3) rotation factor of the polar decomposition of (..., 3, 3) ``M`` by
+    Newton's iteration R <- (R + R^-T) / 2 (Higham), vectorised; blended skinning
+    transforms are near rotations, so a few iterations replace a batched SVD.
+    R^-T is the cofactor matrix over det.
+    """
+    M = np.asarray(M, np.float64)
+    r = [[np.array(M[..., i, j]) for j in range(3)] for i in range(3)]     # components: cheap elementwise ops
+    for _ in range(max_iters):
+        c = [[r[(i + 1) % 3][(j + 1) % 3] * r[(i + 2) % 3][(j + 2) % 3]
+              - r[(i + 1) % 3][(j + 2) % 3] * r[(i + 2) % 3][(j + 1) % 3] for j in range(3)] for i in range(3)]
+        det = r[0][0] * c[0][0] + r[0][1] * c[0][1] + r[0][2] * c[0][2]
+        if np.any(det <= 0):
+            raise BundleError("a blended skinning transform has det <= 0 (no rotation factor); "
+                              "check the bundle's weights")
+        inv = 0.5 / det
+        change = 0.0
+        for i in range(3):
+            for j in range(3):
+                new = 0.5 * r[i][j] + inv * c[i][j]
+                change = max(change, float(np.abs(new - r[i][j]).max(initial=0.0)))
+                r[i][j] = new
+        if change < tol:
+            break
+    return np.stack([np.stack(row, axis=-1) for row in r], axis=-2)
 
 
 def errors_mm(play: Playback, x_D: np.ndarray) -> dict:

@@ -92,3 +92,17 @@ def test_export_needs_the_trained_pieces(tmp_path):
     from learn_fixtures import tiny_scene
     with pytest.raises(FileNotFoundError, match="run `python -m pipelines demo"):
         export.evaluation(tiny_scene(), tmp_path, model=object())
+
+
+def test_runtime_polar_rotations_match_the_svd_frames_and_refuse_reflections():
+    from qnn.skin import local_frames
+    from pipelines.runtime import polar_rotations
+    from tetmesh.rig import euler_xyz
+    rng = np.random.default_rng(0)
+    R = euler_xyz(rng.uniform(-3, 3, (200, 3)))
+    M = R @ (np.eye(3) + 0.2 * rng.uniform(-1, 1, (200, 3, 3)))        # rotations times a stretch
+    got = polar_rotations(M)
+    assert np.abs(got - R).max() > 1e-3                                    # not the input rotations
+    assert np.abs(got - local_frames(M)).max() < 1e-12
+    with pytest.raises(BundleError, match="det <= 0"):
+        polar_rotations(-np.eye(3)[None])
