@@ -235,3 +235,22 @@ def export_scene(scene, out: Path, dest: Path | None = None, model=None) -> dict
                                      spacing=1.2 * size),
             "player": write_player(dest / f"{ev.scene.name}_player.html", F, ev.motion.fps, pos, err,
                                    title=f"{ev.scene.name}: test motion '{ev.motion.name}'")}
+
+
+def main(argv=None) -> int:
+    """``python -m pipelines.export --scene S --out OUT [--dest DIR]``: ``export_scene`` of a demo'd scene."""
+    import argparse
+    ap = argparse.ArgumentParser(prog="python -m pipelines.export",
+                                 description="deformer bundle, USD results and the player of a scene run by `demo`")
+    ap.add_argument("--scene", default="blob")
+    ap.add_argument("--out", type=Path, default=Path("out"))
+    ap.add_argument("--dest", type=Path, default=None, help="default OUT/<scene>/export")
+    a = ap.parse_args(argv)
+    for k, p in export_scene(a.scene, a.out, a.dest).items():
+        print(f"[export] {k}: {p}")
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+    sys.exit(main())

@@ -174,3 +174,19 @@ def test_motion_onto_an_imported_body_matches_the_original_and_a_foreign_rig_nam
     assert np.abs(a).max() > 0.1 and np.abs(a - b).max() < 1e-6
     with pytest.raises(RetargetError, match="rig lacks: .*fix the mapping"):
         retarget_bvh(clip, read_gltf(write_gltf(bar(), tmp_path / "bar.glb")).skeleton, seconds=0.3)
+
+
+def test_a_gltf_scene_builds_a_tet_model_that_skins_like_its_character(tmp_path):
+    from tetmesh.build import scene_model
+    base = load("bar")
+    ch = bar(length=base.character.length, radius=base.character.radius, resolution=base.character.resolution)
+    scene = dataclasses.replace(base, name="bar_gltf", character=dataclasses.replace(
+        base.character, source="gltf", path=str(write_gltf(ch, tmp_path / "bar.glb"))))
+    m = scene_model(scene, tmp_path / "out", verbose=False)
+    n = m.mesh.n_surface
+    assert m.mesh.n_tets > 100 and n == ch.n_vertices          # the whole bar is the region: no caps
+    assert np.abs(m.mesh.X[:n] - ch.V).max() < 1e-6
+    theta = random_poses(m.skeleton, 2, seed=5)
+    x = np.einsum("pnij,nj->pni", m.skin_transforms(theta)[:, :n, :, :3], m.mesh.X[:n]) \
+        + m.skin_transforms(theta)[:, :n, :, 3]
+    assert np.abs(x - skin_of(ch, theta)).max() < 1e-5
