@@ -52,3 +52,16 @@ def test_player_refuses_bad_arrays(bad, match):
     kw = dict(F=F, fps=30.0, positions=pos, errors_mm=None) | bad
     with pytest.raises(ValueError, match=match):
         player_data(**kw)
+
+
+@pytest.mark.skipif(not __import__("shutil").which("chromium"), reason="headless chromium not installed "
+                    "(apt-get install -y chromium)")
+def test_player_runs_in_headless_chromium(tmp_path):
+    import subprocess
+    F, pos = _motion()
+    page = write_player(tmp_path / "p.html", F, 30.0, pos, {"qnn": np.ones((5, 4))})
+    r = subprocess.run(["chromium", "--headless=new", "--no-sandbox", "--use-angle=swiftshader",
+                        "--enable-unsafe-swiftshader", "--virtual-time-budget=2000", "--dump-dom",
+                        page.as_uri() + "#frame=3"], capture_output=True, text=True, timeout=120)
+    assert 'data-ready="1"' in r.stdout, r.stderr[-2000:]               # the script ran to the end
+    assert "frame 4/5" in r.stdout                                        # and drew the frame asked for
