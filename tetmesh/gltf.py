@@ -400,7 +400,7 @@ def read_gltf(path) -> Character:
         raise GltfError(f"{path}: skinning weights of vertex {i} sum to {s[i]:.4g}, not 1 "
                         f"({int(np.sum(dev > WEIGHT_TOL))} such vertices); normalise them "
                         "(Blender: Weight Paint → Weights → Normalize All, Lock Active off) and re-export")
-    Wg = Wg / s[:, None]
+    Wg = Wg / np.where(s > 0, s, 1.0)[:, None]          # (unused vertices may be unweighted)
 
     ibm = (accessor_array(gl, buffers, skin.inverseBindMatrices).astype(np.float64).reshape(-1, 4, 4)
            .transpose(0, 2, 1) if skin.inverseBindMatrices is not None else np.tile(np.eye(4), (len(joints), 1, 1)))
