@@ -36,13 +36,15 @@ class QNNSettings:
 
     pca, cnn : model config dicts (``qnn.config.PCAMLPConfig`` / ``CNNConfig``);
         ``components = 0`` means ``min(32, train poses // 3)``.
-    train : ``qnn.config.TrainConfig`` dict shared by both kinds.
+    train : ``qnn.config.TrainConfig`` dict shared by both kinds; stopped by epochs and
+        patience only (no wall-clock budget: the same data trains the same network on any
+        machine load; torch uses every core of the process).
     kinds : the decoders to train ('pca', 'cnn').
     """
     pca: dict = field(default_factory=lambda: {"components": 0, "hidden": [256, 256]})
     cnn: dict = field(default_factory=lambda: {"base_resolution": 8, "base_channels": 32, "hidden": 128})
-    train: dict = field(default_factory=lambda: {"max_epochs": 400, "patience": 40, "max_seconds": 120.0,
-                                                 "threads": 2, "progress": False, "seed": 0})
+    train: dict = field(default_factory=lambda: {"max_epochs": 400, "patience": 40, "max_seconds": 0.0,
+                                                 "progress": False, "seed": 0})
     kinds: tuple = ("pca", "cnn")
 
 

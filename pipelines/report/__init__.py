@@ -149,7 +149,13 @@ def report(scene, out: Path = Path("out"), model=None, with_status: bool = False
         "picture_frames": frames, "seconds": time.perf_counter() - t0,
     }
     json_path.write_text(json.dumps(result, indent=1, default=_json_default))
-    html_path.write_text(html(result, None if len(rows) > 1 else note))
+    from pipelines.player import player_html
+    player = player_html(F, float(test.fps), {"ground truth": ev.x_D, "skinning": ev.x["skinning"],
+                                              "skinning + QNN": ev.x["qnn"], "+ springs": ev.x["springs"]},
+                         {"skinning": ev.per_vertex_mm["skinning"], "skinning + QNN": ev.per_vertex_mm["qnn"],
+                          "+ springs": ev.per_vertex_mm["springs"]},
+                         title=f"{scene.name}: '{ev.motion}' (unseen)", up=up, front=front)
+    html_path.write_text(html(result, None if len(rows) > 1 else note, player))
     print(f"[report] {scene.name}: lbs {err['skinning']:.3f} mm, qnn {err['qnn']:.3f} mm, springs "
           f"{err['springs']:.3f} mm (gain {gain:.2f}); {cost['qnn_springs_ms']:.3g} ms/frame vs "
           f"{sim_s:.3g} s/frame simulated -> {html_path}")

@@ -22,8 +22,8 @@ def arm(tmp_path_factory):
     """The arm scene at a coarse resolution (a few thousand tets)."""
     data = tomllib.loads((SCENE_DIR / "arm.toml").read_text())
     data["mesh"]["max_volume"] = 3e-5
-    scene = parse(data, "arm_coarse")
-    return scene, load_model(scene, tmp_path_factory.mktemp("arm"))
+    scene, out = parse(data, "arm_coarse"), tmp_path_factory.mktemp("arm")
+    return scene, load_model(scene, out), out
 
 
 def clip(skel, name, seconds=2.0, **kw):
@@ -32,7 +32,7 @@ def clip(skel, name, seconds=2.0, **kw):
 
 
 def test_tpose_played_as_frame_0_is_refused_by_frame_number(arm):
-    scene, model = arm
+    scene, model, _ = arm
     with pytest.raises(MotionCheckError, match=r"up to 0\.\d+ m in one frame \(frame 1;.*max_frame_step"):
         checked_motion(model, scene, clip(model.skeleton, BOXING, seconds=0.5, start=0))
     m, corr = checked_motion(model, scene, clip(model.skeleton, BOXING))
@@ -40,7 +40,7 @@ def test_tpose_played_as_frame_0_is_refused_by_frame_number(arm):
 
 
 def test_jumping_jacks_are_separated_to_the_limit_by_a_small_ramped_rotation(arm):
-    scene, model = arm
+    scene, model, _ = arm
     limit = scene.poses.max_skin_penetration
     m = clip(model.skeleton, JACKS)
     before = skin_penetration(model, m.theta)
@@ -62,14 +62,14 @@ def test_jumping_jacks_are_separated_to_the_limit_by_a_small_ramped_rotation(arm
 
 
 def test_a_frame_no_rotation_separates_is_refused_by_number(arm, monkeypatch):
-    scene, model = arm
+    scene, model, _ = arm
     monkeypatch.setattr(motion_check, "MAX_ANGLE", 1e-3)
     with pytest.raises(MotionCheckError, match=r"at frames \[\d+.*upperarm_l.*max_skin_penetration"):
         checked_motion(model, scene, clip(model.skeleton, JACKS))
 
 
 def test_a_motion_shorter_than_two_frames_is_named(arm, tmp_path):
-    scene, model = arm
+    scene, model, _ = arm
     one = clip(model.skeleton, BOXING, seconds=1 / 30)
     assert len(one.theta) == 1
     with pytest.raises(MotionCheckError, match="at least two"):
@@ -87,27 +87,46 @@ def test_a_motion_shorter_than_two_frames_is_named(arm, tmp_path):
 
 @pytest.mark.parametrize("name", [JACKS, BOXING])
 def test_first_frames_of_both_clips_converge(arm, name):
-    scene, model = arm
+    scene, model, _ = arm
     m, _ = checked_motion(model, scene, clip(model.skeleton, name, seconds=0.5))
     X, st, _ = simulate_segment(model, m.theta[:4], m.fps, None, m.root_translation[:4])
     assert all(st["converged"]) and np.isfinite(X).all()
     assert max(st["iterations"][1:]) > 0          # the frames really moved the flesh
 
 
-def test_a_segment_is_the_same_on_one_and_two_threads(arm):
-    """Nothing that decides ground truth depends on threads or timing: the same frames give
-    the same iterations and positions to 1e-12 of the motion (threads reorder sums)."""
-    import numba
-    from threadpoolctl import threadpool_limits
-    scene, model = arm
-    m, _ = checked_motion(model, scene, clip(model.skeleton, JACKS, seconds=0.5))
+SEGMENT = """
+import sys, tomllib, numpy as np
+from pipelines import poses
+from pipelines.motion_check import checked_motion
+from pipelines.samples import load_model, simulate_segment
+from tetmesh.scene import SCENE_DIR, parse
+data = tomllib.loads((SCENE_DIR / "arm.toml").read_text())
+data["mesh"]["max_volume"] = 3e-5
+scene = parse(data, "arm_coarse")
+model = load_model(scene, sys.argv[1])
+m, _ = checked_motion(model, scene, poses.motion("cmu_13_30_jumping_jacks", model.skeleton, fps=30, seconds=0.2))
+X, st, _ = simulate_segment(model, m.theta[:2], m.fps, None, m.root_translation[:2])
+np.savez(sys.argv[2], X=X, iterations=np.array(st["iterations"]), converged=np.array(st["converged"]))
+"""
+
+
+def test_a_segment_is_the_same_on_one_and_two_threads(arm, tmp_path):
+    """Nothing that decides ground truth depends on threads or timing: the same frames solved
+    in processes with 1 and 2 threads (numba, MKL, BLAS) give the same Newton iterations and
+    positions to 1e-12 of the motion (threads reorder sums)."""
+    import os
+    import subprocess
+    import sys
+    scene, model, out_dir = arm
     runs = []
     for threads in (1, 2):
-        numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
-        with threadpool_limits(threads):
-            runs.append(simulate_segment(model, m.theta[:4], m.fps, None, m.root_translation[:4]))
-    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
-    (X1, s1, _), (X2, s2, _) = runs
-    assert s1["iterations"] == s2["iterations"] and all(s1["converged"])
-    travel = np.abs(X1[-1] - X1[0]).max()
-    assert travel > 1e-3 and np.abs(X1 - X2).max() <= 1e-12 * max(travel, 1.0) + 1e-12
+        env = dict(os.environ, NUMBA_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads),
+                   OMP_NUM_THREADS=str(threads), OPENBLAS_NUM_THREADS=str(threads))
+        out = tmp_path / f"t{threads}.npz"
+        subprocess.run([sys.executable, "-c", SEGMENT, str(out_dir), str(out)], env=env, check=True,
+                       cwd=os.getcwd())
+        runs.append(np.load(out))
+    one, two = runs
+    assert np.array_equal(one["iterations"], two["iterations"]) and one["converged"].all()
+    travel = np.abs(one["X"][-1] - one["X"][0]).max()
+    assert travel > 1e-3 and np.abs(one["X"] - two["X"]).max() <= 1e-12 * max(travel, 1.0) + 1e-12
