@@ -91,6 +91,11 @@ def report(scene, out: Path = Path("out"), model=None, with_status: bool = False
     rows, note = stability_rows(out)
     rows = rows + [skinning_row(model, qnn, d / "quasistatic.h5", np.asarray(test_idx, np.int64))]
     sc = scope(model, out, sim_s)
+    import h5py
+    from pipelines.stages.validate import multi_equilibrium
+    with h5py.File(d / "quasistatic.h5", "r") as f:
+        multi, compared = multi_equilibrium(f)
+        dataset = {"poses": int(f["x_qs"].shape[0]), "multi_equilibrium": multi, "compared": compared}
 
     # pictures
     from springs.plots import error_curves_png, param_heatmap_png
@@ -145,7 +150,7 @@ def report(scene, out: Path = Path("out"), model=None, with_status: bool = False
         "springs_params": {f"{name}_p{q}": float(np.percentile(v, q)) for name, v in
                            (("ks", params.ks), ("kd", params.kd), ("disc", params.discriminant))
                            for q in (5, 50, 95)} | {"underdamped_fraction": float(np.mean(params.discriminant < 0))},
-        "stability": rows, "scope": sc, "stage_charts": charts, "files": files,
+        "dataset": dataset, "stability": rows, "scope": sc, "stage_charts": charts, "files": files,
         "picture_frames": frames, "seconds": time.perf_counter() - t0,
     }
     json_path.write_text(json.dumps(result, indent=1, default=_json_default))

@@ -85,8 +85,9 @@ def _check_dyn(f, problems: list, name: str) -> None:
             problems.append(f"{name}: {m} has unconverged frames")
 
 
-def _multi_equilibrium(f) -> tuple[int, int]:
-    """(poses with another equilibrium from the other start, poses where it was tried)."""
+def multi_equilibrium(f) -> tuple[int, int]:
+    """(poses with another equilibrium from the other start, poses where it was tried) of an
+    open ``quasistatic.h5``."""
     if "stats/multi_equilibrium" not in f:
         return 0, 0
     return int(f["stats/multi_equilibrium"][()].sum()), int(f["stats/compared"][()].sum())
@@ -132,7 +133,7 @@ def validate(scene, out: Path) -> ValidationReport:
                                     f"rerun the stage")
                 check(f, mine, str(p))
                 if fname == "quasistatic.h5" and not mine:
-                    multi = _multi_equilibrium(f)
+                    multi = multi_equilibrium(f)
                 problems += mine
         except StoreError as e:
             problems.append(str(e))
