@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from math import factorial
 
 import numpy as np
+from scipy.linalg import expm
 
 from springs.cubic import CubicTarget
 
@@ -53,6 +54,18 @@ class Transition:
     f12: np.ndarray
     f21: np.ndarray
     f22: np.ndarray
+
+
+@dataclass(frozen=True)
+class ForcedResponse:
+    """Zero-state response of ë + kd ė + ks e = −(A0 + A1 τ) over local time w.
+
+    ``e(w) = −i0 A0 − i1 A1`` and ``ė(w) = −f12 A0 − i0 A1`` with
+    ``i0 = ∫_0^w f12(u) du``, ``i1 = ∫_0^w f12(u)(w − u) du`` (broadcast shape).
+    """
+
+    i0: np.ndarray
+    i1: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -174,6 +187,25 @@ def transition(ks, kd, w) -> Transition:
                       f21=-ks * wes, f22=basis.ec - 0.5 * kd * wes)
 
 
+def forced_response(ks, kd, w) -> ForcedResponse:
+    """i0, i1 of ``ForcedResponse`` for broadcastable ks, kd, w (ks > 0, kd >= 0, w >= 0).
+
+    The exponential of the augmented system [e, ė, g, ġ] (g the forcing, ġ its
+    constant slope) in time scaled by w: every entry is O(1) in every damping
+    regime and no 1/ks appears, unlike the particular solution of Eq. 8, whose
+    6 kd q/ks² shift cancels catastrophically when kd² ≫ 4 ks or ks → 0.
+    """
+    ks, kd, w = np.broadcast_arrays(*(np.asarray(u, dtype=np.float64) for u in (ks, kd, w)))
+    M = np.zeros(ks.shape + (4, 4))
+    M[..., 0, 1] = 1.0
+    M[..., 1, 0] = -ks * w * w
+    M[..., 1, 1] = -kd * w
+    M[..., 1, 2] = -1.0
+    M[..., 2, 3] = 1.0
+    E = expm(M.reshape(-1, 4, 4)).reshape(M.shape) if M.size else M
+    return ForcedResponse(i0=-E[..., 0, 2] * w * w, i1=-E[..., 0, 3] * w ** 3)
+
+
 def particular_terms(ks, kd, target: CubicTarget) -> ParticularTerms:
     """Eq. 8 at both ends of every interval, (N-1, n, 3) each.
 
@@ -227,17 +259,21 @@ def simulate(ks, kd, target: CubicTarget, x0=None, v0=None) -> Trajectory:
     """
     ks, kd = validated_params(ks, kd, target.n_vertices)
     x, v = initial_state(target, x0, v0)
-    pt = particular_terms(ks, kd, target)
-    f = transition(ks[:, None], kd[:, None], target.dt)
+    dt = target.dt
+    f = transition(ks[:, None], kd[:, None], dt)
+    g = forced_response(ks[:, None], kd[:, None], dt)
     N = target.n_samples
     xs = np.empty((N,) + x.shape)
     vs = np.empty_like(xs)
     xs[0], vs[0] = x, v
     for i in range(N - 1):
-        h = xs[i] - pt.p0[i]
-        hd = vs[i] - pt.pd0[i]
-        xs[i + 1] = pt.p1[i] + f.f11 * h + f.f12 * hd
-        vs[i + 1] = pt.pd1[i] + f.f21 * h + f.f22 * hd
+        q, a, b, c = target.q[i], target.a[i], target.b[i], target.c[i]
+        A0, A1 = 2.0 * a / dt ** 2, 6.0 * q / dt ** 3          # x̂'' = A0 + A1 τ
+        e = xs[i] - c                                          # state relative to the target
+        ed = vs[i] - b / dt
+        xs[i + 1] = (q + a + b + c) + f.f11 * e + f.f12 * ed - g.i0 * A0 - g.i1 * A1
+        vs[i + 1] = ((3.0 * q + 2.0 * a + b) / dt + f.f21 * e + f.f22 * ed
+                     - f.f12 * A0 - g.i0 * A1)
     return Trajectory(times=target.times, x=xs, v=vs)
 
 
@@ -261,15 +297,13 @@ def trajectory_at(ks, kd, target: CubicTarget, t, x0=None, v0=None) -> Trajector
     start = simulate(ks, kd, target, x0, v0)
     i, s = target.locate(t)
     w = (s * target.dt)[:, None, None]
-    pt = particular_terms(ks, kd, target)
     ksb, kdb = ks[None, :, None], kd[None, :, None]
-    qq = target.q[i] / target.dt ** 3
-    aa = target.a[i] / target.dt ** 2
-    p = target.position(t) - (6.0 * qq * w + 2.0 * aa) / ksb + 6.0 * kdb * qq / (ksb * ksb)
-    pd = target.velocity(t) - 6.0 * qq / ksb
+    dt = target.dt
+    A0, A1 = 2.0 * target.a[i] / dt ** 2, 6.0 * target.q[i] / dt ** 3
     f = transition(ksb, kdb, w)
-    h = start.x[i] - pt.p0[i]
-    hd = start.v[i] - pt.pd0[i]
-    x = p + f.f11 * h + f.f12 * hd
-    v = pd + f.f21 * h + f.f22 * hd
+    g = forced_response(ksb, kdb, w)
+    e = start.x[i] - target.c[i]
+    ed = start.v[i] - target.b[i] / dt
+    x = target.position(t) + f.f11 * e + f.f12 * ed - g.i0 * A0 - g.i1 * A1
+    v = target.velocity(t) + f.f21 * e + f.f22 * ed - f.f12 * A0 - g.i0 * A1
     return Trajectory(times=np.atleast_1d(np.asarray(t, dtype=np.float64)), x=x, v=v)

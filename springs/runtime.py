@@ -3,7 +3,8 @@
 For a fixed Δt the closed form (Eq. 7-13) over one interval is linear in the
 four samples the cubic needs (x^{n−1}, x^n, x^{n+1}, x^{n+2}, Eq. 3) and in the
 state (x_n, ẋ_n), with per-vertex coefficients that depend only on (ks, kd, Δt).
-They are computed once from the float64 reference (``closed_form``); a frame is
+They are computed once from the float64 reference (``closed_form``: transition
+and forced response relative to the target, no 1/ks terms); a frame is
 then 10 multiply-adds per vertex and axis on differences to the current
 sample, fused in one numba loop, in place.
 The first and last intervals take a ghost sample 2x^0 − x^1 (resp.
@@ -14,8 +15,8 @@ from __future__ import annotations
 import numpy as np
 import numba
 
-from springs.closed_form import Trajectory, particular_terms, transition, validated_params
-from springs.cubic import CubicTarget, cubic_target, validated_dt, validated_samples
+from springs.closed_form import Trajectory, forced_response, transition, validated_params
+from springs.cubic import cubic_target, validated_dt, validated_samples
 
 
 def window_to_cubic() -> np.ndarray:
@@ -42,15 +43,16 @@ def step_coefficients(ks, kd, dt) -> np.ndarray:
     dt = validated_dt(dt)
     ks, kd = validated_params(ks, kd, int(np.size(ks)))
     n = ks.shape[0]
-    M = window_to_cubic()
-    cols = [np.broadcast_to(M[r][:, None, None], (4, n, 1)) for r in range(4)]
-    pt = particular_terms(ks, kd, CubicTarget(*cols, dt=dt))   # (4 samples, n, 1)
+    M = window_to_cubic()                                          # rows q, a, b, c
+    Mq, Ma, Mb = (M[r][[0, 2, 3]][None, :] for r in range(3))     # on d0, d2, d3
     f = transition(ks[:, None], kd[:, None], dt)                  # (n, 1) each
-    kx = (pt.p1 - f.f11 * pt.p0 - f.f12 * pt.pd0)[:, :, 0].T       # (n, 4)
-    kv = (pt.pd1 - f.f21 * pt.p0 - f.f22 * pt.pd0)[:, :, 0].T
+    g = forced_response(ks[:, None], kd[:, None], dt)
+    # x1 - w1 = (q+a+b) + f11 e + f12 (v0 - b/dt) - i0 A0 - i1 A1, target accel A0 + A1 t
+    A0, A1 = 2.0 * Ma / dt ** 2, 6.0 * Mq / dt ** 3
+    kx = (Mq + Ma + Mb) - f.f12 * Mb / dt - g.i0 * A0 - g.i1 * A1
+    kv = (3.0 * Mq + 2.0 * Ma + Mb) / dt - f.f22 * Mb / dt - f.f12 * A0 - g.i0 * A1
     return np.ascontiguousarray(np.concatenate(
-        [kx[:, [0, 2, 3]], f.f11, f.f12, kv[:, [0, 2, 3]], f.f21, f.f22], axis=1))
-
+        [kx, f.f11, f.f12, kv, f.f21, f.f22], axis=1))
 
 @numba.njit(cache=True, fastmath=True, boundscheck=False)
 def _advance(K, w0, w1, w2, w3, x, v):

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from springs.closed_form import simulate
 from springs.cubic import cubic_target
@@ -63,3 +64,27 @@ def test_constant_target_is_a_fixed_point_and_coefficients_shape():
     np.testing.assert_allclose(x, p, atol=1e-15)
     np.testing.assert_allclose(v, 0.0, atol=1e-15)
     assert st.bytes_per_frame() == 2 * 8 * 34
+
+
+# (ks, kd): under-, critically, over-, extremely overdamped (the blob vertex), ks -> 0, kd -> 0
+REGIMES = [(2500.0, 2.0), (50.0, np.sqrt(200.0)), (400.0, 90.0), (2.7e-4, 1094.0),
+           (1e-8, 300.0), (1e-10, 1.0), (50.0, 0.0), (50.0, 1e-12)]
+
+
+@pytest.mark.parametrize("ks, kd", REGIMES)
+def test_stepper_and_closed_form_match_solve_ivp_in_every_regime(ks, kd, ivp):
+    N, dt = 61, 1 / 30                                  # 60 frames at 30 fps
+    t = dt * np.arange(N)[:, None, None]
+    rng = np.random.default_rng(2)
+    x = 0.05 * np.sin(2 * np.pi * rng.uniform(0.5, 3, (2, 3)) * t + rng.uniform(0, 6, (2, 3)))
+    target = cubic_target(x, dt)
+    x0 = x[0] + np.array([[0.01, -0.02, 0.0], [0.0, 0.0, 0.0]])
+    v0 = target.b[0] / dt + np.array([[0.0, 0.3, -0.1], [0.0, 0.0, 0.0]])
+    ks_, kd_ = np.full(2, ks), np.full(2, kd)
+    ref = ivp(ks_, kd_, target, x0, v0)
+    exact = simulate(ks_, kd_, target, x0, v0).x
+    fast = run(FrameStepper(ks_, kd_, dt), x, x0, v0).x
+    assert np.abs(exact - x).max() > 1e-3             # the spring does not just sit on the target
+    assert np.abs(exact - ref).max() <= 1e-11          # metres, on a 5 cm motion
+    assert np.abs(fast - ref).max() <= 1e-11
+    assert np.abs(fast - exact).max() <= 1e-12
