@@ -3,7 +3,14 @@
     Psi(F) = mu/2 (tr F^T F - 3) + h(J),   h(J) = -mu ln J + lam/2 (ln J)^2
     P(F)   = mu F + h'(J) cof F            (cof F = dJ/dF = J F^{-T})
 
-Energy and stress need no SVD. The plain model has no value for J <= 0: its
+Energy and stress need no SVD. The energy is evaluated from D = F − I so that it
+keeps relative precision at small strain, where tr FᵀF − 3 and ln J cancel:
+
+    Psi = mu (|sym D|^2 − (tr D)^2/2) − mu det D + mu (j − log1p j) + lam/2 log1p(j)^2,
+    j = J − 1 = tr D + (principal 2x2 minors of D) + det D
+
+(the same function: |F|^2 − 3 = |D|^2 + 2 tr D, and the minors are
+((tr D)^2 − tr D^2)/2), so the O(|D|) terms cancel exactly, not in round-off. The plain model has no value for J <= 0: its
 energy is +inf there (so a line search backs away) and its stress/stiffness
 raise ``InvertedElementError``. The invertible model replaces h below the
 compression threshold J_t by its second-order Taylor expansion about J_t
@@ -80,6 +87,48 @@ def _cofactors(F):
     return C
 
 
+@numba.njit(cache=True)
+def _strain_invariants(D):
+    """Per D = F − I: s = |sym D|² − (tr D)²/2, j = det(I + D) − 1 = tr D + minors + det D, det D."""
+    n = D.shape[0]
+    s = np.empty(n)
+    j = np.empty(n)
+    det = np.empty(n)
+    for e in range(n):
+        a, b, c = D[e, 0, 0], D[e, 0, 1], D[e, 0, 2]
+        d, f, g = D[e, 1, 0], D[e, 1, 1], D[e, 1, 2]
+        p, q, r = D[e, 2, 0], D[e, 2, 1], D[e, 2, 2]
+        tr = a + f + r
+        s[e] = (a * a + f * f + r * r - 0.5 * tr * tr
+                + 0.5 * ((b + d) ** 2 + (c + p) ** 2 + (g + q) ** 2))
+        det[e] = a * (f * r - g * q) - b * (d * r - g * p) + c * (d * q - f * p)
+        j[e] = tr + ((a * f - b * d) + (a * r - c * p) + (f * r - g * q)) + det[e]
+    return s, j, det
+
+
+# j − log1p(j) = sum_{k>=2} (−1)^k j^k / k; 18 terms reach round-off for |j| < 0.1
+_SERIES_J = 0.1
+_LOG_COEF = np.array([(-1.0) ** k / k for k in range(2, 20)])
+
+
+def _j_minus_log1p(j: np.ndarray) -> np.ndarray:
+    """(m,) j − log1p(j) for j > −1 without cancellation at small j (a series there)."""
+    small = np.abs(j) < _SERIES_J
+    js = np.where(small, j, 0.0)
+    series = np.full_like(js, _LOG_COEF[-1])
+    for c in _LOG_COEF[-2::-1]:
+        series = series * js + c
+    with np.errstate(invalid="ignore", divide="ignore"):
+        direct = j - np.log1p(np.where(small, 0.0, j))
+    return np.where(small, js * js * series, direct)
+
+
+def _rest_stable_energy(mu: float, lam: float, j, det) -> np.ndarray:
+    """mu (j − det D) − mu ln J + lam/2 ln²J as −mu det D + mu (j − log1p j) + lam/2 log1p(j)²."""
+    L = np.log1p(j)
+    return -mu * det + mu * _j_minus_log1p(j) + 0.5 * lam * L * L
+
+
 class _NeoHookeanFamily:
     """Shared triad for Psi = mu/2 (|F|^2 - 3) + h(J); subclasses give h and its derivatives."""
 
@@ -89,11 +138,14 @@ class _NeoHookeanFamily:
     def volumetric(self, J: np.ndarray, order: int) -> tuple[np.ndarray, ...]:  # pragma: no cover
         raise NotImplementedError
 
+    def volumetric_energy(self, j: np.ndarray, det: np.ndarray) -> np.ndarray:  # pragma: no cover
+        raise NotImplementedError
+
     def energy(self, F: np.ndarray) -> np.ndarray:
-        """(m,) energy density Psi(F) for F (m, 3, 3)."""
-        J = determinants(F)
-        (h,) = self.volumetric(J, 0)
-        return 0.5 * self.mu * (np.einsum("mij,mij->m", F, F) - 3.0) + h
+        """(m,) energy density Psi(F) for F (m, 3, 3), accurate to relative round-off near F = I."""
+        D = np.asarray(F, dtype=np.float64) - np.eye(3)
+        s, j, det = _strain_invariants(np.ascontiguousarray(D))
+        return self.mu * s + self.volumetric_energy(j, det)
 
     def gradient(self, F: np.ndarray) -> np.ndarray:
         """(m, 3, 3) first Piola-Kirchhoff stress P = dPsi/dF."""
@@ -143,6 +195,13 @@ class NeoHookean(_NeoHookeanFamily):
     def from_youngs(cls, E: float, nu: float) -> "NeoHookean":
         return cls(**_lame_from_youngs(E, nu))
 
+    def volumetric_energy(self, j, det):
+        """mu (j − det D) + h(1 + j), +inf where J = 1 + j <= 0."""
+        bad = ~(j > -1.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            e = _rest_stable_energy(self.mu, self.lam, np.where(bad, 0.0, j), det)
+        return np.where(bad, np.inf, e)
+
     def volumetric(self, J, order):
         bad = ~(J > 0)
         if order == 0:
@@ -184,6 +243,14 @@ class InvertibleNeoHookean(_NeoHookeanFamily):
     @classmethod
     def from_youngs(cls, E: float, nu: float, compression_threshold: float = 0.2) -> "InvertibleNeoHookean":
         return cls(**_lame_from_youngs(E, nu), compression_threshold=compression_threshold)
+
+    def volumetric_energy(self, j, det):
+        """mu (j − det D) + h(1 + j): the stable form above J_t, its Taylor expansion below."""
+        Jt = self.compression_threshold
+        below = 1.0 + j < Jt
+        (h_below,) = self.volumetric(np.where(below, 1.0 + j, Jt), 0)
+        above = _rest_stable_energy(self.mu, self.lam, np.where(below, 0.0, j), det)
+        return np.where(below, self.mu * (j - det) + h_below, above)
 
     def volumetric(self, J, order):
         mu, lam, Jt = self.mu, self.lam, self.compression_threshold

@@ -142,3 +142,23 @@ def test_non_positive_lame_parameters_are_errors(mu, lam):
             cls(mu, lam)
     with pytest.raises(ValueError, match="Poisson"):
         InvertibleNeoHookean.from_youngs(1.0, 0.5)
+
+
+@pytest.mark.parametrize("cls", [NeoHookean, InvertibleNeoHookean])
+def test_energy_keeps_relative_precision_at_small_strain(cls):
+    mp = pytest.importorskip("mpmath")
+    mp.mp.dps = 50
+    m = cls.from_youngs(3e4, 0.45)
+    rng = np.random.default_rng(4)
+    A = rng.normal(size=(6, 3, 3))
+    A[0] = np.diag([1.0, 1.0, 1.0])                    # pure dilation
+    A[1] = A[1] - A[1].T                               # infinitesimal rotation: energy O(eps^4)
+    F = np.eye(3) + 1e-8 * A
+    e = m.energy(F)
+    for k in range(len(F)):
+        Fk = mp.matrix(F[k].tolist())                  # the float64 F exactly, in 50 digits
+        J = mp.det(Fk)
+        ref = (mp.mpf(m.mu) / 2 * (sum(Fk[i, j] ** 2 for i in range(3) for j in range(3)) - 3)
+               - mp.mpf(m.mu) * mp.log(J) + mp.mpf(m.lam) / 2 * mp.log(J) ** 2)
+        assert ref > 0
+        assert abs(e[k] - float(ref)) <= 1e-12 * float(ref), (k, e[k], float(ref))
