@@ -8,7 +8,8 @@ then ``v_{n+1} = (x_{n+1} - x_n) / h``. Kinematic nodes (bone-pinned and cap)
 are fixed dofs placed on the animation, interpolated linearly inside a frame.
 A frame is split into sub-steps when its kinematic motion exceeds
 ``motion_fraction`` of the mean edge length, and split further (doubling)
-when Newton fails; past ``max_substeps`` the frame is reported by number.
+when Newton fails (never for a round-off stall, which a smaller step does not cure);
+past ``max_substeps`` the frame is reported by number.
 On the linear oscillator backward Euler scales the energy by exactly
 1 / (1 + w^2 h^2) per step and is stable for every h; symplectic Euler needs
 w h < 2 (NOTES section 2).
@@ -23,7 +24,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from fem.contact import PenetrationError, SelfContact, solve_with_contact
-from fem.newton import NewtonError, NewtonSettings, newton
+from fem.newton import NewtonError, NewtonSettings, RoundoffStall, newton
 from fem.potentials import Sum, lumped_masses
 
 
@@ -323,6 +324,9 @@ def simulate(internal, mass: np.ndarray, x0: np.ndarray, kinematic_nodes: np.nda
                                            settings.newton, shift)
                     iters, csec = iters + it, csec + cs
                 break
+            except RoundoffStall as e:
+                # round-off does not shrink with the step: splitting would only change the answer
+                raise MotionError(f"frame {f}: {e}; loosen NewtonSettings.tol", f) from e
             except (NewtonError, PenetrationError) as e:
                 if sub >= settings.max_substeps:
                     raise MotionError(f"frame {f} does not converge even with {sub} sub-steps ({e}); "

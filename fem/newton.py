@@ -51,6 +51,9 @@ class NewtonSettings:
         (a larger ``exact_below``) an indefinite exact Hessian can still give a descent
         direction that slides along a soft mode: on a bent elbow the energy fell while the
         residual went 5e-3 -> 4, and the projected steps took 50 iterations to come back.
+    energy_noise : relative rounding noise of the energy below which the Armijo test cannot
+        decide: a step whose predicted gain and energy change are both below
+        ``energy_noise * |E|`` is accepted when it lowers the gradient norm instead.
     precision : 'mixed' | 'double': direct solves with single-precision Cholesky factors refined
         in double precision (``fem.linear.PardisoFactor``; double-precision factors where
         single precision fails) or double-precision factors throughout.
@@ -70,6 +73,7 @@ class NewtonSettings:
     exact_below: float = 1e-2
     exact_growth: float = 10.0
     precision: str = "mixed"
+    energy_noise: float = 1e-10
 
     def __post_init__(self):
         if not self.tol > 0:
@@ -83,6 +87,8 @@ class NewtonSettings:
         if not 0 < self.backtrack < 1:
             raise ValueError(f"backtrack must be in (0, 1), got {self.backtrack}")
         method_for(1, self.linear, self.direct_max_dofs)
+        if not 0 <= self.energy_noise < 1e-3:
+            raise ValueError(f"energy_noise must be in [0, 1e-3), got {self.energy_noise}")
         if self.precision not in ("mixed", "double"):
             raise ValueError(f"precision must be 'mixed' or 'double', got {self.precision!r}")
 
@@ -100,6 +106,7 @@ class SolveStats:
     descent_fallbacks: int = 0
     exact_hessian_steps: int = 0
     exact_steps_undone: int = 0
+    gradient_accepts: int = 0
     seconds: float = 0.0
     converged: bool = False
     message: str = ""
@@ -118,6 +125,11 @@ class NewtonError(RuntimeError):
     def __init__(self, message: str, result: SolveResult | None = None):
         super().__init__(message)
         self.result = result
+
+
+class RoundoffStall(NewtonError):
+    """The line search stalled where neither energy nor gradient can tell a better point:
+    the tolerance is below the problem's round-off (a smaller time step does not help)."""
 
 
 def _free_mask(fixed, n_dofs):
@@ -189,6 +201,21 @@ class _Restriction:
         return Hf
 
 
+# iterations without halving the residual, all within the energy noise, that mean round-off
+STAGNATION_ITERS = 5
+
+
+def _at_roundoff_floor(stats, settings) -> bool:
+    """True when the last STAGNATION_ITERS iterations neither halved the best residual before
+    them nor changed the energy by more than its noise: Newton wanders on the round-off floor."""
+    k = STAGNATION_ITERS
+    res, E = stats.residuals, np.asarray(stats.energies)
+    if len(res) <= k:
+        return False
+    noise = max(settings.energy_noise, 64 * np.finfo(float).eps) * np.abs(E[-k - 1:]).max()
+    return min(res[-k:]) > 0.5 * min(res[:-k]) and float(np.abs(np.diff(E[-k - 1:])).max()) <= noise
+
+
 def _solve_step(solver, H_ff, rhs, x, free, settings, r, stats, definite=True, lagged=False):
     # forcing term ~ residual keeps the quadratic tail of inexact Newton
     rtol = float(np.clip(0.1 * r, 1e-10, settings.amg_rtol))
@@ -223,14 +250,14 @@ def newton(potential, x0, fixed=None, settings: NewtonSettings = NewtonSettings(
     stats = SolveStats()
     fscale = settings.force_scale or float(getattr(potential, "force_scale", 0.0) or 0.0)
 
-    def finish(converged, message):
+    def finish(converged, message, error=NewtonError):
         stats.converged, stats.message = converged, message
         stats.seconds = time.perf_counter() - t0
         result = SolveResult(x=x, stats=stats)
         if not converged and settings.raise_on_failure:
-            raise NewtonError(f"Newton did not converge: {message} (after {stats.iterations} "
-                              f"iterations, residual {stats.residuals[-1] if stats.residuals else float('nan'):.3g})",
-                              result)
+            raise error(f"Newton did not converge: {message} (after {stats.iterations} "
+                        f"iterations, residual {stats.residuals[-1] if stats.residuals else float('nan'):.3g})",
+                        result)
         return result
 
     E = potential.energy(x)
@@ -260,6 +287,10 @@ def newton(potential, x0, fixed=None, settings: NewtonSettings = NewtonSettings(
                 return finish(False, "residual is NaN/inf")
             if r <= settings.tol:
                 return finish(True, "converged")
+            if _at_roundoff_floor(stats, settings):
+                return finish(False, f"residual stagnates at {r:.3g} with energy changes below round-off: "
+                                     f"the tolerance {settings.tol:g} is below this problem's precision",
+                              RoundoffStall)
             if stats.iterations >= settings.max_iters:
                 return finish(False, f"iteration cap max_iters={settings.max_iters} reached")
             g_f = g[free]
@@ -305,19 +336,36 @@ def newton(potential, x0, fixed=None, settings: NewtonSettings = NewtonSettings(
                     return finish(False, f"max_step returned {alpha}: no safe step along the Newton direction")
             steps = 0
             E_new = potential.energy(x + alpha * dx)
+            g_new = None
             if settings.line_search:
                 roundoff = 64 * np.finfo(float).eps * max(abs(E), 1e-300)
+                noise = max(settings.energy_noise * abs(E), roundoff)
+                g_norm = float(np.linalg.norm(g_f))
                 while not (E_new <= E + settings.armijo * alpha * slope + roundoff):
+                    unresolved = -alpha * slope <= noise and E_new <= E + noise
+                    if unresolved:
+                        # the energy cannot see this step's gain: let the gradient decide
+                        g_new = potential.gradient(x + alpha * dx)
+                        if float(np.linalg.norm(g_new[free])) < g_norm:
+                            stats.gradient_accepts += 1
+                            break
+                        g_new = None
                     if steps >= settings.max_backtracks:
                         stats.iterations += 1
                         stats.line_search_steps.append(steps)
+                        if unresolved:
+                            return finish(False, "line search stalled at round-off: neither the energy "
+                                                 "nor the gradient norm resolves the step; the tolerance "
+                                                 f"{settings.tol:g} is below this problem's precision",
+                                          RoundoffStall)
                         return finish(False, "line search stalled: no decrease along the step "
                                              f"after {steps} backtracks")
                     alpha *= settings.backtrack
                     steps += 1
                     E_new = potential.energy(x + alpha * dx)
             x_new = x + alpha * dx
-            g_new = potential.gradient(x_new)
+            if g_new is None:
+                g_new = potential.gradient(x_new)
             stats.iterations += 1
             stats.line_search_steps.append(steps)
             if last_exact and float(np.abs(g_new[free]).max()) / fscale > settings.exact_growth * r:

@@ -229,3 +229,37 @@ def test_motion_that_jumps_too_far_is_reported_with_its_frame():
     with pytest.raises(MotionError, match="frame 3") as e:
         simulate(psi, m, X, kin, frames, settings)
     assert e.value.frame == 3
+
+
+def _cantilever_swing(tol, frames=31, tip_speed=1e-4):
+    """Issue 17 item 3: 10x2x2-cell cantilever (1 x 0.2 x 0.2 m) clamped at x = 0, its free
+    end moving at tip_speed, no gravity; the backward-Euler Trajectory at 30 fps."""
+    from fem.problem import box_mesh
+    mesh = box_mesh((10, 2, 2), (1.0, 0.2, 0.2))
+    X, T = mesh.X, mesh.T
+    internal = Elastic(X, T, InvertibleNeoHookean.from_youngs(3e4, 0.45))
+    clamp = np.flatnonzero(X[:, 0] == 0.0)
+    v0 = np.zeros_like(X)
+    v0[X[:, 0] == 1.0, 1] = tip_speed
+    settings = DynamicsSettings(dt=1 / 30, gravity=(0.0, 0.0, 0.0),
+                                newton=NewtonSettings(tol=tol, max_iters=50))
+    return simulate(internal, lumped_mass(X, T, 1000.0), X, clamp,
+                    np.repeat(X[clamp][None], frames, axis=0), settings, v0=v0)
+
+
+def test_round_off_does_not_split_frames_or_change_the_small_strain_trajectory():
+    runs = {tol: _cantilever_swing(tol) for tol in (1e-9, 1e-12, 1e-13)}
+    for tol, traj in runs.items():
+        assert (traj.stat("substeps")[1:] == 1).all(), (tol, traj.stat("substeps"))
+    ref = runs[1e-13].positions
+    travel = np.abs(ref - ref[0]).max()
+    assert travel > 1e-6                                  # it swings, at small strain
+    # tight tolerances agree on one trajectory (no frame split at 1e-12 or 1e-13);
+    # a looser one differs by its residual, not by a different sub-stepping
+    assert np.abs(runs[1e-12].positions - ref).max() <= 1e-8 * travel
+    assert np.abs(runs[1e-9].positions - ref).max() <= 1e-5 * travel
+
+
+def test_a_tolerance_below_round_off_is_named_not_sub_stepped():
+    with pytest.raises(MotionError, match="below this problem's precision"):
+        _cantilever_swing(1e-15, frames=3)

@@ -176,3 +176,42 @@ def test_an_exact_step_that_blows_up_the_residual_is_undone(growth, undone):
         assert r.stats.residuals[1] == r.stats.residuals[0] and r.stats.step_sizes[0] == 0.0
     with pytest.raises(ValueError, match="exact_growth"):
         NewtonSettings(exact_growth=0.5)
+
+
+class _NoisyEnergy:
+    """A potential whose energy carries rounding-like noise of relative size ``noise``
+    (deterministic in x), as a sum of many element energies does near rest."""
+
+    def __init__(self, pot, noise):
+        self.pot, self.noise = pot, noise
+        self.force_scale = pot.force_scale
+        self.has_exact_hessian = pot.has_exact_hessian
+
+    def energy(self, x):
+        E = self.pot.energy(x)
+        jitter = np.sin(1e12 * float(np.sum(x * np.arange(1, len(x) + 1))))
+        return E * (1.0 + self.noise * jitter)
+
+    def gradient(self, x):
+        return self.pot.gradient(x)
+
+    def hessian(self, x, **kw):
+        return self.pot.hessian(x, **kw)
+
+
+def test_gradient_decides_a_step_the_energy_noise_hides():
+    problem = bending_bar(cells=(8, 2, 2))
+    noisy = _NoisyEnergy(problem.potential, 1e-12)      # far above the Armijo allowance 64 eps
+    res = newton(noisy, problem.x0, problem.fixed, NewtonSettings(tol=1e-13, max_iters=30))
+    clean = newton(problem.potential, problem.x0, problem.fixed, NewtonSettings(tol=1e-13))
+    assert res.stats.gradient_accepts >= 1
+    np.testing.assert_allclose(res.x, clean.x, rtol=0, atol=1e-10 * np.abs(clean.x).max())
+    with pytest.raises(NewtonError, match="did not converge"):     # energy alone cannot finish it
+        newton(noisy, problem.x0, problem.fixed,
+               NewtonSettings(tol=1e-13, max_iters=30, energy_noise=0.0))
+
+
+@pytest.mark.parametrize("noise", [-1e-12, 1e-2])
+def test_bad_energy_noise_is_an_error(noise):
+    with pytest.raises(ValueError, match="energy_noise"):
+        NewtonSettings(energy_noise=noise)
