@@ -6,7 +6,8 @@ neo-Hookean: energy density / stress / PSD-projected stiffness of F),
 Traction, Sum: energy / gradient / hessian of x (3n,)), ``newton`` (one generic
 Newton with Armijo line search, stats, explicit failure), ``linear`` (direct or
 AMG-CG), ``problem`` (procedural meshes and reference problems),
-``convergence`` (``make convergence``); ``contact`` and ``dynamics`` build on them.
+``convergence`` (``make convergence``), ``sensitivity`` (equilibrium derivatives by the
+implicit-function theorem); ``contact`` and ``dynamics`` build on them.
 """
 
 # One BLAS thread. Nothing in fem's hot paths needs a threaded BLAS (element kernels are numba,

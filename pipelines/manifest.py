@@ -29,11 +29,13 @@ ROOT = Path(__file__).resolve().parent.parent
 # Bump when a stage's output changes meaning without its source changing.
 STAGE_VERSION = {"quasistatic": "1", "dynamics": "1"}
 
-# Source trees whose text decides what a sample is (the mesh key covers tetmesh/): the solver,
+# Source trees whose text decides what a sample is (the mesh key covers tetmesh/): the solver
+# and the fem objects it composes,
 # the worker task (starts, frames) and the wave plan and predictor (which start a pose gets)
 _CODE = {
-    "quasistatic": ("pipelines/samples.py", "pipelines/tasks.py", "pipelines/warmstart.py", "fem"),
-    "dynamics": ("pipelines/samples.py", "pipelines/tasks.py", "fem"),
+    "quasistatic": ("pipelines/samples.py", "pipelines/model_physics.py", "pipelines/tasks.py",
+                    "pipelines/warmstart.py", "fem"),
+    "dynamics": ("pipelines/samples.py", "pipelines/model_physics.py", "pipelines/tasks.py", "fem"),
 }
 
 PHYSICS_TABLES = {

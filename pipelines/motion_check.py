@@ -76,7 +76,7 @@ def separated(model, scene, motion: Motion) -> tuple[Motion, Correction | None]:
     max_skin_penetration`` apart-inside, by the smallest ramped rotation of each pair's
     moving side (module docstring); None when no frame needed it. MotionCheckError
     naming the frames no rotation within the joint limits separates."""
-    from pipelines.samples import skin_penetration
+    from pipelines.model_physics import skin_penetration
     limit = scene.poses.max_skin_penetration
     if not limit or not len(getattr(model, "contact_faces", ())):
         return motion, None
@@ -178,7 +178,7 @@ def _rotated(skel, theta: np.ndarray, movers, axes: np.ndarray, angle: float) ->
 def _smallest_angle(model, skel, theta, movers, axes, limit) -> float | None:
     """Smallest angle (bisection to MAX_ANGLE / 2^BISECTIONS) whose rotation leaves at most
     ``limit`` skinned interpenetration; None when MAX_ANGLE does not."""
-    from pipelines.samples import skin_penetration
+    from pipelines.model_physics import skin_penetration
 
     def ok(a):
         return skin_penetration(model, _rotated(skel, theta, movers, axes, a)[None])[0] <= limit

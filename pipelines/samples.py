@@ -8,19 +8,19 @@
   of frames, starting from the state the previous segment ended in, or from
   the quasistatic equilibrium of the first frame at rest.
 
-The fem objects of a model are built once per process (``_physics``).
+The fem objects of a model come from ``pipelines.model_physics``.
 """
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from pipelines.model_physics import internal_potential, model_physics
+
 # exact Hessians below residual 0.1 (fem's default 1e-2), guarded by NewtonSettings.exact_growth:
-# on `make dataset SCENE=bar` 48/48 poses converged in 19.3 Newton iterations a pose against 47/48
-# in 25.0 at 1e-2; on 8 arm poses from the skin 82 against 89 iterations
+# fewer Newton iterations and failed poses on the bar and arm datasets (bench/dataset.py compares)
 SOLVER = {"tol": 1e-6, "max_iters": 60, "exact_below": 0.1}
 
 
@@ -28,93 +28,6 @@ def load_model(scene, out: Path):
     """The scene model (``tetmesh.build.scene_model``), built once and then loaded."""
     from tetmesh.build import scene_model
     return scene_model(scene, Path(out), verbose=False)
-
-
-def material(spec):
-    """The fem material of a ``tetmesh.scene.MaterialSpec``."""
-    from fem.materials import InvertibleNeoHookean, NeoHookean
-    if spec.model == "neohookean":
-        return NeoHookean(mu=spec.mu, lam=spec.lam)
-    return InvertibleNeoHookean(mu=spec.mu, lam=spec.lam, compression_threshold=spec.compression_threshold)
-
-
-@dataclass(frozen=True, eq=False)
-class ModelPhysics:
-    """The fem pieces of one model: elastic term, pins, contact, masses, edge length."""
-    elastic: object
-    pins: object | None
-    contact: object | None
-    mass: np.ndarray
-    mean_edge: float
-    fixed: np.ndarray          # (3N,) bool kinematic dofs
-
-
-_CACHE: dict = {}
-
-
-def contact_settings(scene, mesh, mean_edge: float):
-    """Contact controls from ``[contact]``; zeros mean "derive from the mesh and material"."""
-    from fem.contact import ContactSettings, barrier_stiffness
-    c, E = scene.contact, scene.material.youngs
-    dhat = c.dhat or 0.01 * mean_edge
-    # an element-scale force E h^2 at a quarter of d_hat (fem.contact.barrier_stiffness)
-    kappa = c.stiffness or barrier_stiffness(E * mean_edge**2, dhat)
-    # no CCD in the penalty phase: on skinned armpit poses it held the steps near zero
-    # (fem.contact.ContactSettings.penalty_ccd)
-    return ContactSettings(dhat=dhat, stiffness=kappa, penalty_stiffness=E * mean_edge,
-                           depth=3.0 * mean_edge, penalty_ccd=False)
-
-
-def _physics(model) -> ModelPhysics:
-    key = (id(model), model.key, model.scene.digest())
-    if key in _CACHE:
-        return _CACHE[key]
-    from fem.contact import ContactSurface, SelfContact
-    from fem.dynamics import lumped_mass
-    from fem.potentials import Elastic, PinSprings
-    scene, mesh = model.scene, model.mesh
-    h = mesh.mean_edge_length()
-    elastic = Elastic(mesh.X, mesh.T, material(scene.material))
-    pins = None
-    if len(model.spring_nodes):
-        pins = PinSprings(model.spring_nodes, mesh.X[model.spring_nodes], scene.pins.stiffness, mesh.n_nodes)
-    contact = None
-    if len(model.contact_faces):
-        contact = SelfContact(ContactSurface(mesh.F, model.contact_faces), contact_settings(scene, mesh, h))
-    fixed = np.repeat(np.asarray(model.kinematic, bool), 3)
-    _CACHE.clear()
-    _CACHE[key] = ModelPhysics(elastic, pins, contact, lumped_mass(mesh.X, mesh.T, scene.material.density),
-                               h, fixed)
-    return _CACHE[key]
-
-
-def skin_penetration(model, thetas: np.ndarray, batch: int = 256) -> np.ndarray:
-    """(P,) deepest interpenetration (m) of the contact parts in the skinned pose, per pose
-    (0 where they are apart or the model has no contact regions)."""
-    thetas = np.asarray(thetas, np.float64)
-    out = np.zeros(len(thetas))
-    ph = _physics(model)
-    if ph.contact is None:
-        return out
-    surf, depth = ph.contact.surface, ph.contact.settings.depth
-    for s in range(0, len(thetas), batch):      # a loop over poses; each pose is vectorised
-        for i, x in enumerate(model.skin(thetas[s:s + batch]), start=s):
-            _, d = surf.penetration(x, depth)
-            out[i] = d.max() if len(d) else 0.0
-    return out
-
-
-def _internal(ph: ModelPhysics, x_skin: np.ndarray, spring_nodes: np.ndarray, gravity: float = 0.0):
-    """Elastic + pin springs (+ gravity along -z for the quasistatic solve:
-    the dynamics add it through the incremental potential instead, and both
-    ground truths must sag under the same load)."""
-    from fem.potentials import Gravity, Sum
-    terms = [ph.elastic]
-    if ph.pins is not None:
-        terms.append(ph.pins.with_targets(x_skin[spring_nodes]))
-    if gravity:
-        terms.append(Gravity(ph.mass, (0.0, 0.0, -float(gravity))))
-    return Sum(terms)
 
 
 def _stats(r, seconds: float) -> dict:
@@ -133,12 +46,11 @@ def _safe_start(pot, contact, xs: np.ndarray, xw: np.ndarray) -> tuple[np.ndarra
 
     With contact and a skinned pose that is intersection-free, the warm start is first moved
     only as far as continuous collision detection allows, vertex by vertex (a prediction a
-    millimetre off near the armpit would otherwise start inside the torso and cost a penalty
-    phase of ~8 Newton iterations), and the energies compared include the barrier. Where the
-    skinned pose interpenetrates and the warm start does not, the warm start is taken: the
-    skin's elastic energy is low because the flesh passes through the torso instead of being
-    pushed aside, and from it the solve needs a penalty phase first (on the arm's extreme poses
-    the skin won that comparison against a predicted start and took 30 Newton iterations)."""
+    little off near the armpit would otherwise start inside the torso and need a penalty phase),
+    and the energies compared include the barrier. Where the skinned pose interpenetrates and
+    the warm start does not, the warm start is taken: the skin's elastic energy is low because
+    the flesh passes through the torso instead of being pushed aside, and from it the solve
+    needs a penalty phase first."""
     from fem.potentials import Sum
     if contact is not None and contact.penetrating(xs.ravel()):
         if np.isfinite(xw).all() and not contact.penetrating(xw.ravel()) and np.isfinite(pot.energy(xw.ravel())):
@@ -182,10 +94,10 @@ def solve_pose(model, theta: np.ndarray, x0: np.ndarray | None = None, settings=
     from fem.newton import NewtonError, NewtonSettings, newton
     from fem.potentials import Sum
     t0 = time.perf_counter()
-    ph = _physics(model)
+    ph = model_physics(model)
     settings = settings or NewtonSettings(**SOLVER, raise_on_failure=False)
     xs = model.skin(np.asarray(theta, np.float64)[None])[0]
-    pot = _internal(ph, xs, model.spring_nodes, model.scene.dynamics.gravity)
+    pot = internal_potential(ph, xs, model.spring_nodes, model.scene.dynamics.gravity)
     starts = [(xs.copy(), False)]
     if x0 is not None:
         xw = np.array(x0, np.float64)
@@ -237,10 +149,11 @@ def displacement_sensitivity(model, theta: np.ndarray, x: np.ndarray, eps: float
     """d D / d θ at a solved equilibrium: how the local-frame displacement field moves with the
     sampled joint angles (``pipelines.warmstart`` fits it as gradient data).
 
-    Implicit-function theorem at the equilibrium x*(θ) of the free dofs f with the kinematic
-    dofs k on their skinned targets: H_ff dx_f = -H_fk dx_k, one solve per angle on the
-    exact Hessian (elastic + pins + gravity + the contact barrier); dx_k and the derivative of
-    D = R(θ)^T (x - x_skin(θ)) by central differences of the skinning (step ``eps`` rad).
+    The equilibrium's derivative comes from ``fem.sensitivity.equilibrium_sensitivity`` on the
+    exact Hessian (elastic + pins + gravity + the contact barrier), the kinematic dofs moving
+    with the skin; the skin's and its frames' derivatives by central differences of the
+    skinning (step ``eps`` rad); D = R(θ)^T (x - x_skin(θ)) differentiated by
+    ``tetmesh.skinning.local_displacement_derivative``.
 
     Parameters
     ----------
@@ -249,29 +162,36 @@ def displacement_sensitivity(model, theta: np.ndarray, x: np.ndarray, eps: float
     Returns
     -------
     (J (k, N, 3) float32, columns (k,) int64), or None when the equilibrium's Hessian is not
-    positive definite (no derivative to trust).
+    positive definite or too ill-conditioned to refine (no derivative to trust).
     """
-    import scipy.sparse as sp
-    from fem.linear import PARDISO_POOL, LinearSolveError, factorisation
+    from fem.linear import LinearSolveError
     from fem.potentials import Sum
-    from tetmesh.skinning import polar_rotations
+    from fem.sensitivity import equilibrium_sensitivity
+    from tetmesh.skinning import local_displacement_derivative
     cols = sensitivity_columns(model)
     if len(cols) == 0:
         return None
-    ph = _physics(model)
+    ph = model_physics(model)
     theta = np.asarray(theta, np.float64)
     x = np.asarray(x, np.float64)
     xs = model.skin(theta[None])[0]
-    pot = _internal(ph, xs, model.spring_nodes, model.scene.dynamics.gravity)
+    pot = internal_potential(ph, xs, model.spring_nodes, model.scene.dynamics.gravity)
     if ph.contact is not None:
         pot = Sum([pot, ph.contact.barrier])
-    H = sp.csr_matrix(pot.hessian(x.ravel(), project=False))
-    free = ~ph.fixed
-    rows = H[free]
-    try:
-        lu = factorisation(rows[:, free].tocsr(), spd=True, single=True)
-    except LinearSolveError:
+    A, x_skin, dA, dxs = _skin_differences(model, theta, cols, eps)
+    try:                         # the k (6 on the arm) right-hand sides in one solve
+        dx = equilibrium_sensitivity(pot, x, ph.fixed, dxs.reshape(len(cols), -1)).reshape(dxs.shape)
+    except LinearSolveError:     # indefinite, or too ill-conditioned to refine
         return None
+    J = local_displacement_derivative(A, dA, x - x_skin, dx - dxs)
+    if not np.isfinite(J).all():
+        return None
+    return J.astype(np.float32), cols
+
+
+def _skin_differences(model, theta: np.ndarray, cols: np.ndarray, eps: float):
+    """Skinning at θ and its central differences along the angles ``cols`` (step ``eps``):
+    A (N, 3, 4) blended transforms, x_skin (N, 3), dA (k, N, 3, 4), dx_skin (k, N, 3)."""
     k = len(cols)
     plus = np.repeat(theta.ravel()[None], k + 1, axis=0)
     plus[np.arange(k), cols] += eps
@@ -280,32 +200,7 @@ def displacement_sensitivity(model, theta: np.ndarray, x: np.ndarray, eps: float
     both = np.concatenate([plus, minus]).reshape(2 * k + 1, *theta.shape)   # last of plus: θ itself
     T = model.skin_transforms(both)                                      # (2k + 1, N, 3, 4)
     x_skin = np.einsum("pnij,nj->pni", T[..., :3], model.mesh.X) + T[..., 3]
-    dxs = (x_skin[:k] - x_skin[k + 1:]) / (2 * eps)                      # (k, N, 3)
-    dA = (T[:k, ..., :3] - T[k + 1:, ..., :3]) / (2 * eps)               # (k, N, 3, 3)
-    H_fk = rows[:, ph.fixed].tocsr()
-    dx = dxs.copy()
-    try:                         # the k (6 on the arm) right-hand sides in one solve
-        rhs = -(H_fk @ dxs.reshape(k, -1)[:, ph.fixed].T)
-        dx.reshape(k, -1)[:, free] = np.asarray(lu.solve(rhs)).T
-    except LinearSolveError:     # too ill-conditioned to refine: no derivative to trust
-        return None
-    finally:
-        PARDISO_POOL.give(lu)    # the next pose's sensitivity reuses the analysis
-    # D = R^T (x - x_skin) with R the polar rotation of the blended A = R S: dR = R [w]x with
-    # (tr S I - S) w = axial(R^T dA - dA^T R), so dD = -w x D + R^T (dx - dx_skin)
-    A = T[k, :, :, :3]
-    R = polar_rotations(A)
-    S = np.einsum("nji,njk->nik", R, A)
-    S = 0.5 * (S + np.swapaxes(S, 1, 2))
-    G = np.trace(S, axis1=1, axis2=2)[:, None, None] * np.eye(3) - S     # (N, 3, 3)
-    D = np.einsum("nji,nj->ni", R, x - x_skin[k])
-    M = np.einsum("nji,cnjk->cnik", R, dA)
-    axial = np.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]], -1)
-    w = np.linalg.solve(G[None], axial[..., None])[..., 0]               # (k, N, 3)
-    J = -np.cross(w, D[None]) + np.einsum("nji,cnj->cni", R, dx - dxs)
-    if not np.isfinite(J).all():
-        return None
-    return J.astype(np.float32), cols
+    return T[k], x_skin[k], (T[:k] - T[k + 1:]) / (2 * eps), (x_skin[:k] - x_skin[k + 1:]) / (2 * eps)
 
 
 def simulate_segment(model, thetas: np.ndarray, fps: float, state: dict | None = None,
@@ -330,7 +225,7 @@ def simulate_segment(model, thetas: np.ndarray, fps: float, state: dict | None =
     """
     from fem.dynamics import DynamicsSettings, MotionError, simulate
     from fem.newton import NewtonError
-    ph = _physics(model)
+    ph = model_physics(model)
     dyn = model.scene.dynamics
     thetas = np.asarray(thetas, np.float64)
     F, N = len(thetas), model.mesh.n_nodes
@@ -366,7 +261,7 @@ def simulate_segment(model, thetas: np.ndarray, fps: float, state: dict | None =
         a = np.linspace(0.0, 1.0, sub + 1)[:, None, None]
         frames = (1 - a) * x[kin][None] + a * XS[f, kin][None]
         try:
-            traj = simulate(_internal(ph, XS[f], model.spring_nodes), ph.mass, x, kin, frames, settings,
+            traj = simulate(internal_potential(ph, XS[f], model.spring_nodes), ph.mass, x, kin, frames, settings,
                             contact=ph.contact, v0=v, mean_edge=ph.mean_edge)
         except (MotionError, NewtonError) as e:
             record(0, time.perf_counter() - t0, False)

@@ -7,8 +7,9 @@ positions); DQS (Kavan et al. 2007) blends unit dual quaternions instead, which
 keeps a twisted joint from collapsing ("candy wrapper").
 
 The skinning frame of a vertex is the rotation R of the polar decomposition A = R S of its
-blended transform (``polar_rotations``; ``polar_rotation_derivative`` gives dR): the one place
-qnn, the dataset and the report take it from.
+blended transform (``polar_rotations``; ``polar_rotation_derivative`` gives dR,
+``local_displacement_derivative`` the derivative of a displacement in that frame): the one
+place qnn, the dataset and the report take it from.
 """
 from __future__ import annotations
 
@@ -221,6 +222,21 @@ def polar_rotation_derivative(A: np.ndarray, dA: np.ndarray, R: np.ndarray | Non
     M = np.einsum("nji,cnjk->cnik", R, np.asarray(dA, np.float64)[..., :3, :3])
     axial = np.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]], -1)
     return np.linalg.solve(G[None], axial[..., None])[..., 0]
+
+
+
+def local_displacement_derivative(A: np.ndarray, dA: np.ndarray, d: np.ndarray, dd: np.ndarray) -> np.ndarray:
+    """Derivative of the skinning-frame displacement D = R^T d along k directions.
+
+    dD = -w x D + R^T dd, with w the polar rotation's angular velocity (``polar_rotation_derivative``).
+
+    A : (N, 3, 3) or (N, 3, 4) blended transforms; dA : (k, N, 3, 3|4) their derivatives;
+    d : (N, 3) world displacement x - x_skin; dd : (k, N, 3) its derivatives -> dD (k, N, 3).
+    """
+    R = polar_rotations(A)
+    w = polar_rotation_derivative(A, dA, R)
+    D = np.einsum("nji,nj->ni", R, np.asarray(d, np.float64))
+    return -np.cross(w, D[None]) + np.einsum("nji,cnj->cni", R, np.asarray(dd, np.float64))
 
 
 _POLAR_KERNEL = []

@@ -22,7 +22,7 @@ class ContactSettings:
     penalty_ccd : cap the penalty phase's steps by CCD for the vertices not yet inside, so it
         makes no new intersection. Off, a vertex pushed through a face is caught (and pushed
         back) by the next round instead, which is faster where capped steps shrink to nothing
-        (skinned armpit poses; see ``pipelines.samples.contact_settings``).
+        (skinned armpit poses; see ``pipelines.model_physics.contact_settings``).
     """
     dhat: float
     stiffness: float

@@ -15,7 +15,7 @@ def pose_filter(scene, model):
     limit = scene.poses.max_skin_penetration
     if not limit or not len(getattr(model, "contact_faces", ())):
         return None
-    from pipelines.samples import skin_penetration
+    from pipelines.model_physics import skin_penetration
     return lambda th: skin_penetration(model, th) <= limit
 
 

@@ -11,7 +11,8 @@ from pipelines.bvh import read_bvh
 from pipelines.learn import motion_data
 from pipelines.motion_check import MotionCheckError, checked_motion, frame_steps
 from pipelines.retarget import retarget_bvh
-from pipelines.samples import load_model, simulate_segment, skin_penetration
+from pipelines.model_physics import skin_penetration
+from pipelines.samples import load_model, simulate_segment
 from tetmesh.scene import SCENE_DIR, parse
 
 JACKS, BOXING = "cmu_13_30_jumping_jacks", "cmu_13_18_boxing"

@@ -188,3 +188,19 @@ def test_polar_rotation_derivative_matches_finite_differences():
     fd = np.stack([RtdR[..., 2, 1], RtdR[..., 0, 2], RtdR[..., 1, 0]], -1)
     assert np.abs(fd).max() > 1e-2                                                    # not trivial
     assert np.abs(w - fd).max() < 1e-6 * np.abs(fd).max()
+
+
+def test_local_displacement_derivative_matches_finite_differences():
+    """D = R(A)^T d along A + t dA, d + t dd (affine (N, 3, 4) transforms, as skinning gives)."""
+    from tetmesh.skinning import local_displacement_derivative, polar_rotations
+    rng = np.random.default_rng(4)
+    A = np.concatenate([np.eye(3) + 0.3 * rng.normal(size=(16, 3, 3)), rng.normal(size=(16, 3, 1))], -1)
+    A = A[np.linalg.det(A[..., :3]) > 0]
+    dA, d = rng.normal(size=(3,) + A.shape), rng.normal(size=(len(A), 3))
+    dd = rng.normal(size=(3, len(A), 3))
+    J = local_displacement_derivative(A, dA, d, dd)
+    eps = 1e-6
+    D = lambda t: np.einsum("cnji,cnj->cni", polar_rotations(A + t * dA), d + t * dd)
+    fd = (D(eps) - D(-eps)) / (2 * eps)
+    assert J.shape == (3, len(A), 3) and np.abs(fd).max() > 1e-1              # not trivial
+    assert np.abs(J - fd).max() < 1e-6 * np.abs(fd).max()
