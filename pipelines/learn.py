@@ -309,9 +309,9 @@ def step_motion(skel, seconds: float, seed: int, joints=(), amplitude: float = 0
     (``amplitude`` of its limit range) in 0.15-0.3 s and holds 0.3-0.6 s, linear
     in between, so the soft tissue keeps jiggling after each stop.
 
-    Returns ``pipelines.poses.Keyframes`` (degrees), one track per posed joint.
+    Returns ``pipelines.keyframes.Keyframes`` (degrees), one track per posed joint.
     """
-    from pipelines.poses import Keyframes
+    from pipelines.keyframes import Keyframes
     rng = np.random.default_rng(seed)
     idx = skel.indices(joints) if len(joints) else np.flatnonzero(skel.parents >= 0)
     tracks = {}
@@ -346,7 +346,7 @@ def evaluation_scene(scene, out: Path):
     dyn = scene.dynamics
     if dyn.train_motion and dyn.test_motion:
         return scene
-    from pipelines.poses import format_keyframes
+    from pipelines.keyframes import format_keyframes
     from tetmesh.build import scene_model
     skel = scene_model(scene, out, verbose=False).skeleton
     d = Path(out).resolve() / scene.name / "motions"

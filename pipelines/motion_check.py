@@ -19,7 +19,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from pipelines.poses import Motion
+from pipelines.motion import Motion
 from pipelines.retarget import euler_xyz_angles
 from tetmesh.rig import clamp_to_limits, euler_xyz, forward_kinematics, posed_joints, rodrigues
 

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from pipelines.bvh import BvhClip, world_transforms
+from pipelines.motion import Motion
 
 BVH_TO_ZUP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 
@@ -167,7 +168,7 @@ def resample_positions(p: np.ndarray, src_fps: float, fps: float, n: int) -> np.
 def retarget_bvh(clip: BvhClip, skel, mapping: dict = CMU_TO_GAME_ENGINE, ignore=CMU_IGNORED,
                  fps: float | None = None, seconds: float | None = None, reference: int = 0,
                  start: int | None = None, align_rest: bool = True, clamp: bool = True):
-    """A BVH clip as a ``pipelines.poses.Motion`` on ``skel``.
+    """A BVH clip as a ``pipelines.motion.Motion`` on ``skel``.
 
     Parameters
     ----------
@@ -183,7 +184,6 @@ def retarget_bvh(clip: BvhClip, skel, mapping: dict = CMU_TO_GAME_ENGINE, ignore
         False transfers raw deltas (the reference frame then maps to θ = 0).
     clamp : clip θ into the rig's joint limits (the clipped share is reported).
     """
-    from pipelines.poses import Motion
     check_names(clip.names, mapping, ignore)
     missing = sorted(v for v in mapping.values() if v not in skel.names)
     if missing:

@@ -122,7 +122,7 @@ class Deformer:
         return Playback(skin, net, spr, time.perf_counter() - t0)
 
     def bvh_motion(self, path, seconds: float | None = None):
-        """A BVH clip retargeted onto the bundle's rig with its joint map (``pipelines.poses.Motion``)."""
+        """A BVH clip retargeted onto the bundle's rig with its joint map (``pipelines.motion.Motion``)."""
         from pipelines.bvh import read_bvh
         from pipelines.retarget import retarget_bvh
         jm = self.manifest.get("joint_map")

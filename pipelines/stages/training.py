@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipelines import manifest, poses
+from pipelines import keyframes, manifest, motion, poses, walkcycle
 from pipelines.store import atomic_savez
 
 
@@ -23,14 +23,15 @@ def training_thetas(scene, model, d: Path) -> np.ndarray:
     """(P, b, 3) the scene's training poses (``poses.training_poses`` with ``pose_filter``).
 
     With a pose filter the accepted draws are kept in ``d/poses.npz`` under a key of what
-    decides them (the poses and contact tables, the mesh, the filter's code), so a re-run
+    decides them (the poses and contact tables, the mesh, the filter's and the pose sources' code), so a re-run
     does not skin and test the draws again."""
     accept = pose_filter(scene, model)
     if accept is None:
         return poses.training_poses(scene, model.skeleton)
     key = manifest.sample_key(manifest.inputs_digest({"poses": scene.digest("poses", "contact")}), model.key,
                               np.zeros(0), manifest.code_version("quasistatic"),
-                              f"training_thetas|{manifest.source_digest(Path(poses.__file__))}")
+                              "training_thetas|" + "|".join(manifest.source_digest(Path(m.__file__))
+                                                       for m in (poses, keyframes, walkcycle, motion)))
     path = Path(d) / "poses.npz"
     if path.exists():
         try:

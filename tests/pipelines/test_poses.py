@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 
 import pipeline_fakes as fakes
-from pipelines import poses
-from pipelines.poses import MotionError
+from pipelines import keyframes, poses, walkcycle
+from pipelines.motion import MotionError
 from tetmesh.character import load_anny
 from tetmesh.rig import euler_xyz, forward_kinematics, posed_joints, within_limits
 from pipelines.retarget import euler_xyz_angles
@@ -41,30 +41,30 @@ loop true
 
 
 def test_keyframe_round_trip_and_interpolation(rig):
-    kf = poses.parse_keyframes(KF)
-    again = poses.parse_keyframes(poses.format_keyframes(kf))
+    kf = keyframes.parse_keyframes(KF)
+    again = keyframes.parse_keyframes(keyframes.format_keyframes(kf))
     assert again.tracks.keys() == kf.tracks.keys() and (again.duration, again.loop) == (1.0, True)
     for b in kf.tracks:
         np.testing.assert_array_equal(again.tracks[b][0], kf.tracks[b][0])
         np.testing.assert_array_equal(again.tracks[b][1], kf.tracks[b][1])
-    m = poses.sample_keyframes(kf, rig, fps=8, seconds=2.0, name="t", rig="game_engine")
+    m = keyframes.sample_keyframes(kf, rig, fps=8, seconds=2.0, name="t", rig="game_engine")
     k = rig.index("upperarm_l")
     assert m.theta.shape == (16, rig.n_bones, 3)
     np.testing.assert_allclose(np.degrees(m.theta[[0, 2, 4, 6], k, 2]), [0, -40, -80, -40], atol=1e-9)
     np.testing.assert_allclose(m.theta[8:], m.theta[:8], atol=1e-12)       # loops with period 1 s
     np.testing.assert_allclose(m.root_translation[4], [0, 0, 0.1])
-    lin = poses.parse_keyframes(KF.replace("cubic", "linear"))
-    ml = poses.sample_keyframes(lin, rig, fps=8)
+    lin = keyframes.parse_keyframes(KF.replace("cubic", "linear"))
+    ml = keyframes.sample_keyframes(lin, rig, fps=8)
     np.testing.assert_allclose(np.degrees(ml.theta[1, k, 2]), -20.0)       # halfway between keys
 
 
 def test_keyframe_errors_name_the_problem(rig):
     with pytest.raises(MotionError, match="elbow_left"):
-        poses.sample_keyframes(poses.parse_keyframes("duration 1\n0 elbow_left 0 0 0\n"), rig, fps=10)
+        keyframes.sample_keyframes(keyframes.parse_keyframes("duration 1\n0 elbow_left 0 0 0\n"), rig, fps=10)
     with pytest.raises(MotionError, match=r":2: NaN/inf .*upperarm_l"):
-        poses.parse_keyframes("duration 1\n0 upperarm_l nan 0 0\n")
+        keyframes.parse_keyframes("duration 1\n0 upperarm_l nan 0 0\n")
     with pytest.raises(MotionError, match="duration"):
-        poses.parse_keyframes("0 upperarm_l 0 0 0\n")
+        keyframes.parse_keyframes("0 upperarm_l 0 0 0\n")
 
 
 @pytest.mark.parametrize("name", ["jumping_jacks", "shadow_boxing"])
@@ -78,7 +78,7 @@ def test_shipped_keyframed_motions(rig, name):
 
 
 def test_walkcycle_maps_bones_and_reports_ik(rig):
-    path = poses.walkcycle_files()[0]
+    path = walkcycle.walkcycle_files()[0]
     m = poses.motion(path.stem, rig, fps=30, seconds=3.0)
     assert m.theta.shape == (90, rig.n_bones, 3) and np.isfinite(m.theta).all()
     assert {"left_hand_ik", "right_foot_ik"} <= set(m.unmapped)
