@@ -28,6 +28,8 @@ ROOT = Path(__file__).resolve().parent.parent
 
 # Bump when a stage's output changes meaning without its source changing.
 STAGE_VERSION = {"quasistatic": "1", "dynamics": "1"}
+# Bumped when what the learn stages (pipelines.learn) compute changes: invalidates every QNN/springs cache.
+LEARN_VERSION = "fleshforge-learn/1"
 
 # Source trees whose text decides what a sample is (the mesh key covers tetmesh/): the solver
 # and the fem objects it composes,
@@ -148,12 +150,19 @@ def inputs_path(d: Path, stage: str) -> Path:
     return Path(d) / f"{stage}.inputs.json"
 
 
-def read_inputs(p: Path) -> dict | None:
-    """The inputs manifest at ``p``, or None when missing or unreadable."""
+def read_json(p: Path) -> dict | None:
+    """The JSON manifest at ``p`` (inputs, QNN, springs), or None when missing or unreadable."""
     try:
         return json.loads(Path(p).read_text())
     except (OSError, ValueError):
         return None
+
+
+
+def write_json(p: Path, d: dict) -> None:
+    """Write a learn manifest atomically (numpy scalars as floats)."""
+    from tetmesh.io import atomic_write_text
+    atomic_write_text(p, json.dumps(d, indent=1, sort_keys=True, default=float))
 
 
 def write_inputs(p: Path, inputs: dict) -> None:
@@ -192,3 +201,19 @@ def changes(old: dict | None, new: dict) -> list[str]:
             else:
                 out.append(f"{k}: {va} -> {vb}")
     return out
+
+
+def scene_hash(path: Path) -> str:
+    """The ``scene_hash`` attribute of a published ``quasistatic.h5`` / ``dynamics.h5``: the key
+    the learn stages and the report build on; errors say which stage to (re)run."""
+    from pipelines.store import h5_attr
+    if not Path(path).exists():
+        raise FileNotFoundError(f"{path} does not exist: run the stage that writes it first "
+                                f"(python3 -m pipelines dataset/dynamics --scene ...)")
+    h = h5_attr(path, "scene_hash")
+    if h is None:
+        raise ValueError(f"{path} has no scene_hash attribute; regenerate it with the pipeline")
+    h = str(h.decode() if isinstance(h, bytes) else h)
+    if h.startswith("incomplete:"):
+        raise ValueError(f"{path} is incomplete ({h[:24]}...): rerun its stage to finish it")
+    return h

@@ -1,6 +1,6 @@
 """The character: a closed skin surface, its skeleton, skinning weights and UVs.
 
-``load_gltf`` reads a user's skinned glTF 2.0 character (``tetmesh.gltf``).
+A user's skinned glTF 2.0 character is read by ``tetmesh.gltf.read_gltf``.
 ``load_anny`` reads the CC0 MakeHuman body shipped as data in the ``anny``
 package (NOTES §7) without importing its torch code: the ``body`` group of
 ``base.obj``, a rig from ``rigs/standard/rig.<rig>.json`` whose joints are
@@ -325,14 +325,6 @@ def _load_anny(rig: str) -> Character:
     if ch.volume() <= 0:    # the OBJ winds its quads outward; keep a guard against a flipped asset
         raise ValueError("base.obj body group is wound inward; the asset is not the expected one")
     return ch
-
-
-# --- a glTF 2.0 file -----------------------------------------------------------
-
-def load_gltf(path) -> Character:
-    """The skinned character of a glTF 2.0 file (``tetmesh.gltf.read_gltf``)."""
-    from tetmesh.gltf import read_gltf
-    return read_gltf(path)
 
 
 def file_digest(path) -> str:

@@ -204,6 +204,6 @@ def from_scene(spec) -> Character:
         from tetmesh.character import load_anny
         return load_anny(spec.rig)
     if spec.source == "gltf":
-        from tetmesh.character import load_gltf
-        return load_gltf(spec.path)
+        from tetmesh.gltf import read_gltf
+        return read_gltf(spec.path)
     raise ValueError(f"unknown character source {spec.source!r}: choose 'procedural', 'anny' or 'gltf'")

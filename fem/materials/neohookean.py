@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from . import stiffness
+from .stiffness import stiffness_tensors
 
 
 class InvertedElementError(ValueError):
@@ -104,7 +104,7 @@ class _NeoHookeanFamily:
         """(m, 3, 3, 3, 3) stiffness dP_ij/dF_kl, PSD-projected in diagonal space when ``project``."""
         J = determinants(F)
         h1, h2 = self.volumetric(J, 2)
-        return stiffness.stiffness_tensors(np.ascontiguousarray(F), float(self.mu), h1, h2, project)
+        return stiffness_tensors(np.ascontiguousarray(F), float(self.mu), h1, h2, project)
 
     def element_hessians(self, F: np.ndarray, G: np.ndarray, volumes: np.ndarray,
                          project: bool = True) -> np.ndarray:

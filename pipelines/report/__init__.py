@@ -30,6 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pipelines import manifest
+
 from .charts import stage_charts, stability_rows
 from .costs import frame_costs, median_ms
 from .evaluate import MotionErrors, motion_errors, skinning_row, springs_gain, surface_volume
@@ -51,7 +53,7 @@ def report(scene, out: Path = Path("out"), model=None, with_status: bool = False
     Returns the path of ``OUT/<scene>/report.html`` (with ``with_status``: a
     tuple (path, reused)). Reuses the files when the inputs' keys are unchanged.
     """
-    from pipelines.learn import evaluation_scene, load_springs, motion_data, qnn_dir, _read_json
+    from pipelines.learn import evaluation_scene, load_springs, motion_data, qnn_dir
     from qnn.infer import QNN
     from tetmesh.scene import Scene, load
     scene = scene if isinstance(scene, Scene) else load(scene)
@@ -60,7 +62,7 @@ def report(scene, out: Path = Path("out"), model=None, with_status: bool = False
     d = out / scene.name
     html_path, json_path = d / "report.html", d / "report.json"
     key = inputs_key(scene, out)
-    old = _read_json(json_path)
+    old = manifest.read_json(json_path)
     if not force and old and old.get("key") == key and html_path.exists():
         print(f"[report] {scene.name}: reused ({html_path})")
         return (html_path, True) if with_status else html_path
@@ -71,8 +73,8 @@ def report(scene, out: Path = Path("out"), model=None, with_status: bool = False
         model = scene_model(scene, out, verbose=False)
     pics = d / "report"
     pics.mkdir(parents=True, exist_ok=True)
-    qman = _read_json(qnn_dir(scene.name, out) / "manifest.json")
-    sman = _read_json(d / "springs.json")
+    qman = manifest.read_json(qnn_dir(scene.name, out) / "manifest.json")
+    sman = manifest.read_json(d / "springs.json")
     if not qman or not sman:
         raise FileNotFoundError(f"{d}: run the qnn and springs stages first (python3 -m pipelines demo)")
     qnn = QNN.load(qnn_dir(scene.name, out) / "qnn.pt")
@@ -86,7 +88,7 @@ def report(scene, out: Path = Path("out"), model=None, with_status: bool = False
     from qnn.train import pose_split
     from qnn.config import TrainConfig
     tcfg = TrainConfig.from_dict(dict(qnn.train_config.to_dict()))
-    P = int(_read_json(qnn_dir(scene.name, out) / "manifest.json")["poses"])
+    P = int(manifest.read_json(qnn_dir(scene.name, out) / "manifest.json")["poses"])
     test_idx = pose_split(P, tcfg.fractions, tcfg.seed).test
     rows, note = stability_rows(out)
     rows = rows + [skinning_row(model, qnn, d / "quasistatic.h5", np.asarray(test_idx, np.int64))]

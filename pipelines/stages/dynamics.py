@@ -80,7 +80,7 @@ def _dynamics(scene, out, workers, scheduler, progress, physics, segment_frames)
             store.load(k)
     reused = sum(store.has(k) == "done" for k in keys)
     record = {"inputs": inputs, "mesh_key": model.key, "code": code}
-    changed = manifest.changes(manifest.read_inputs(manifest.inputs_path(d, "dynamics")), record)
+    changed = manifest.changes(manifest.read_json(manifest.inputs_path(d, "dynamics")), record)
     results, failures = {}, []
     if reused < len(keys):
         tasks = {name: [Segment(physics, scene, str(out), str(store.root), k, name, s.start,

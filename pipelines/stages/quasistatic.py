@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+import pipelines.stages.assemble as assemble    # the submodule, not the package (no import cycle)
 from pipelines import cluster, manifest
-from pipelines.stages import assemble
 from pipelines.stages.common import StageReport, changes_note, client, run_serial, task_slots
 from pipelines.stages.training import training_thetas
 from pipelines.store import QUASISTATIC_SCHEMA, SampleStore, claim_output, h5_attr, stage_lock, verify_h5
@@ -102,7 +102,7 @@ def _dataset(scene, out, workers, scheduler, progress, limit, physics, chunk) ->
     inputs = manifest.physics_inputs(scene, "quasistatic")
     code = manifest.code_version("quasistatic")
     record = {"inputs": inputs, "mesh_key": model.key, "code": code}
-    changed = manifest.changes(manifest.read_inputs(manifest.inputs_path(d, "quasistatic")), record)
+    changed = manifest.changes(manifest.read_json(manifest.inputs_path(d, "quasistatic")), record)
     solved, gradients = {}, {}
     _load_solved(store, model, keys, thetas, range(P), solved, gradients)   # verifies every stored file
     reused = sum(k in solved or store.has(k) == "failed" for k in keys)

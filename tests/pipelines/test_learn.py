@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from learn_fixtures import TINY_QNN, tiny_pipeline
-from pipelines import learn
+from pipelines import learn, manifest
 
 
 @pytest.fixture(scope="module")
@@ -31,8 +31,8 @@ def test_train_qnn_trains_both_then_reuses(tiny, monkeypatch):
     assert first.path.stat().st_mtime_ns == mtime
     # a changed setting is a new key: it would retrain
     other = learn.QNNSettings(pca=TINY_QNN.pca, cnn=TINY_QNN.cnn, train={**TINY_QNN.train, "seed": 1})
-    assert learn.manifest.key(learn.LEARN_VERSION, "h", other.__dict__) != learn.manifest.key(learn.LEARN_VERSION, "h",
-                                                                              TINY_QNN.__dict__)
+    assert (manifest.key(manifest.LEARN_VERSION, "h", other.__dict__)
+            != manifest.key(manifest.LEARN_VERSION, "h", TINY_QNN.__dict__))
 
 
 def test_fit_springs_fits_train_motion_then_reuses(tiny):
