@@ -68,6 +68,7 @@ class FakeModel:
         return lbs_transforms(self.W, forward_kinematics(self.skeleton, theta))
 
     def skin(self, theta):
+        """(P, n_nodes, 3) skinned positions, as ``tetmesh.build.SceneModel.skin`` (the motion checks read them)."""
         from tetmesh.rig import forward_kinematics
         from tetmesh.skinning import lbs
         return lbs(self.mesh.X, self.W, forward_kinematics(self.skeleton, theta))
