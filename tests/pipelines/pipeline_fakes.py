@@ -67,6 +67,12 @@ class FakeModel:
         from tetmesh.skinning import lbs_transforms
         return lbs_transforms(self.W, forward_kinematics(self.skeleton, theta))
 
+    def skin(self, theta):
+        """(P, N, 3) skinned nodes, as ``tetmesh.build.SceneModel.skin`` (the motion check uses it)."""
+        from tetmesh.rig import forward_kinematics
+        from tetmesh.skinning import lbs
+        return lbs(self.mesh.X, self.W, forward_kinematics(self.skeleton, theta))
+
 
 def skeleton() -> Skeleton:
     heads = np.array([[0.0, 0, 0], [0.2, 0, 0]])
