@@ -3,13 +3,23 @@
 Workers are single-threaded processes with BLAS/OpenMP pinned to one thread:
 the parallelism is across tasks (poses, motions), not inside a solve, and
 threads inside a worker would compete with the other workers for the cores.
+
+A worker writes the samples it solves itself, so before a stage sends a task
+``preflight`` checks every worker: it imports this package at the client's code
+version and sees the client's output directory (shared, at the same absolute path).
+While tasks run, ``gather`` stops with an error once no worker has been left for
+``NO_WORKER_TIMEOUT`` (the stored samples stay; a rerun resumes).
 """
 from __future__ import annotations
 
 import contextlib
 import logging
 import os
+import sys
+import time
+import uuid
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable, Iterable, Iterator
 
 THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
@@ -25,6 +35,20 @@ class TaskFailure:
 
 # seconds to wait for an existing scheduler: it answers in milliseconds when it is there
 CONNECT_TIMEOUT = 5
+# seconds to wait for a scheduler's first worker: workers started beside it join within seconds,
+# and a batch system's still queued should be reported, not waited for unseen
+WORKER_WAIT = 60
+# seconds a run waits with no worker at all before it stops: a nanny restarts a dead worker within
+# seconds, a lost node's workers do not come back by themselves
+NO_WORKER_TIMEOUT = 60
+# seconds between checks that workers are left while tasks run
+POLL = 1.0
+# seconds between progress lines in a log that is not a terminal (a bar writes one per update there)
+LOG_EVERY = 60
+
+
+class ClusterError(RuntimeError):
+    """The cluster cannot run a stage's tasks; the message names the fix."""
 
 
 def scheduler_address(address: str) -> str:
@@ -61,6 +85,12 @@ def client(workers: int = 2, scheduler: str | None = None, quiet: bool = True):
                                f"({type(e).__name__}); start one (`dask scheduler`) and its workers, or drop "
                                f"--scheduler to use local workers") from None
         try:
+            try:
+                c.wait_for_workers(1, timeout=WORKER_WAIT)
+            except TimeoutError:
+                raise ClusterError(f"--scheduler {address}: no worker joined within {WORKER_WAIT} s; start "
+                                   f"workers (`dask worker {address}`; see the README, 'Running on a "
+                                   f"cluster')") from None
             yield c
         finally:
             c.close()
@@ -99,6 +129,81 @@ def pin_threads() -> None:
         os.environ.setdefault(k, v)
 
 
+def preflight(c, out: Path, stage: str) -> None:
+    """Check that every worker of ``c`` can run ``stage``'s tasks for the output root ``out``
+    (absolute): it imports this package, at this client's code version, and sees and can write
+    this client's ``out`` (not a same-named directory of its own). Raises ``ClusterError``
+    naming the first worker's problem and the fix."""
+    import pipelines
+    from pipelines import manifest
+    out = Path(out)
+    token = uuid.uuid4().hex
+    marker = out / f".fleshforge-probe-{token}"
+    marker.write_text(token)
+    try:
+        answers = c.run(_worker_probe(), str(out), marker.name, token, stage, on_error="return")
+    finally:
+        marker.unlink(missing_ok=True)
+    if not answers:
+        raise ClusterError("the cluster has no worker left; start workers and rerun")
+    mine = (manifest.code_version(stage), str(Path(pipelines.__file__).parent))
+    problems = [(w, p) for w, a in sorted(answers.items()) if (p := worker_problem(a, out, mine))]
+    if problems:
+        w, p = problems[0]
+        more = f" ({len(problems) - 1} more worker(s) too)" if len(problems) > 1 else ""
+        raise ClusterError(f"worker {w} {p}{more}")
+
+
+def worker_problem(answer, out: Path, mine: tuple[str, str]) -> str | None:
+    """What stops a worker from running tasks for ``out``, with the fix, from its probe's
+    ``answer`` (a dict, or the exception it raised); None when it can. ``mine`` is this
+    client's (code version, package directory)."""
+    if isinstance(answer, BaseException):
+        return f"failed the cluster check ({type(answer).__name__}: {answer}); see its log"
+    if "import_error" in answer:
+        return (f"cannot import fleshforge ({answer['import_error']}); install it on every worker "
+                f"(`pip install -e .` from a checkout they share) or set PYTHONPATH in the workers' "
+                f"environment, then restart them")
+    if answer["code"] != mine[0]:
+        return (f"runs fleshforge code {answer['code']} from {answer['package']}, this client "
+                f"{mine[0]} from {mine[1]}; install this version on every worker and restart them")
+    if not answer["shared"]:
+        return (f"does not see this client's --out {out}; put --out on a filesystem every worker "
+                f"mounts at the same absolute path")
+    if answer["writable"] is not True:
+        return f"cannot write to --out {out} ({answer['writable']}); let the workers' user write there"
+    return None
+
+
+def _worker_probe():
+    """The check ``preflight`` runs on a worker. Built in this function so that it pickles by
+    its code, not by name: it must also run on a worker that cannot import this package."""
+    def probe(out, marker, token, stage):
+        import os
+        import socket
+        answer = {}
+        try:
+            import pipelines
+            from pipelines import manifest
+            answer.update(package=os.path.dirname(pipelines.__file__), code=manifest.code_version(stage))
+        except Exception as e:  # noqa: BLE001 - reported to the client, which names the fix
+            answer["import_error"] = f"{type(e).__name__}: {e}"
+        try:
+            with open(os.path.join(out, marker)) as f:
+                answer["shared"] = f.read() == token
+        except OSError:
+            answer["shared"] = False
+        mine = os.path.join(out, f"{marker}.{socket.gethostname()}.{os.getpid()}")
+        try:
+            os.close(os.open(mine, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+            os.unlink(mine)
+            answer["writable"] = True
+        except OSError as e:
+            answer["writable"] = e.strerror or type(e).__name__
+        return answer
+    return probe
+
+
 def run(c, fn: Callable, items: Iterable, *, retries: int = 2, progress: bool = True,
         desc: str = "tasks", on_result: Callable | None = None) -> tuple[list, list[TaskFailure]]:
     """Run ``fn(item)`` for every item on the cluster, results as they complete.
@@ -109,28 +214,79 @@ def run(c, fn: Callable, items: Iterable, *, retries: int = 2, progress: bool = 
     """
     items = list(items)
     futures = [c.submit(fn, it, retries=retries, pure=False) for it in items]
-    return gather(futures, progress=progress, desc=desc, on_result=on_result)
+    return gather(c, futures, progress=progress, desc=desc, on_result=on_result)
 
 
-def gather(futures: list, *, progress: bool = True, desc: str = "tasks",
+def gather(c, futures: list, *, progress: bool = True, desc: str = "tasks",
            on_result: Callable | None = None) -> tuple[list, list[TaskFailure]]:
-    """Collect futures with a progress bar; failures are reported, not raised."""
-    from distributed import as_completed
-    from tqdm import tqdm
+    """Collect the futures of client ``c`` as they finish, with progress (``steps``); task
+    failures are reported, not raised. Raises ``ClusterError`` when the cluster has had no
+    worker for ``NO_WORKER_TIMEOUT`` seconds."""
+    from distributed import wait
     index = {f.key: i for i, f in enumerate(futures)}
     results: list = [None] * len(futures)
     failures: list[TaskFailure] = []
-    with tqdm(total=len(futures), desc=desc, disable=not progress, unit="task") as bar:
-        for fut in as_completed(futures):
-            i = index[fut.key]
+    pending, alone_since = set(futures), None
+    with steps(len(futures), desc, progress) as bar:
+        while pending:
             try:
-                results[i] = fut.result()
-                if on_result is not None:
-                    on_result(results[i])
-            except Exception as e:  # noqa: BLE001 - every task error is reported with its index
-                failures.append(TaskFailure(i, f"{type(e).__name__}: {e}"))
-            bar.update(1)
+                done, pending = wait(pending, timeout=POLL, return_when="FIRST_COMPLETED")
+            except TimeoutError:
+                alone_since = None if c.nthreads() else alone_since or time.monotonic()
+                if alone_since is not None and time.monotonic() - alone_since > NO_WORKER_TIMEOUT:
+                    raise ClusterError(no_workers_message(c, len(pending), len(futures))) from None
+                continue
+            for fut in sorted(done, key=lambda f: index[f.key]):
+                i = index[fut.key]
+                try:
+                    results[i] = fut.result()
+                    if on_result is not None:
+                        on_result(results[i])
+                except Exception as e:  # noqa: BLE001 - every task error is reported with its index
+                    failures.append(TaskFailure(i, f"{type(e).__name__}: {e}"))
+                bar.update(1)
     return results, failures
+
+
+def no_workers_message(c, pending: int, total: int) -> str:
+    """Why a run stopped when its workers left, and how to finish it."""
+    address = getattr(c.scheduler, "address", "the scheduler")
+    return (f"no Dask worker left on {address} for {NO_WORKER_TIMEOUT} s, {pending} of {total} task(s) "
+            f"unfinished; the finished samples are stored: start workers (`dask worker {address}`) and "
+            f"rerun to resume")
+
+
+class _Lines:
+    """Progress as a line now and then and one at the end, for a log that is not a terminal."""
+
+    def __init__(self, total: int, desc: str, quiet: bool = False):
+        self.total, self.desc, self.quiet, self.n = total, desc, quiet, 0
+        self.t0 = self.last = time.monotonic()
+
+    def update(self, n: int = 1) -> None:
+        self.n += n
+        if time.monotonic() - self.last >= LOG_EVERY:
+            self.last = time.monotonic()
+            self.line()
+
+    def line(self) -> None:
+        if not self.quiet:
+            print(f"{self.desc}: {self.n}/{self.total} task(s) done, {time.monotonic() - self.t0:.0f} s",
+                  file=sys.stderr, flush=True)
+
+
+@contextlib.contextmanager
+def steps(total: int, desc: str, progress: bool = True):
+    """Progress over ``total`` tasks (``.update(n)``): a tqdm bar on a terminal, else a line
+    every ``LOG_EVERY`` seconds and one when the step ends; nothing if not ``progress``."""
+    if progress and sys.stderr.isatty():
+        from tqdm import tqdm
+        with tqdm(total=total, desc=desc, unit="task") as bar:
+            yield bar
+        return
+    lines = _Lines(total, desc, quiet=not progress)
+    yield lines
+    lines.line()
 
 
 def chunks(n: int, size: int) -> Iterator[slice]:

@@ -1,6 +1,7 @@
 """What the data stages share: their reports, the serial runner, the Dask client, messages."""
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 from dataclasses import dataclass
@@ -73,9 +74,14 @@ def local_workers(workers: int) -> int:
     return workers
 
 
-def client(workers, scheduler):
-    """A Dask client on ``scheduler``, or on a local cluster of ``workers`` (capped at the cores)."""
-    return cluster.client(workers=workers if scheduler else local_workers(workers), scheduler=scheduler)
+@contextlib.contextmanager
+def client(workers, scheduler, out: Path, stage: str):
+    """A Dask client on ``scheduler``, or on a local cluster of ``workers`` (capped at the cores),
+    every worker checked to run ``stage``'s tasks for the absolute output root ``out``
+    (``cluster.preflight``) before the stage sends one."""
+    with cluster.client(workers=workers if scheduler else local_workers(workers), scheduler=scheduler) as c:
+        cluster.preflight(c, out, stage)
+        yield c
 
 
 def task_slots(c, workers: int, scheduler) -> int:
@@ -88,14 +94,16 @@ def task_slots(c, workers: int, scheduler) -> int:
 
 def run_serial(fn, items, progress: bool, desc: str):
     """``fn(item)`` for every item in this process, on one thread like a worker (the same
-    bits); failures reported like a Dask task's."""
-    from tqdm import tqdm
+    bits); failures reported like a Dask task's, progress like ``cluster.steps``."""
     results, failures = [], []
-    for i, it in enumerate(tqdm(items, desc=desc, disable=not progress, unit="task")):
-        try:
-            with cluster.one_thread():
-                results.append(fn(it))
-        except Exception as e:  # noqa: BLE001 - reported like a Dask task failure
-            results.append(None)
-            failures.append(cluster.TaskFailure(i, f"{type(e).__name__}: {e}"))
+    items = list(items)
+    with cluster.steps(len(items), desc, progress) as bar:
+        for i, it in enumerate(items):
+            try:
+                with cluster.one_thread():
+                    results.append(fn(it))
+            except Exception as e:  # noqa: BLE001 - reported like a Dask task failure
+                results.append(None)
+                failures.append(cluster.TaskFailure(i, f"{type(e).__name__}: {e}"))
+            bar.update(1)
     return results, failures

@@ -40,10 +40,11 @@ def dynamics(scene, out: Path, workers: int = 2, scheduler: str | None = None, p
     the motions run in parallel and an interrupted run resumes at the first
     missing segment. A segment's key covers every frame up to its end.
     """
-    d = Path(out) / scene.name
+    out = Path(out).absolute()          # the workers write there: never relative to their own cwd
+    d = out / scene.name
     with stage_lock(d, "dynamics"):
         claim_output(d, scene)
-        return _dynamics(scene, Path(out), workers, scheduler, progress, physics or default_physics(),
+        return _dynamics(scene, out, workers, scheduler, progress, physics or default_physics(),
                          segment_frames)
 
 
@@ -94,14 +95,14 @@ def _dynamics(scene, out, workers, scheduler, progress, physics, segment_frames)
                         prev = simulate(seg, prev)
                         results[seg.key] = prev
         else:
-            with client(workers, scheduler) as c:
+            with client(workers, scheduler, out, "dynamics") as c:
                 futs = []
                 for name, chain in tasks.items():
                     prev = None
                     for seg in chain:
                         prev = c.submit(simulate, seg, prev, retries=2, pure=False)
                         futs.append((seg.key, prev))
-                res, failures = cluster.gather([f for _, f in futs], progress=progress,
+                res, failures = cluster.gather(c, [f for _, f in futs], progress=progress,
                                                desc=f"{scene.name} dynamics")
                 results = {k: r for (k, _), r in zip(futs, res) if r is not None}
     computed = sum(r["status"] == "computed" for r in results.values())

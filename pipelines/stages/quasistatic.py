@@ -70,10 +70,11 @@ def dataset(scene, out: Path, workers: int = 2, scheduler: str | None = None, pr
     physics : model loader / solver (default ``tasks.default_physics()``).
     chunk : poses per task (default ``chunk_size``; never changes a result).
     """
-    d = Path(out) / scene.name
+    out = Path(out).absolute()          # the workers write there: never relative to their own cwd
+    d = out / scene.name
     with stage_lock(d, "dataset"):
         claim_output(d, scene)
-        return _dataset(scene, Path(out), workers, scheduler, progress, limit,
+        return _dataset(scene, out, workers, scheduler, progress, limit,
                         physics or default_physics(), chunk)
 
 
@@ -109,7 +110,7 @@ def _dataset(scene, out, workers, scheduler, progress, limit, physics, chunk) ->
     computed, failures = 0, []
     if reused < P:
         serial = workers == 0 and not scheduler
-        with (contextlib.nullcontext() if serial else client(workers, scheduler)) as c:
+        with (contextlib.nullcontext() if serial else client(workers, scheduler, out, "quasistatic")) as c:
             slots = 1 if serial else task_slots(c, workers, scheduler)
             for w, g in enumerate(groups):
                 tasks = _wave_tasks(physics, scene, out, store, model, keys, thetas, groups[:w], g,

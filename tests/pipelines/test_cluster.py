@@ -1,3 +1,5 @@
+import os
+
 import pytest
 
 import pipeline_fakes as fakes
@@ -33,3 +35,51 @@ def test_raising_task_is_retried(client, tmp_path):
 def test_chunks_cover_range_once():
     s = list(cluster.chunks(10, 4))
     assert [(c.start, c.stop) for c in s] == [(0, 4), (4, 8), (8, 10)]
+
+
+def test_preflight_names_a_worker_that_does_not_see_the_output(tmp_path):
+    probe = cluster._worker_probe()
+    mine = ("v1", "/src/pipelines")
+    elsewhere = probe(str(tmp_path), ".fleshforge-probe-x", "x", "quasistatic")    # no marker there
+    assert elsewhere["shared"] is False and elsewhere["writable"] is True
+    assert "does not see this client's --out" in cluster.worker_problem(dict(elsewhere, code="v1"), tmp_path, mine)
+    ok = {"code": "v1", "package": "/src/pipelines", "shared": True, "writable": True}
+    assert cluster.worker_problem(ok, tmp_path, mine) is None
+    assert "cannot write to --out" in cluster.worker_problem(dict(ok, writable="Read-only file system"),
+                                                             tmp_path, mine)
+    assert "failed the cluster check (OSError" in cluster.worker_problem(OSError("x"), tmp_path, mine)
+
+
+def test_preflight_passes_on_local_workers_and_leaves_nothing(client, tmp_path):
+    cluster.preflight(client, tmp_path, "dynamics")
+    assert not list(tmp_path.iterdir())
+
+
+def test_progress_in_a_log_is_a_line_per_step_not_per_task(capsys):
+    with cluster.steps(5, "bar quasistatic, wave 1/3") as bar:      # stderr is captured: not a terminal
+        for _ in range(5):
+            bar.update(1)
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("bar quasistatic, wave 1/3: 5/5 task(s) done")
+    with cluster.steps(5, "quiet", progress=False) as bar:
+        bar.update(5)
+    assert capsys.readouterr().err == ""
+
+
+def test_stage_outputs_take_the_umask_mode(tmp_path):
+    """The published HDF5, the samples and the input record: 0666 less the umask, not 0600."""
+    import json
+    import stat
+    from pipelines import stages
+    from tetmesh.scene import parse
+    (tmp_path / "fake.json").write_text(json.dumps({}))
+    old = os.umask(0o027)
+    try:
+        r = stages.dataset(parse({"name": "fakebar", "poses": {"random": 3, "joints": ["lower"]}}), tmp_path,
+                           workers=0, physics=fakes.PHYSICS, progress=False)
+    finally:
+        os.umask(old)
+    written = [r.path, *(r.path.parent / "quasistatic" / "samples").glob("*.npz")]
+    written += [p for p in r.path.parent.rglob("*.json") if p.is_file()]
+    assert len(written) >= 5
+    assert {stat.S_IMODE(p.stat().st_mode) for p in written} == {0o640}
