@@ -123,6 +123,13 @@ def one_thread():
         numba.set_num_threads(before)
 
 
+def single_threaded(fn: Callable, *args):
+    """``fn(*args)`` inside ``one_thread``: what a stage submits, so that a task sums in the same
+    order on a worker started by hand (``dask worker``, without ``THREAD_ENV``) as on ours."""
+    with one_thread():
+        return fn(*args)
+
+
 def pin_threads() -> None:
     """Pin BLAS pools to one thread in this process (for workers not started by ``client``)."""
     for k, v in THREAD_ENV.items():
@@ -137,6 +144,12 @@ def preflight(c, out: Path, stage: str) -> None:
     import pipelines
     from pipelines import manifest
     out = Path(out)
+    threaded = sorted((w, n) for w, n in c.nthreads().items() if n != 1)
+    if threaded:
+        w, n = threaded[0]
+        raise ClusterError(f"worker {w} runs {n} threads; start workers with --nthreads 1 (and more of "
+                           f"them, --nworkers): a task's BLAS pool is per process, so threads would change "
+                           f"its sums")
     token = uuid.uuid4().hex
     marker = out / f".fleshforge-probe-{token}"
     marker.write_text(token)
@@ -206,14 +219,14 @@ def _worker_probe():
 
 def run(c, fn: Callable, items: Iterable, *, retries: int = 2, progress: bool = True,
         desc: str = "tasks", on_result: Callable | None = None) -> tuple[list, list[TaskFailure]]:
-    """Run ``fn(item)`` for every item on the cluster, results as they complete.
+    """Run ``fn(item)`` for every item on the cluster (``single_threaded``), results as they complete.
 
     Each task is retried up to ``retries`` times if it raises; a task on a
     worker that dies is rescheduled by Dask itself. Returns the results in item
     order (None where the task failed) and the failures.
     """
     items = list(items)
-    futures = [c.submit(fn, it, retries=retries, pure=False) for it in items]
+    futures = [c.submit(single_threaded, fn, it, retries=retries, pure=False) for it in items]
     return gather(c, futures, progress=progress, desc=desc, on_result=on_result)
 
 

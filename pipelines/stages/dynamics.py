@@ -100,7 +100,7 @@ def _dynamics(scene, out, workers, scheduler, progress, physics, segment_frames)
                 for name, chain in tasks.items():
                     prev = None
                     for seg in chain:
-                        prev = c.submit(simulate, seg, prev, retries=2, pure=False)
+                        prev = c.submit(cluster.single_threaded, simulate, seg, prev, retries=2, pure=False)
                         futs.append((seg.key, prev))
                 res, failures = cluster.gather(c, [f for _, f in futs], progress=progress,
                                                desc=f"{scene.name} dynamics")

@@ -74,19 +74,20 @@ def scheduler(tmp_path_factory):
 
 @pytest.fixture
 def workers(scheduler, tmp_path):
-    """``start(n, pythonpath=..., python_code=...)`` starts ``n`` workers in a directory of their
+    """``start(n, pythonpath=..., python_code=..., threads=1)`` starts ``n`` workers in a directory of their
     own (not the test's) and waits until they joined; all are killed, and gone from the
     scheduler, when the test ends."""
     procs = []
     cwd = tmp_path / "workers-cwd"
     cwd.mkdir()
 
-    def start(n: int, pythonpath: str = os.pathsep.join([str(REPO), str(HERE)]), python_code: str | None = None):
-        env = dict(os.environ, PYTHONPATH=pythonpath, **cluster.THREAD_ENV)
+    def start(n: int, pythonpath: str = os.pathsep.join([str(REPO), str(HERE)]), python_code: str | None = None,
+              threads: int = 1):
+        env = dict(os.environ, PYTHONPATH=pythonpath)     # as by hand: no thread pins (the tasks pin)
         cmd = ([sys.executable, "-c", python_code, "--no-nanny"] if python_code else
                [sys.executable, "-m", "dask", "worker"])
         for _ in range(n):
-            procs.append(subprocess.Popen(cmd + [scheduler, "--nthreads", "1", "--host", "127.0.0.1",
+            procs.append(subprocess.Popen(cmd + [scheduler, "--nthreads", str(threads), "--host", "127.0.0.1",
                                                  "--no-dashboard"], cwd=cwd, env=env, start_new_session=True,
                                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         with _client(scheduler) as c:
@@ -145,11 +146,14 @@ def _other_version(tmp_path: Path) -> str:
                  id="no_package"),
     pytest.param("other_version", r"runs fleshforge code \w+ from .*v2/pipelines, this client \w+ .*install "
                                   r"this version", id="other_version"),
+    pytest.param("two_threads", r"runs 2 threads; start workers with --nthreads 1", id="two_threads"),
 ])
 def test_a_worker_that_cannot_run_the_tasks_is_named_before_any_is_sent(tmp_path, workers, scheduler,
                                                                         worker, message):
     if worker == "no_package":
         workers(1, python_code=NO_PACKAGE)
+    elif worker == "two_threads":
+        workers(1, threads=2)
     else:
         workers(1, pythonpath=_other_version(tmp_path))
     out = _out(tmp_path / "out", FAST)
