@@ -156,10 +156,10 @@ def test_pardiso_refactor_reuses_the_analysis_for_the_same_pattern():
 
 
 def test_restriction_reuses_the_pattern_and_matches_fancy_indexing():
-    from fem.newton import _Restriction
+    from fem.newton import Restriction
     p = twisted_bar((6, 2, 2), angle=0.5)
     free = ~p.fixed
-    restrict = _Restriction(free)
+    restrict = Restriction(free)
     rng = np.random.default_rng(4)
     first = None
     for k in range(3):

@@ -128,7 +128,7 @@ def test_line_search_honours_max_step():
 
 
 def test_descent_fallback_when_solver_returns_uphill_direction(monkeypatch):
-    import fem.newton as nm
+    import fem.newton.solve as nm
     p = compressed_block((4, 2, 2), strain=0.1)
     real = nm._solve_step
     monkeypatch.setattr(nm, "_solve_step", lambda *a: -real(*a))   # a broken linear solver
