@@ -1,0 +1,178 @@
+"""Backward Euler over kinematic frames: the sub-step policy, per-frame stats, the trajectory."""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fem.contact import PenetrationError, SelfContact
+from fem.newton import NewtonError, NewtonSettings, RoundoffStall
+
+from .inertia import check_dt
+from .step import backward_euler_step
+
+
+class MotionError(RuntimeError):
+    """A frame of the motion that does not converge even at the finest sub-step."""
+
+    def __init__(self, message: str, frame: int):
+        super().__init__(message)
+        self.frame = frame
+
+
+@dataclass(frozen=True)
+class DynamicsSettings:
+    """Backward-Euler controls.
+
+    dt : frame interval (s), 1 / fps.
+    gravity : (3,) m/s^2.
+    motion_fraction : sub-step when a step's kinematic motion exceeds this x mean edge length.
+    max_substeps : finest split of one frame before it is reported as failing.
+    newton : NewtonSettings of each step.
+    """
+    dt: float
+    gravity: tuple = (0.0, 0.0, 0.0)
+    motion_fraction: float = 2.0
+    max_substeps: int = 64
+    newton: NewtonSettings = field(default_factory=lambda: NewtonSettings(tol=1e-5, max_iters=40))
+
+    def __post_init__(self):
+        check_dt(self.dt, "dt")
+        if len(self.gravity) != 3 or not all(math.isfinite(g) for g in self.gravity):
+            raise ValueError(f"gravity must be 3 finite numbers (m/s^2), got {self.gravity}")
+        if not self.motion_fraction > 0:
+            raise ValueError(f"motion_fraction must be > 0, got {self.motion_fraction}")
+        if self.max_substeps < 1:
+            raise ValueError(f"max_substeps must be >= 1, got {self.max_substeps}")
+
+
+@dataclass(frozen=True)
+class FrameStats:
+    """One frame: Newton iterations (all sub-steps), sub-steps used, contact pairs and deepest
+    penetration (m) at the frame's end, wall seconds, seconds inside contact, converged."""
+    frame: int
+    newton_iterations: int
+    substeps: int
+    contact_pairs: int
+    max_penetration: float
+    seconds: float
+    contact_seconds: float
+    converged: bool = True
+
+
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    """positions, velocities : (F, n, 3) float64 per frame; stats : one FrameStats per frame
+    (frame 0 is the start state, its stats describe it)."""
+    positions: np.ndarray
+    velocities: np.ndarray
+    stats: tuple
+
+    def stat(self, name: str) -> np.ndarray:
+        """(F,) array of one FrameStats field."""
+        return np.array([getattr(s, name) for s in self.stats])
+
+
+def simulate(internal, mass: np.ndarray, x0: np.ndarray, kinematic_nodes: np.ndarray,
+             kinematic_frames: np.ndarray, settings: DynamicsSettings,
+             contact: SelfContact | None = None, v0: np.ndarray | None = None,
+             mean_edge: float | None = None, on_frame=None,
+             guess_frames: np.ndarray | None = None) -> Trajectory:
+    """Backward-Euler sequence driven by kinematic frames.
+
+    Parameters
+    ----------
+    internal : Potential of x (3n,): elasticity (+ pin springs, tractions; not gravity, which
+        enters the predictor through ``settings.gravity``).
+    mass : (n,) float64 lumped masses (kg), see :func:`lumped_mass`.
+    x0 : (n, 3) float64 start positions (may interpenetrate: the first steps then resolve it).
+    kinematic_nodes : (p,) int nodes following the animation (may be empty).
+    kinematic_frames : (F, p, 3) float64 their positions at frames 0..F-1, spaced ``settings.dt``.
+    settings : DynamicsSettings.
+    contact : SelfContact or None.
+    v0 : (n, 3) start velocities, default zero.
+    mean_edge : length scale for automatic sub-stepping (m); without it a frame is split only
+        when Newton fails.
+    on_frame : optional callable(FrameStats) after each frame (progress, logging).
+    guess_frames : (F, n, 3) float64, optional whole-mesh motion (e.g. skinned positions); its
+        per-step displacement is tried as a warm start besides the predictor.
+
+    Returns
+    -------
+    Trajectory with positions (F, n, 3).
+
+    Raises
+    ------
+    MotionError naming the frame that does not converge at ``max_substeps``.
+    """
+    x0 = np.asarray(x0, dtype=np.float64)
+    n = len(x0)
+    if x0.shape != (n, 3) or not np.isfinite(x0).all():
+        raise ValueError(f"x0 must be finite (n, 3) positions, got {x0.shape}")
+    mass = np.asarray(mass, dtype=np.float64).ravel()
+    if mass.shape != (n,) or not (np.isfinite(mass).all() and (mass >= 0).all()):
+        raise ValueError(f"mass must be (n,) = ({n},) finite, >= 0 (see lumped_mass)")
+    kin = np.asarray(kinematic_nodes, dtype=np.int64).ravel()
+    frames = np.asarray(kinematic_frames, dtype=np.float64)
+    if frames.ndim != 3 or frames.shape[1:] != (len(kin), 3) or len(frames) < 1:
+        raise ValueError(f"kinematic_frames must be (F, p, 3) with p = {len(kin)} kinematic nodes, got {frames.shape}")
+    if not np.isfinite(frames).all():
+        f = int(np.argwhere(~np.isfinite(frames))[0, 0])
+        raise ValueError(f"kinematic_frames has NaN/inf at frame {f}: fix the animation")
+    if (mass[np.setdiff1d(np.arange(n), kin)] <= 0).any():
+        raise ValueError("every free node needs mass > 0 (a massless free node makes the step singular)")
+    if guess_frames is not None:
+        guess_frames = np.asarray(guess_frames, dtype=np.float64)
+        if guess_frames.shape != (len(frames), n, 3):
+            raise ValueError(f"guess_frames must be (F, n, 3) = {(len(frames), n, 3)}, got {guess_frames.shape}")
+    kin_dofs = (3 * kin[:, None] + np.arange(3)).ravel()
+    g = np.asarray(settings.gravity, dtype=np.float64)
+    x = x0.ravel().copy()
+    x[kin_dofs] = frames[0].ravel()
+    v = np.zeros(3 * n) if v0 is None else np.asarray(v0, dtype=np.float64).ravel().copy()
+    X_out, V_out = [x.reshape(n, 3).copy()], [v.reshape(n, 3).copy()]
+    stats = [frame_stats(0, 0, 0, contact, x, 0.0, 0.0)]
+    for f in range(1, len(frames)):
+        t0 = time.perf_counter()
+        motion = np.linalg.norm(frames[f] - frames[f - 1], axis=1).max(initial=0.0)
+        sub = 1
+        if mean_edge is not None and motion > 0:
+            sub = int(np.clip(math.ceil(motion / (settings.motion_fraction * mean_edge)), 1, settings.max_substeps))
+        while True:
+            try:
+                xs, vs, iters, csec = x, v, 0, 0.0
+                h = settings.dt / sub
+                for k in range(1, sub + 1):
+                    target = (frames[f - 1] + (k / sub) * (frames[f] - frames[f - 1])).ravel()
+                    shift = None if guess_frames is None else ((guess_frames[f] - guess_frames[f - 1]) / sub).ravel()
+                    xs, vs, it, cs = backward_euler_step(internal, mass, xs, vs, kin_dofs, target, h, g,
+                                                         contact, settings.newton, shift)
+                    iters, csec = iters + it, csec + cs
+                break
+            except RoundoffStall as e:
+                # round-off does not shrink with the step: splitting would only change the answer
+                raise MotionError(f"frame {f}: {e}; loosen NewtonSettings.tol", f) from e
+            except (NewtonError, PenetrationError) as e:
+                if sub >= settings.max_substeps:
+                    raise MotionError(f"frame {f} does not converge even with {sub} sub-steps ({e}); "
+                                      f"the kinematic frames jump too far ({motion:.3g} m in one frame): "
+                                      "resample the motion at a higher rate or raise max_substeps", f) from e
+                sub = min(2 * sub, settings.max_substeps)
+        x, v = xs, vs
+        X_out.append(x.reshape(n, 3).copy())
+        V_out.append(v.reshape(n, 3).copy())
+        stats.append(frame_stats(f, iters, sub, contact, x, time.perf_counter() - t0, csec))
+        if on_frame is not None:
+            on_frame(stats[-1])
+    return Trajectory(np.array(X_out), np.array(V_out), tuple(stats))
+
+
+def frame_stats(f, iters, sub, contact, x, seconds, csec):
+    if contact is None:
+        return FrameStats(f, iters, sub, 0, 0.0, seconds, csec)
+    t = time.perf_counter()
+    st = contact.stats(x)
+    csec += time.perf_counter() - t
+    return FrameStats(f, iters, sub, st.pairs, st.max_penetration, seconds + time.perf_counter() - t, csec)

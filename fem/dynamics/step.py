@@ -1,0 +1,103 @@
+"""One backward-Euler step: minimise inertia + internal (+ barrier) from the best warm start,
+after a penalty phase when the step starts interpenetrating."""
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from fem.contact import solve_with_contact
+from fem.newton import NewtonError, newton
+from fem.potentials import Sum
+
+from .inertia import Inertia
+
+
+class _Timed:
+    """Wraps a potential and accumulates the seconds spent in it."""
+
+    def __init__(self, pot):
+        self.pot, self.seconds = pot, 0.0
+        if hasattr(pot, "max_step"):
+            self.max_step = self._timed(pot.max_step)
+
+    @property
+    def has_exact_hessian(self) -> bool:
+        return bool(getattr(self.pot, "has_exact_hessian", False))
+
+    def _timed(self, f):
+        def g(*a, **kw):
+            t = time.perf_counter()
+            try:
+                return f(*a, **kw)
+            finally:
+                self.seconds += time.perf_counter() - t
+        return g
+
+    def energy(self, x):
+        return self._timed(self.pot.energy)(x)
+
+    def gradient(self, x):
+        return self._timed(self.pot.gradient)(x)
+
+    def hessian(self, x, **kw):
+        return self._timed(self.pot.hessian)(x, **kw)
+
+
+def backward_euler_step(internal, mass, x, v, kin_dofs, target, h, g, contact, nsettings, shift=None):
+    """One backward-Euler step from (x, v) (3n,) with kinematic dofs at ``target``.
+
+    ``shift`` (3n,), optional: a guessed displacement of the whole mesh for this step (e.g.
+    the skinning motion), tried as a warm start besides the predictor x_n + h v_n + h^2 g.
+    Returns x_new, v_new, Newton iterations, seconds spent in contact.
+    """
+    x_tilde = x + h * v + h * h * np.tile(g, len(x) // 3)
+    start = x.copy()
+    start[kin_dofs] = target
+    fixed = np.zeros(len(x), bool)
+    fixed[kin_dofs] = True
+    inertial = Sum([Inertia(mass, x_tilde, h), internal])
+    # the mass term makes every step's Hessian positive definite: no rigid-mode check needed
+    # (it also misfires when fewer than six dofs are free, e.g. a single free node)
+    nsettings = replace(nsettings, check_rigid_modes=False)
+    guesses = [np.where(fixed, start, x_tilde)]          # warm start: the predictor ...
+    if shift is not None:
+        guesses.append(np.where(fixed, start, x + shift))  # ... or the guessed motion
+    if contact is None:
+        x0 = min(guesses, key=inertial.energy)
+        r = newton(inertial, x0, fixed, nsettings)
+        return r.x, (r.x - x) / h, r.stats.iterations, 0.0
+    t = time.perf_counter()
+    timers = []
+
+    def timed(p):
+        timers.append(_Timed(p))
+        return timers[-1]
+
+    if contact.penetrating(start):
+        csec = time.perf_counter() - t
+        x0 = min(guesses, key=inertial.energy)
+        r, _ = solve_with_contact(inertial, x0, contact, fixed, nsettings, wrap=timed)
+    else:
+        # kinematic move, then each guess only as far as CCD allows; a CCD-truncated guess can
+        # push resting contacts deep into the barrier, so the unmoved state competes too
+        if contact.surface.max_step(x.reshape(-1, 3), (start - x).reshape(-1, 3)) < 1.0:
+            raise NewtonError("the kinematic motion of this step collides; sub-step")
+        starts = [start]
+        s3 = start.reshape(-1, 3)
+        for gs in guesses:
+            dx = (gs - start).reshape(-1, 3)
+            # clamp only the vertices of pairs that would come close (a global clamp would also
+            # hold back the far-away flesh and leave it badly strained), then verify by CCD
+            local = dx * contact.surface.vertex_steps(s3, dx, min_distance=contact.settings.dhat)[:, None]
+            if contact.surface.max_step(s3, local) >= 1.0:
+                starts.append(start + local.ravel())
+            else:
+                a = contact.surface.max_step(s3, dx, min_distance=contact.settings.dhat)
+                starts.append(start + a * dx.ravel())
+        csec = time.perf_counter() - t
+        pot = Sum([inertial, timed(contact.barrier)])
+        x0 = min(starts, key=pot.energy)
+        r = newton(pot, x0, fixed, nsettings)
+    return r.x, (r.x - x) / h, r.stats.iterations, csec + sum(tm.seconds for tm in timers)
