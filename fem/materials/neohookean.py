@@ -17,7 +17,7 @@ compression threshold J_t by its second-order Taylor expansion about J_t
 (first-order stress, frozen stiffness), so energy, stress and stiffness are
 finite and C^2 through J = 0 and for inverted elements. The stiffness of both
 is the diagonal-space form of Irving 2004 / Teran 2005 with the 3x3 and 2x2
-blocks projected to PSD (``fem.materials.stiffness``).
+blocks projected to PSD (``fem.materials.modes``, ``fem.materials.stiffness``).
 """
 from __future__ import annotations
 
@@ -27,7 +27,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from .stiffness import stiffness_tensors
+from .stiffness import element_hessians
+from .modes import stiffness_tensors
 
 
 class InvertedElementError(ValueError):
@@ -163,7 +164,7 @@ class _NeoHookeanFamily:
         """(m, 12, 12) element blocks vol B^T (dP/dF) B for P1 gradients G (m, 4, 3)."""
         J = determinants(F)
         h1, h2 = self.volumetric(J, 2)
-        return stiffness.element_hessians(np.ascontiguousarray(F), G, volumes, float(self.mu), h1, h2, project)
+        return element_hessians(np.ascontiguousarray(F), G, volumes, float(self.mu), h1, h2, project)
 
     def stiffness_parameters(self, F: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         """(mu, h'(J) (m,), h''(J) (m,)): what the diagonal-space stiffness kernels need."""

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from fem.materials import InvertedElementError, InvertibleNeoHookean, NeoHookean
-from fem.materials.stiffness import rotation_svd
+from fem.materials.svd import rotation_svd
 
 E1 = dict(mu=1.0 / 2.6, lam=0.3 / (1.3 * 0.4))  # E = 1, nu = 0.3 (NOTES §6)
 
