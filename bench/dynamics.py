@@ -34,7 +34,7 @@ from fem.dynamics import DynamicsSettings, backward_euler, highest_frequency, lu
 from fem.materials import InvertibleNeoHookean
 from fem.newton import NewtonSettings
 from fem.potentials import Elastic
-from fem.problem import grid_bar, grid_tets
+from fem.problem import box_mesh, grid_bar
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -66,14 +66,8 @@ def arm_problem(scene: str, frames: int, fps: float):
 def bar_problem(frames: int, fps: float):
     """Procedural fallback: a 0.4 m square bar of 8 boxes, left end fixed, right end swung."""
     n = 8
-    X, T = grid_tets((np.arange(n + 1) * (0.4 / n), np.arange(3) * 0.025, np.arange(3) * 0.025), x_fastest=True)
-    faces = np.sort(T[:, [[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]]].reshape(-1, 3), axis=1)
-    u, c = np.unique(faces, axis=0, return_counts=True)
-    F = u[c == 1]
-    nrm = np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]])
-    cen = X[F].mean(1)
-    axis = np.c_[cen[:, 0], np.full(len(F), 0.025), np.full(len(F), 0.025)]
-    F[((cen - axis) * nrm).sum(1) < 0] = F[((cen - axis) * nrm).sum(1) < 0][:, [0, 2, 1]]
+    bar = box_mesh((n, 2, 2), (0.4, 0.05, 0.05), x_fastest=True)
+    X, T, F = bar.X, bar.T, bar.F
     left, right = np.flatnonzero(X[:, 0] < 1e-9), np.flatnonzero(X[:, 0] > 0.4 - 1e-9)
     kin = np.r_[left, right]
     t = np.arange(frames) / fps

@@ -2,9 +2,10 @@
 
 ``grid_tets`` is the one box-to-tet mesher: a tensor grid of nodes, each hex cell split into
 the six positively oriented tets sharing its (0,0,0)-(1,1,1) diagonal (the Kuhn split:
-conforming, exact for affine fields). ``box_mesh`` adds the outward boundary faces and puts the
-surface nodes first (``BoxMesh``: the arrays of the mesh conventions of ``tetmesh.mesh``, which
-fem does not import).
+conforming, exact for affine fields). ``box_mesh`` adds the outward boundary faces (the tet
+faces on the box's sides) and puts the surface nodes first (``BoxMesh``: the arrays of the mesh
+conventions of ``tetmesh.mesh``, which fem does not import; the boundary of any other tet mesh
+is ``tetmesh.tetgen.boundary_faces``).
 The reference problems are small quasistatic solves with known behaviour:
 used by the tests, ``python3 -m fem.convergence`` and the benchmarks.
 """
@@ -21,12 +22,15 @@ from .potentials import Elastic, Sum, Traction
 _CUBE_TETS = np.array([[0, 1, 2, 6], [0, 2, 3, 6], [0, 3, 7, 6], [0, 7, 4, 6], [0, 4, 5, 6], [0, 5, 1, 6]])
 
 
-def boundary_faces(T: np.ndarray) -> np.ndarray:
-    """(k, 3) outward boundary triangles of positively oriented tets T (m, 4)."""
+def _box_faces(X: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """(k, 3) outward boundary triangles of a grid of positively oriented tets filling a box:
+    the tet faces lying in one of the box's six side planes (a face there has no tet beyond it;
+    every boundary face of a box lies there), in tet-face order. Meshes of other shapes get
+    their boundary from ``tetmesh.tetgen.boundary_faces``."""
     faces = T[:, [[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]]].reshape(-1, 3)
-    key = np.sort(faces, axis=1)
-    _, inv, count = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    return faces[count[inv.ravel()] == 1]
+    P = X[faces]                                              # (4m, 3 corners, 3 coords)
+    on_side = ((P == X.min(axis=0)).all(axis=1) | (P == X.max(axis=0)).all(axis=1)).any(axis=1)
+    return faces[on_side]
 
 
 @dataclass(frozen=True, eq=False)
@@ -73,14 +77,15 @@ def grid_tets(axes, x_fastest: bool = False) -> tuple[np.ndarray, np.ndarray]:
     return X, T
 
 
-def box_mesh(cells=(4, 4, 4), size=(1.0, 1.0, 1.0), origin=(0.0, 0.0, 0.0)) -> BoxMesh:
+def box_mesh(cells=(4, 4, 4), size=(1.0, 1.0, 1.0), origin=(0.0, 0.0, 0.0),
+             x_fastest: bool = False) -> BoxMesh:
     """Structured tet mesh of the box [origin, origin + size] with ``cells`` (nx, ny, nz) hex cells,
-    boundary nodes first."""
+    boundary nodes first (in the grid numbering of ``grid_tets(axes, x_fastest)``)."""
     nx, ny, nz = (int(c) for c in cells)
     if min(nx, ny, nz) < 1:
         raise ValueError(f"cells must be >= 1 in every direction, got {cells}")
-    X, T = grid_tets([np.linspace(o, o + s, n + 1) for o, s, n in zip(origin, size, (nx, ny, nz))])
-    F = boundary_faces(T)
+    X, T = grid_tets([np.linspace(o, o + s, n + 1) for o, s, n in zip(origin, size, (nx, ny, nz))], x_fastest)
+    F = _box_faces(X, T)
     on_surface = np.zeros(len(X), dtype=bool)
     on_surface[F.ravel()] = True
     order = np.concatenate([np.flatnonzero(on_surface), np.flatnonzero(~on_surface)])

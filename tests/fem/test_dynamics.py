@@ -10,17 +10,15 @@ from fem.dynamics import (DynamicsSettings, Inertia, MotionError, backward_euler
 from fem.materials import InvertibleNeoHookean, NeoHookean
 from fem.newton import NewtonSettings
 from fem.potentials import Elastic, PinSprings
-from fem.problem import boundary_faces, grid_tets
+from fem.problem import box_mesh
 
 G = (0.0, 0.0, -9.81)
 
 
 def _block(origin, size, nx=1):
     """Box of nx x 1 x 1 cubes, 6 tets each, nodes x fastest; returns X, T, outward boundary faces F."""
-    size = np.broadcast_to(np.asarray(size, float), (3,))
-    X, T = grid_tets([origin[0] + np.arange(nx + 1) * size[0] / nx, origin[1] + np.array([0.0, size[1]]),
-                      origin[2] + np.array([0.0, size[2]])], x_fastest=True)
-    return X, T, boundary_faces(T)
+    m = box_mesh((nx, 1, 1), np.broadcast_to(np.asarray(size, float), (3,)), origin, x_fastest=True)
+    return m.X, m.T, m.F
 
 
 def test_single_tet_converges_first_order_in_h():
@@ -214,7 +212,6 @@ def test_motion_that_jumps_too_far_is_reported_with_its_frame():
 def _cantilever_swing(tol, frames=31, tip_speed=1e-4):
     """Issue 17 item 3: 10x2x2-cell cantilever (1 x 0.2 x 0.2 m) clamped at x = 0, its free
     end moving at tip_speed, no gravity; the backward-Euler Trajectory at 30 fps."""
-    from fem.problem import box_mesh
     mesh = box_mesh((10, 2, 2), (1.0, 0.2, 0.2))
     X, T = mesh.X, mesh.T
     internal = Elastic(X, T, InvertibleNeoHookean.from_youngs(3e4, 0.45))
