@@ -3,12 +3,12 @@
     python3 bench/contact_compare.py [--scene arm] [--json]
 
 Test configuration: the scene's arm/torso contact groups (``tetmesh.build``)
-at the rest pose (min arm-torso gap ~0.22 mean edge lengths) with a comparison
+at the rest pose (the groups apart by a fraction of an edge) with a comparison
 activation distance of 0.5 mean edge lengths so that there are pairs to find,
 and the interpenetrating armpit pose (upperarm_l -0.6 rad) for CCD (the
 linear path from rest into it) and penetration queries.
 
-Measured (median of 5 runs each, same process):
+Compared (median of 5 runs each, in one process):
 - near pairs (vertex of one group, triangle of the other, distance < d): ours
   ``ContactSurface.candidates``; fcl: one BVHModel of the other group's
   triangles against one BVHModel of octahedra around this group's vertices

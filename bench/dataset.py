@@ -112,8 +112,8 @@ def resume_check(a, sc, ref: Path) -> dict:
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    # arm: ~1-2 s a pose with contact, so its 200 poses + the pairings take ~3-4 min on 2 cores; the
-    # predictor needs a few dozen solved poses in 6-D before its starts beat the neighbour's
+    # 200 poses: the predictor needs a few dozen solved poses in 6-D before its starts beat the
+    # neighbour's, and the run has to be long past that to show the warm/cold ratio
     ap.add_argument("--scene", default="arm")
     ap.add_argument("--poses", type=int, default=200)
     ap.add_argument("--workers", type=int, default=2)

@@ -4,8 +4,7 @@
 
 Motion: the scene model (``tetmesh.build.scene_model``) driven by a procedural
 keyframed swing of ``upperarm_l`` (rotation about z down to -0.6 rad and back
-within the run: at -0.6 rad the skinned armpit interpenetrates by ~0.24 mean
-edge lengths, 16 vertices) — labelled ``motion`` in the output. When the scene model cannot
+within the run: at -0.6 rad the skinned armpit interpenetrates) — labelled ``motion`` in the output. When the scene model cannot
 be built (no ``tetmesh.build``) the bench falls back to a procedural bar swung
 at its free end, labelled ``"fallback": "procedural bar"``.
 

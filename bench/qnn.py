@@ -68,7 +68,7 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="small synthetic problem, short training")
     ap.add_argument("--json", action="store_true", help="last line: one JSON object")
     args = ap.parse_args(argv)
-    torch.set_num_threads(1)   # two threads were 7x slower per step on this loaded 2-core box
+    torch.set_num_threads(1)   # extra threads cost more per step than they gain on a shared machine
     out = Path(args.out)
     data_path = Path(args.data)
     synthetic = not data_path.exists()
@@ -80,7 +80,7 @@ def main(argv=None):
     data = load_quasistatic(data_path)
     budget = 20.0 if args.quick else args.budget
     small = synthetic or data.n_vertices < 3000
-    # small scenes: 64 px and half the channels (32->16->8->4), ~4x cheaper per step on this 2-core box
+    # small scenes: 64 px and half the channels (32->16->8->4), a cheaper step for a small surface
     cnn_cfg = CNNConfig(base_resolution=8, base_channels=32) if small else CNNConfig()
     pca_cfg = PCAMLPConfig(components=min(64, data.n_poses // 4), hidden=(256, 256))
     tcfg = dict(max_epochs=1000, patience=25, max_seconds=budget, progress=not args.json)

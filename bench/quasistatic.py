@@ -14,8 +14,8 @@ with ``skfem.helpers`` for the plain neo-Hookean stress and tangent, ``condense`
 baseline than the 4-point default). Both stop at the same force-scaled residual. The runs are
 interleaved in --baseline-repeats rounds (--repeats of ours, as many of ours in double
 precision, one baseline): ``speedup`` is the median over rounds of baseline / median(ours in
-the round), so each ratio compares runs made seconds apart on this shared machine; wall and CPU
-time (CPU time is the steadier number on a loaded machine). ``mixed_precision_gain``: double /
+the round), so each ratio compares runs made close together (the load of a shared machine
+drifts); wall and CPU time (CPU time is the steadier number under load). ``mixed_precision_gain``: double /
 mixed seconds of ours.
 
     python3 bench/quasistatic.py [--json] [--scene arm | --mesh file.npz] [--tol 1e-6]

@@ -2,7 +2,7 @@
 
 Measures (median of ``--runs`` runs each, same process):
 - the whole body (``scenes/body.toml`` settings with ``max_volume`` =
-  ``--max-volume``, default 1e-6 m^3: ~136k tets, >= 100k): TetGen
+  ``--max-volume``, default 1e-6 m^3, chosen for >= 100k tets): TetGen
   through ``tetrahedralize`` against the bare TetGen CLI on the same input
   (the wrapper's overhead ratio), and the ``-d`` self-intersection check;
 - the Laplace weight propagation of every weighted bone (factor once, all
@@ -38,7 +38,7 @@ from tetmesh.tetgen import (TetgenSettings, self_intersections, tetgen_binary,  
 from tetmesh.weights import harmonic_extension, laplacian, propagate_weights  # noqa: E402
 
 GOALS = {"tetgen_s": 5.0, "weights_s": 5.0}
-#: the body at >= 100k tets with margin (~136k); the body scene's own 5e-7 gives ~209k
+#: the body at >= 100k tets with margin (coarser than the body scene's own 5e-7)
 BODY_MAX_VOLUME = 1e-6
 
 

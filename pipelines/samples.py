@@ -179,7 +179,7 @@ def displacement_sensitivity(model, theta: np.ndarray, x: np.ndarray, eps: float
     if ph.contact is not None:
         pot = Sum([pot, ph.contact.barrier])
     A, x_skin, dA, dxs = _skin_differences(model, theta, cols, eps)
-    try:                         # the k (6 on the arm) right-hand sides in one solve
+    try:                         # the k right-hand sides (one per sampled angle) in one solve
         dx = equilibrium_sensitivity(pot, x, ph.fixed, dxs.reshape(len(cols), -1)).reshape(dxs.shape)
     except LinearSolveError:     # indefinite, or too ill-conditioned to refine
         return None

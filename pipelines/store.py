@@ -51,7 +51,7 @@ HDF5 schema
     /failed     theta (q, b, 3), sample_id (q,), stats/* for unconverged solves
 
 Chunks are one sample along P (``(1, n, 3)``): trainers read random poses.
-No compression: float positions compress only 7-15 % and it slows random reads.
+No compression: float positions compress little and it slows random reads.
 
 ``OUT/<scene>/dynamics.h5``::
 

@@ -1,10 +1,9 @@
 """Warm starts for a set of random poses: solve in waves, predict each start from all solved so far.
 
-A random pose's nearest solved neighbour is far away in a 6-D joint space (on the arm's
-200 poses ~0.5 rad), and carrying the neighbour's displacement into the new skinning frames
-(``tasks.warm_start``) leaves a start 4.4 mm RMS from the equilibrium (skinning: 6.8 mm).
-Interpolating the displacement field over *all* solved poses does far better, so the poses are
-solved in waves:
+A random pose's nearest solved neighbour is far away in a many-angle joint space, so carrying
+the neighbour's displacement into the new skinning frames (``tasks.warm_start``) starts far
+from the equilibrium. Interpolating the displacement field over *all* solved poses starts
+closer, so the poses are solved in waves:
 
 1. ``solve_order`` — inside out: the poses by increasing distance from rest in joint-angle
    space, so the first wave is cheap cold solves and each later wave a shell just beyond the
@@ -16,13 +15,9 @@ solved in waves:
    every solved pose, with a linear polynomial tail, quadratic once there are three poses per
    quadratic term; a wave's starts are its predictions, x0 = x_skin(θ) + R(θ) d(θ).
 
-Measured on the arm's 200 solved poses (6 varying angles; RMS distance of the start to the
-equilibrium over free nodes, median per wave of a farthest-point order in doubling waves, the
-kernels compared on the same schedule): history 16 → 3.9 mm,
-32 → 1.8, 64 → 1.1, 128 → 0.36 mm. Thin-plate splines gave 3.8 / 1.9 / 1.3 / 0.55 mm, a linear
-kernel 4.0 / 2.1 / 1.5 / 0.73 mm; carrying the nearest solved neighbour's displacement
-(``tasks.warm_start``) 6.6 / 6.2 / 5.5 / 3.5 mm, plain skinning 6.8 mm. The starts of one wave depend only on
-the samples solved before it, not on which worker finished first, so a run is reproducible.
+The starts of one wave depend only on the samples solved before it, not on which worker
+finished first, so a run is reproducible (the README's warm-start paragraph has the start
+errors of the kernels and orders).
 
 Determinism: the waves are a function of the pose set alone (``plan``: ``SEED`` single-pose
 waves, then growth ``WAVE_GROWTH``, whatever the worker count and whatever is already stored), and a wave's starts are predicted from exactly the samples of the waves before it,
@@ -94,15 +89,11 @@ def solve_order(thetas: np.ndarray) -> np.ndarray:
     """(P,) permutation: the poses ``thetas (P, b, 3)`` inside out, by increasing distance
     from the rest pose (Euclidean in θ; ties in input order).
 
-    The first wave has no prediction and starts from the skin: near-rest poses are cheap cold
-    solves (on the arm skinning leaves the 8 nearest rest 3.2 mm RMS from their equilibria, the
-    8 extremes 7.7 mm). Every later wave is a shell just outside the poses solved before it, so
-    its predictions extrapolate a short way (the linear tail of the RBF) from a dense history,
-    and the extremes, the hardest poses, come last with the largest history. Start errors over
-    the arm's 200 poses with waves growing by 1.5 (mean / first 32 poses): inside out 1.47 /
-    2.68 mm; farthest-point order from rest (each next pose the farthest from those chosen:
-    every prefix covers the space, later poses interpolate) 1.71 / 5.5 mm, after the 8 nearest
-    rest 1.62 / 4.8 mm. Dataset runs: 6.5 against 6.8 Newton iterations a pose."""
+    The first wave has no prediction and starts from the skin: near-rest poses, where the skin
+    is closest to the equilibrium, are cheap cold solves. Every later wave is a shell just
+    outside the poses solved before it, so its predictions extrapolate a short way (the linear
+    tail of the RBF) from a dense history, and the extremes, the hardest poses, come last with
+    the largest history."""
     if len(thetas) == 0:
         return np.zeros(0, np.int64)
     t = np.asarray(thetas, np.float64).reshape(len(thetas), -1)
@@ -116,8 +107,7 @@ def waves(todo: np.ndarray, n_solved: int, seed: int, growth: float = 2.0) -> li
     already on disk, plus the earlier waves; at least ``seed``): a wave's starts are predicted
     from all the samples solved before it. ``growth`` 2 gives sizes 8, 8, 16, 32, ...
     (log2 P synchronisation points), 1.5 gives 8, 8, 8, 12, 18, ... (more, smaller waves
-    whose poses are predicted from a history nearer their own index; 6.8 against 7.0 Newton
-    iterations a pose over the arm's 200 poses)."""
+    whose poses are predicted from a history nearer their own index)."""
     if not growth > 1:
         raise ValueError(f"wave growth must be > 1, got {growth}")
     todo = np.asarray(todo, np.int64)
@@ -139,18 +129,14 @@ class DisplacementPredictor:
         displacements (``tasks.local_displacement``).
     min_per_dim : without gradients the fit needs at least this many solved poses per varying
         angle (plus one); fewer (an early wave) and ``predict`` returns None: a linear fit
-        through a handful of poses in 6-D predicts worse than plain skinning (10.6 vs 6.8 mm
-        RMS from 8 poses).
+        through a handful of poses in many angles predicts worse than plain skinning.
     gradients : optional, one item per pose: None or (J (k, N, 3), columns (k,)) with
         J[c] = dD/dθ.ravel()[columns[c]] (``pipelines.samples.displacement_sensitivity``).
         When every pose has them, the fit is gradient-enhanced: each pose adds Taylor
         pseudo-points D ± ``step`` J[c] at θ ± ``step`` along each angle, and the RBF runs on
         the coordinates of D in an orthonormal basis of the history (the displacements, plus
-        the gradients while that is at most ``GRADIENT_BASIS`` vectors), with a linear tail.
-        On the arm's solved poses in solve order (mean start error, next 12 poses):
-        history 8 → 0.92 mm (no plain fit there), 16 → 0.44 (plain 1.22), 32 → 0.72 (1.39),
-        64 → 0.53 (1.12), 128 → 0.33 (0.83), 180 → 0.52 mm (1.01); the basis of the
-        displacements alone gave 1.45 / 0.73 mm at 8 / 16 poses, the same from 32 on.
+        the gradients while that is at most ``GRADIENT_BASIS`` vectors), with a linear tail:
+        the gradients give early waves a prediction at all and later ones a closer start.
     step : pseudo-point offset (rad).
     """
     GRADIENT_BASIS = 256

@@ -62,7 +62,7 @@ class PardisoFactor:
 
         When A has the stored sparsity pattern of the matrix analysed last (same indptr and
         indices arrays: every Hessian of one Newton solve), PARDISO's symbolic analysis (the
-        METIS ordering and the symbolic factorisation, phase 11: about half the cost of a
+        METIS ordering and the symbolic factorisation, phase 11: a large share of a
         factorisation) is kept and only the numeric factorisation (phase 22) runs; any other
         pattern gets a fresh analysis. Raises LinearSolveError when A is singular (the
         analysis is kept for the next refactor; ``solve`` raises until then)."""
