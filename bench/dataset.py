@@ -143,8 +143,8 @@ def main(argv=None) -> dict:
     thetas = poses.training_poses(sc, model.skeleton, accept=stages.pose_filter(sc, model))
     done = {int(s): k for k, s in enumerate(sid)}
     # stratified over the run's solve order (pipelines.stages._quasistatic_waves: inside out),
-    # so each wave is paired in proportion to its size; spreading
-    # over sample ids instead (a random order) gave 0.449 and 0.633 on two runs of one code
+    # so each wave is paired in proportion to its size (a random order, e.g. by sample id, makes
+    # the ratio depend on which poses the draw happens to pick)
     run_order = [int(i) for i in solve_order(thetas) if int(i) in done]
     pairs = [run_order[int(k)] for k in np.unique(np.linspace(0, len(run_order) - 1,
                                                              min(a.cold, len(run_order))).round())]

@@ -70,8 +70,8 @@ class StepSolver:
         rigid modes held). Every matrix is factored by Cholesky first, by LDL^T where that
         fails; an exact Hessian (``definite`` False) that Cholesky rejected once goes straight
         to LDL^T for the rest of the solve. An indefinite exact Hessian still gives a usable
-        Newton direction often enough (Newton checks descent): with the penalty of an
-        interpenetrating arm pose, refusing it turned a 6-step quadratic tail into 11 linear steps.
+        Newton direction often enough (Newton checks descent), and refusing it would trade the
+        quadratic tail for a linear one.
 
         ``lagged``: try CG preconditioned by the current factors even after lagged CG has run
         over budget in this solve (the caller knows A is close to the factored matrix: the
