@@ -15,12 +15,13 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-import sys
 import time
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Iterator
+
+from pipelines.progress import steps
 
 THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
               "NUMBA_NUM_THREADS": "1", "MALLOC_TRIM_THRESHOLD_": "65536"}
@@ -43,8 +44,6 @@ WORKER_WAIT = 60
 NO_WORKER_TIMEOUT = 60
 # seconds between checks that workers are left while tasks run
 POLL = 1.0
-# seconds between progress lines in a log that is not a terminal (a bar writes one per update there)
-LOG_EVERY = 60
 
 
 class ClusterError(RuntimeError):
@@ -232,7 +231,7 @@ def run(c, fn: Callable, items: Iterable, *, retries: int = 2, progress: bool = 
 
 def gather(c, futures: list, *, progress: bool = True, desc: str = "tasks",
            on_result: Callable | None = None) -> tuple[list, list[TaskFailure]]:
-    """Collect the futures of client ``c`` as they finish, with progress (``steps``); task
+    """Collect the futures of client ``c`` as they finish, with progress (``pipelines.progress.steps``); task
     failures are reported, not raised. Raises ``ClusterError`` when the cluster has had no
     worker for ``NO_WORKER_TIMEOUT`` seconds."""
     from distributed import wait
@@ -267,39 +266,6 @@ def no_workers_message(c, pending: int, total: int) -> str:
     return (f"no Dask worker left on {address} for {NO_WORKER_TIMEOUT} s, {pending} of {total} task(s) "
             f"unfinished; the finished samples are stored: start workers (`dask worker {address}`) and "
             f"rerun to resume")
-
-
-class _Lines:
-    """Progress as a line now and then and one at the end, for a log that is not a terminal."""
-
-    def __init__(self, total: int, desc: str, quiet: bool = False):
-        self.total, self.desc, self.quiet, self.n = total, desc, quiet, 0
-        self.t0 = self.last = time.monotonic()
-
-    def update(self, n: int = 1) -> None:
-        self.n += n
-        if time.monotonic() - self.last >= LOG_EVERY:
-            self.last = time.monotonic()
-            self.line()
-
-    def line(self) -> None:
-        if not self.quiet:
-            print(f"{self.desc}: {self.n}/{self.total} task(s) done, {time.monotonic() - self.t0:.0f} s",
-                  file=sys.stderr, flush=True)
-
-
-@contextlib.contextmanager
-def steps(total: int, desc: str, progress: bool = True):
-    """Progress over ``total`` tasks (``.update(n)``): a tqdm bar on a terminal, else a line
-    every ``LOG_EVERY`` seconds and one when the step ends; nothing if not ``progress``."""
-    if progress and sys.stderr.isatty():
-        from tqdm import tqdm
-        with tqdm(total=total, desc=desc, unit="task") as bar:
-            yield bar
-        return
-    lines = _Lines(total, desc, quiet=not progress)
-    yield lines
-    lines.line()
 
 
 def chunks(n: int, size: int) -> Iterator[slice]:

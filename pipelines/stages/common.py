@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pipelines import cluster
+from pipelines.progress import steps
 
 
 @dataclass(frozen=True)
@@ -94,10 +95,10 @@ def task_slots(c, workers: int, scheduler) -> int:
 
 def run_serial(fn, items, progress: bool, desc: str):
     """``fn(item)`` for every item in this process, on one thread like a worker (the same
-    bits); failures reported like a Dask task's, progress like ``cluster.steps``."""
+    bits); failures reported like a Dask task's, progress like ``pipelines.progress.steps``."""
     results, failures = [], []
     items = list(items)
-    with cluster.steps(len(items), desc, progress) as bar:
+    with steps(len(items), desc, progress) as bar:
         for i, it in enumerate(items):
             try:
                 with cluster.one_thread():

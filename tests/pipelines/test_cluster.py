@@ -55,17 +55,6 @@ def test_preflight_passes_on_local_workers_and_leaves_nothing(client, tmp_path):
     assert not list(tmp_path.iterdir())
 
 
-def test_progress_in_a_log_is_a_line_per_step_not_per_task(capsys):
-    with cluster.steps(5, "bar quasistatic, wave 1/3") as bar:      # stderr is captured: not a terminal
-        for _ in range(5):
-            bar.update(1)
-    lines = capsys.readouterr().err.splitlines()
-    assert len(lines) == 1 and lines[0].startswith("bar quasistatic, wave 1/3: 5/5 task(s) done")
-    with cluster.steps(5, "quiet", progress=False) as bar:
-        bar.update(5)
-    assert capsys.readouterr().err == ""
-
-
 def test_stage_outputs_take_the_umask_mode(tmp_path):
     """The published HDF5, the samples and the input record: 0666 less the umask, not 0600."""
     import json
