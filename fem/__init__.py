@@ -1,11 +1,11 @@
 """fleshforge: fem -- physics on a tet mesh.
 
 ``elements`` (rest shapes, P1 gradients), ``materials`` (plain and invertible
-neo-Hookean: energy density / stress / PSD-projected stiffness of F),
-``assembly`` (fixed CSR pattern), ``potentials`` (Elastic, PinSprings, Gravity,
-Traction, Sum: energy / gradient / hessian of x (3n,)), ``newton`` (one generic
-Newton with Armijo line search, stats, explicit failure), ``linear`` (direct or
-AMG-CG), ``problem`` (procedural meshes and reference problems),
+neo-Hookean: energy density / stress / PSD-projected stiffness of F; ``svd``, ``modes``,
+``stiffness`` the numba kernels), ``assembly`` (fixed CSR pattern), ``potentials`` (Elastic,
+PinSprings, Gravity, Traction, Sum: energy / gradient / hessian of x (3n,)), ``newton`` (one
+generic Newton: settings, free dofs, Armijo line search, the loop; stats, explicit failure),
+``linear`` (direct or AMG-CG), ``problem`` (the box mesher and reference problems),
 ``convergence`` (``make convergence``), ``sensitivity`` (equilibrium derivatives by the
 implicit-function theorem); ``contact`` and ``dynamics`` build on them.
 """
