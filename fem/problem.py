@@ -5,7 +5,7 @@ the six positively oriented tets sharing its (0,0,0)-(1,1,1) diagonal (the Kuhn 
 conforming, exact for affine fields). ``box_mesh`` adds the outward boundary faces (the tet
 faces on the box's sides) and puts the surface nodes first (``BoxMesh``: the arrays of the mesh
 conventions of ``tetmesh.mesh``, which fem does not import; the boundary of any other tet mesh
-is ``tetmesh.tetgen.boundary_faces``).
+is ``tetmesh.mesh.boundary_faces``).
 The reference problems are small quasistatic solves with known behaviour:
 used by the tests, ``python3 -m fem.convergence`` and the benchmarks.
 """
@@ -26,7 +26,7 @@ def _box_faces(X: np.ndarray, T: np.ndarray) -> np.ndarray:
     """(k, 3) outward boundary triangles of a grid of positively oriented tets filling a box:
     the tet faces lying in one of the box's six side planes (a face there has no tet beyond it;
     every boundary face of a box lies there), in tet-face order. Meshes of other shapes get
-    their boundary from ``tetmesh.tetgen.boundary_faces``."""
+    their boundary from ``tetmesh.mesh.boundary_faces``."""
     faces = T[:, [[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]]].reshape(-1, 3)
     P = X[faces]                                              # (4m, 3 corners, 3 coords)
     on_side = ((P == X.min(axis=0)).all(axis=1) | (P == X.max(axis=0)).all(axis=1)).any(axis=1)

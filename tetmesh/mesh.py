@@ -6,12 +6,39 @@ Conventions (stable; later stages lean on them):
 - ``F : (k, 3) int64`` boundary triangles, outward normals.
 - the first ``n_surface`` nodes are the surface vertices, in the order of the
   input surface (TetGen ``-Y``), so surface arrays index the mesh directly.
+
+``boundary_faces`` is the one tet-boundary extraction (fem's box mesher, which cannot import
+this package, takes the faces on the box's sides instead).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+
+#: outward faces of a positively oriented tet (0, 1, 2, 3): face i is opposite vertex i
+TET_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
+
+
+def face_keys(F: np.ndarray, n: int) -> np.ndarray:
+    """(k,) int64 orientation-free key of each triangle (its sorted vertex triple)."""
+    if n >= 2 ** 21:
+        raise ValueError(f"{n} nodes exceed the 2^21 a face key can index")
+    S = np.sort(F, axis=1).astype(np.int64)
+    return (S[:, 0] << 42) | (S[:, 1] << 21) | S[:, 2]
+
+
+def boundary_faces(T: np.ndarray) -> np.ndarray:
+    """(k, 3) faces used by exactly one tet, outward for positively oriented ``T``."""
+    faces = T[:, TET_FACES].reshape(-1, 3)
+    key = face_keys(faces, int(T.max()) + 1)
+    order = np.argsort(key, kind="stable")
+    k = key[order]
+    lone = np.ones(len(k), bool)
+    same = k[1:] == k[:-1]
+    lone[1:] &= ~same
+    lone[:-1] &= ~same
+    return faces[order[lone]]
 
 
 @dataclass(frozen=True, eq=False)

@@ -19,7 +19,7 @@ _PAIRS = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]])
 def face_normals(X: np.ndarray, T: np.ndarray) -> np.ndarray:
     """(m, 4, 3) unit outward normals of each tet's faces (face i opposite vertex i),
     for positively oriented tets."""
-    from tetmesh.tetgen import TET_FACES
+    from tetmesh.mesh import TET_FACES
     P = X[T[:, TET_FACES]]                                # (m, 4, 3, 3)
     n = np.cross(P[:, :, 1] - P[:, :, 0], P[:, :, 2] - P[:, :, 0])
     return n / np.linalg.norm(n, axis=2, keepdims=True)

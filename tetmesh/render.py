@@ -17,7 +17,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.collections import PolyCollection  # noqa: E402
 
-from tetmesh.tetgen import boundary_faces  # noqa: E402
+from tetmesh.mesh import boundary_faces  # noqa: E402
 
 
 def view_basis(up: np.ndarray, azimuth_deg: float = 0.0) -> np.ndarray:

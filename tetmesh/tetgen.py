@@ -20,15 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
-from tetmesh.mesh import TetMesh
+from tetmesh.mesh import TetMesh, boundary_faces, face_keys
 
 #: binary looked up on PATH (tests monkeypatch it to simulate a missing install)
 TETGEN = "tetgen"
 INSTALL_HINT = "install it with `apt-get install tetgen` (Debian/Ubuntu) or `make install`"
-#: outward faces of a positively oriented tet (0, 1, 2, 3): face i is opposite vertex i
-TET_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
-
-
 class TetgenError(RuntimeError):
     """TetGen failed. ``returncode`` (None if it never ran), ``message`` (its own
     output, stdout+stderr) and ``command`` (the argv list) say how."""
@@ -171,27 +167,6 @@ def read_ele(path: Path) -> np.ndarray:
     """(m, 4) int64 tets of a TetGen ``.ele`` file (zero-based, as written with ``-z``)."""
     (m, npt, nattr), body = _table(path)
     return body.reshape(m, 1 + npt + nattr)[:, 1:5].astype(np.int64)
-
-
-def face_keys(F: np.ndarray, n: int) -> np.ndarray:
-    """(k,) int64 orientation-free key of each triangle (its sorted vertex triple)."""
-    if n >= 2 ** 21:
-        raise ValueError(f"{n} nodes exceed the 2^21 a face key can index")
-    S = np.sort(F, axis=1).astype(np.int64)
-    return (S[:, 0] << 42) | (S[:, 1] << 21) | S[:, 2]
-
-
-def boundary_faces(T: np.ndarray) -> np.ndarray:
-    """(k, 3) faces used by exactly one tet, outward for positively oriented ``T``."""
-    faces = T[:, TET_FACES].reshape(-1, 3)
-    key = face_keys(faces, int(T.max()) + 1)
-    order = np.argsort(key, kind="stable")
-    k = key[order]
-    lone = np.ones(len(k), bool)
-    same = k[1:] == k[:-1]
-    lone[1:] &= ~same
-    lone[:-1] &= ~same
-    return faces[order[lone]]
 
 
 def _run(args: list[str], cwd: Path, quiet: bool) -> subprocess.CompletedProcess:
