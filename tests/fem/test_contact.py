@@ -6,6 +6,7 @@ import scipy.sparse.linalg as spla
 
 from fem.contact import (BarrierContact, ContactRegionError, ContactSurface, PenetrationPenalty,
                          additive_ccd)
+from fem.problem import box_mesh
 
 TRI = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 # (foot point on TRI, direction inside that feature's Voronoi region), per region code
@@ -27,10 +28,9 @@ def _pair_scene(region, dist, seed=0):
 
 
 def _cube(origin, size):
-    V = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float)
-    F = np.array([[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4],
-                  [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]])
-    return V * size + origin, F
+    """(8, 3) corners (x fastest: the bottom four first) and (12, 3) outward triangles of a cube."""
+    m = box_mesh((1, 1, 1), (size, size, size), origin, x_fastest=True)
+    return m.X, m.F
 
 
 def _two_cubes(gap):

@@ -108,9 +108,8 @@ def test_stability_rows_come_from_the_benchmark(written):
         assert "bench/stability.py" in page.html(r | {"stability": r["stability"][3:]}, note)
 
 
-def test_surface_volume_of_a_unit_cube():
-    V = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float)
-    F = np.array([[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4],
-                  [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]])
-    assert rep.surface_volume(V, F) == pytest.approx(1.0)
-    assert rep.surface_volume(2 * V, F) == pytest.approx(8.0)
+def test_surface_volume_of_a_box():
+    from fem.problem import box_mesh
+    box = box_mesh((2, 3, 1), (1.0, 2.0, 3.0), (-0.5, 0.2, 1.0))
+    assert rep.surface_volume(box.X, box.F) == pytest.approx(6.0)
+    assert rep.surface_volume(2 * box.X, box.F) == pytest.approx(48.0)

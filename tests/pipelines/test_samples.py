@@ -77,9 +77,9 @@ def _cube_pair(gap):
     """(16, 3) vertices of a unit cube and a 0.5 cube above it, its bottom ``gap`` over the top
     (negative: inside), and their SelfContact."""
     from fem.contact import ContactSettings, ContactSurface, SelfContact
-    V = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]], float)
-    F = np.array([[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4],
-                  [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]])
+    from fem.problem import box_mesh
+    cube = box_mesh((1, 1, 1), x_fastest=True)
+    V, F = cube.X, cube.F
     X = np.vstack([V, 0.5 * V + [0.2, 0.3, 1.0 + gap]])
     surf = ContactSurface(np.vstack([F, F + 8]), [(np.arange(12), np.arange(12, 24))])
     return X, SelfContact(surf, ContactSettings(dhat=0.01, stiffness=1.0, penalty_stiffness=10.0, depth=0.3))
