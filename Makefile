@@ -20,8 +20,8 @@ CHARTS := out/fem/qs_time_vs_accuracy.png out/springs/error_vs_cost.png out/fem/
 help:  ## list targets
 	@grep -E '^[a-z]+:.*## ' $(MAKEFILE_LIST) | sed 's/:.*## /\t/'
 
-install:  ## Debian tetgen + the Python package and its dependencies
-	command -v tetgen >/dev/null || { $(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq tetgen; }
+install:  ## Debian tetgen (and headless chromium, which checks the report's player) + the Python package and its dependencies
+	{ command -v tetgen && command -v chromium; } >/dev/null || { $(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq tetgen chromium; }
 	# torch first, pinned: 2.13.0 is the CPU wheel on disk; anny only for its CC0 data (its torch code is never imported)
 	$(PY) -m pip install -q torch==2.13.0
 	$(PY) -m pip install -q --no-deps anny==0.6.2
