@@ -77,7 +77,7 @@ def _scene(name: str, n: int, compare_every: int = 0):
 def resume_check(a, sc, ref: Path) -> dict:
     """Run the dataset of ``sc`` again in ``OUT/resume`` in a subprocess, SIGKILL it once a third
     of the samples are stored, resume it here, and compare every array with ``ref``."""
-    root = a.out / "resume"
+    root = (a.out / "resume").resolve()      # the subprocess runs in root: an absolute --out
     shutil.rmtree(root, ignore_errors=True)
     d = root / sc.name
     d.mkdir(parents=True)

@@ -68,7 +68,7 @@ def player_data(F, fps: float, positions: dict, errors_mm: dict | None = None, m
     radius = 0.55 * float(np.linalg.norm(rest.max(0) - rest.min(0)))
     return {"n_vertices": int(n), "n_frames": int(N), "fps": float(fps), "faces": _b64(F.astype(np.uint32)),
             "views": views, "center": center.tolist(), "half": half.tolist(),
-            "view_center": (0.5 * (rest.min(0) + rest.max(0))).tolist(), "radius": radius,
+            "radius": radius,
             "up": list(map(float, up)), "front": list(map(float, front)), "max_mm": float(max_mm),
             "start_frame": 0}
 
