@@ -100,7 +100,8 @@ def body_runtime(qnn, tmp: Path) -> dict:
     d = Deformer(tmp / "body")
     clip = SHARED_MOTIONS / "cmu_13_18_boxing.bvh"
     m = d.bvh_motion(clip, seconds=2.0)
-    d.play(m.theta[:3], m.root_translation[:3])                 # warm (numba, onnxruntime)
+    d.play(m.theta[:3], m.root_translation[:3])                 # warm (numba, onnxruntime) ...
+    d.play(m.theta[:3], m.root_translation[:3], stepper=True)   # ... both spring paths
     p = d.play(m.theta, m.root_translation)
     fast = d.play(m.theta, m.root_translation, stepper=True)
     return {"runtime_ms_per_frame": 1000.0 * p.seconds / len(m.theta),

@@ -140,31 +140,14 @@ class Deformer:
         return {k: r[k] for k in r.files}
 
 
-def polar_rotations(M, tol: float = 1e-13, max_iters: int = 30) -> np.ndarray:
-    """(..., 3, 3) rotation factor of the polar decomposition of (..., 3, 3) ``M`` by
-    Newton's iteration R <- (R + R^-T) / 2 (Higham), vectorised; blended skinning
-    transforms are near rotations, so a few iterations replace a batched SVD.
-    R^-T is the cofactor matrix over det.
-    """
-    M = np.asarray(M, np.float64)
-    r = [[np.array(M[..., i, j]) for j in range(3)] for i in range(3)]     # components: cheap elementwise ops
-    for _ in range(max_iters):
-        c = [[r[(i + 1) % 3][(j + 1) % 3] * r[(i + 2) % 3][(j + 2) % 3]
-              - r[(i + 1) % 3][(j + 2) % 3] * r[(i + 2) % 3][(j + 1) % 3] for j in range(3)] for i in range(3)]
-        det = r[0][0] * c[0][0] + r[0][1] * c[0][1] + r[0][2] * c[0][2]
-        if np.any(det <= 0):
-            raise BundleError("a blended skinning transform has det <= 0 (no rotation factor); "
-                              "check the bundle's weights")
-        inv = 0.5 / det
-        change = 0.0
-        for i in range(3):
-            for j in range(3):
-                new = 0.5 * r[i][j] + inv * c[i][j]
-                change = max(change, float(np.abs(new - r[i][j]).max(initial=0.0)))
-                r[i][j] = new
-        if change < tol:
-            break
-    return np.stack([np.stack(row, axis=-1) for row in r], axis=-2)
+def polar_rotations(M) -> np.ndarray:
+    """(..., 3, 3) rotation factors of blended skinning transforms (``tetmesh.skinning``'s Newton
+    polar iteration); a transform without one (det <= 0) is a ``BundleError``."""
+    from tetmesh.skinning import polar_rotations as polar
+    try:
+        return polar(M, method="newton")
+    except ValueError as e:
+        raise BundleError(f"{e} (a blended skinning transform has det <= 0: check the bundle's weights)") from e
 
 
 def errors_mm(play: Playback, x_D: np.ndarray) -> dict:

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from pipelines.store import SampleStore
+from tetmesh.skinning import polar_rotations
 
 
 @dataclass(frozen=True)
@@ -68,18 +69,6 @@ def model_of(physics: Physics, scene, out) -> object:
 
 
 # --- frames and warm starts ------------------------------------------------
-
-def polar_rotations(A: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) rotation factor R of the polar decomposition A = R S (det R = +1)."""
-    U, _, Vt = np.linalg.svd(A)
-    R = U @ Vt
-    flip = np.linalg.det(R) < 0
-    if np.any(flip):
-        U = U.copy()
-        U[flip, :, -1] *= -1
-        R = U @ Vt
-    return R
-
 
 def skin_frames(model, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Skinned positions (N, 3) and local frames R (N, 3, 3) of every node at pose ``theta (b, 3)``."""
