@@ -35,6 +35,11 @@ HDF5 schema
     x_qs_volume (P, N, 3) float32   equilibrium of all N mesh nodes
     converged   (P,) bool           all True (failed solves are in /failed)
     sample_id   (P,) int64          index of the pose in the stage's pose list
+    optional, where the physics has a sensitivity (``pipelines.samples``):
+    dd_local    (P, k, n, 3) float32  d d_local / d theta.ravel()[sens_columns] (zeros
+                                    where has_sens is False)
+    sens_columns (k,) int64         the sampled angles, indices into theta[p].ravel()
+    has_sens    (P,) bool           the sample's sensitivity exists (its Hessian was usable)
     stats/iterations (P,) int64, stats/residual (P,) float64,
     stats/seconds (P,) float64, stats/warm (P,) bool, stats/start (P,) S9:
                                     the start whose equilibrium is kept: "skin",

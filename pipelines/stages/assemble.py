@@ -20,6 +20,23 @@ def failed_count(path: Path) -> int:
         return 0
 
 
+def sensitivity_arrays(good, n: int) -> dict:
+    """``dd_local (P, k, n, 3)``, ``sens_columns (k,)``, ``has_sens (P,)`` from the samples'
+    ``dD_dtheta (k, N, 3)`` (the surface nodes are the first n) where any has one, else {}.
+
+    good : [(index, sample dict)]; a sample without a sensitivity (or with other columns)
+    keeps zeros and ``has_sens = False`` rather than being dropped."""
+    first = next((s for _, s in good if "dD_dtheta" in s), None)
+    if first is None:
+        return {}
+    cols = np.asarray(first["dD_columns"], np.int64)
+    has = np.array(["dD_dtheta" in s and np.array_equal(s["dD_columns"], cols) for _, s in good], bool)
+    dd = np.zeros((len(good), len(cols), n, 3), np.float32)
+    for p in np.flatnonzero(has):
+        dd[p] = good[p][1]["dD_dtheta"][:, :n]
+    return {"dd_local": (dd, np.float32), "sens_columns": (cols, np.int64), "has_sens": (has, bool)}
+
+
 def quasistatic(scene, model, store: SampleStore, keys, thetas, content, code, path) -> dict:
     """Gather the per-sample files into ``quasistatic.h5`` (atomically); returns the counts of
     failed, missing and multi-equilibrium samples."""
@@ -58,6 +75,7 @@ def quasistatic(scene, model, store: SampleStore, keys, thetas, content, code, p
             "x_qs_volume": (stack(good, "x", (N, 3), np.float32), np.float32),
             "converged": (np.ones(len(good), bool), bool),
             "sample_id": (np.array([i for i, _ in good], np.int64), np.int64)}
+    root.update(sensitivity_arrays(good, n))
     stats = {"iterations": (stat(good, "iterations", np.int64), np.int64),
              "residual": (stat(good, "residual", np.float64, np.nan), np.float64),
              "seconds": (secs, np.float64), "warm": (stat(good, "warm", bool, False), bool),

@@ -51,6 +51,8 @@ def _check_qs(f, problems: list, name: str) -> None:
             problems.append(f"{name}: {k} has shape {f[k].shape}, expected ({P},) ({fix})")
     if (f["stats/iterations"][()] < 0).any() or (f["stats/seconds"][()] < 0).any():
         problems.append(f"{name}: negative stats/iterations or stats/seconds ({fix})")
+    if "dd_local" in f:
+        _check_sensitivity(f, problems, name, P, sizes["n"], fix)
     R = f["A_rot"][()].astype(np.float64)
     orth = np.abs(np.einsum("pnji,pnjk->pnik", R, R) - np.eye(3)).max(axis=(1, 2, 3))
     if (orth > 1e-4).any():
@@ -64,6 +66,19 @@ def _check_qs(f, problems: list, name: str) -> None:
     F = f["surface/F"][()]
     if F.size and (F.min() < 0 or F.max() >= sizes["n"]):
         problems.append(f"{name}: surface/F indexes outside the {sizes['n']} surface vertices")
+
+
+def _check_sensitivity(f, problems: list, name: str, P: int, n: int, fix: str) -> None:
+    k = f["sens_columns"].shape[0] if "sens_columns" in f else -1
+    if "has_sens" not in f or k < 0 or f["has_sens"].shape != (P,) or f["dd_local"].shape != (P, k, n, 3):
+        problems.append(f"{name}: dd_local / sens_columns / has_sens do not fit (P={P}, n={n}) ({fix})")
+        return
+    cols = f["sens_columns"][()]
+    if len(cols) and (cols.min() < 0 or cols.max() >= f["theta"][0].size):
+        problems.append(f"{name}: sens_columns outside theta's {f['theta'][0].size} angles ({fix})")
+    bad = _finite_rows(f["dd_local"][()])
+    if len(bad):
+        problems.append(f"{name}: non-finite dd_local in samples {bad[:5].tolist()} ({fix})")
 
 
 def _check_dyn(f, problems: list, name: str) -> None:

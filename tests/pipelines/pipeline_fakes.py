@@ -153,6 +153,11 @@ def sensitivity(m: FakeModel, theta, x):
     return np.ones((2, N, 3), np.float32) * np.array([1.0, -1.0], np.float32)[:, None, None], np.array([0, 4])
 
 
+def partial_sensitivity(m: FakeModel, theta, x):
+    """``sensitivity`` where the elbow's z angle is <= 0, None (no usable Hessian) elsewhere."""
+    return None if theta[1, 2] > 0 else sensitivity(m, theta, x)
+
+
 def simulate(m: FakeModel, thetas, fps, state=None, root_translation=None):
     """Backward Euler of unit masses on springs to their skinned targets (closed form)."""
     h, k, c = 1.0 / fps, 400.0, 4.0

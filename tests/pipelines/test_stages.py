@@ -264,3 +264,35 @@ def test_samples_store_their_sensitivity_and_later_waves_fit_it(tmp_path, monkey
     fits.clear()
     stages.dataset(scene(n=16), tmp_path / "plain", physics=fakes.PHYSICS, progress=False, workers=0)
     assert fits and not any(fits)
+
+
+def test_the_published_file_carries_the_sensitivity_with_a_mask_where_a_sample_has_none(tmp_path):
+    import dataclasses
+    import h5py
+    from pipelines.store import verify_h5
+    phys = dataclasses.replace(fakes.PHYSICS, sensitivity="pipeline_fakes:partial_sensitivity")
+    r = stages.dataset(scene(n=16), tmp_path, physics=phys, progress=False, workers=0)
+    store = SampleStore(tmp_path / "fakebar" / "quasistatic")
+    with h5py.File(r.path, "r") as f:
+        P, n = f["d_local"].shape[:2]
+        dd, cols, has = f["dd_local"][()], f["sens_columns"][()], f["has_sens"][()]
+        theta = f["theta"][()]
+        assert f["dd_local"].fletcher32 and f["dd_local"].chunks == (1, 2, n, 3)
+    assert dd.shape == (P, 2, n, 3) and P == 16 and np.array_equal(cols, [0, 4])
+    assert np.array_equal(has, theta[:, 1, 2] <= 0) and 0 < has.sum() < P   # kept, masked
+    assert np.all(dd[~has] == 0) and np.all(dd[has, 0] == 1) and np.all(dd[has, 1] == -1)
+    assert verify_h5(r.path) is None and stages.validate(scene(n=16), tmp_path).ok
+    with h5py.File(r.path, "r+") as f:                 # a NaN derivative is found by validate
+        f["dd_local"][int(np.flatnonzero(has)[0]), 1, 0, 0] = np.nan
+    v = stages.validate(scene(n=16), tmp_path)
+    assert not v.ok and "content digest mismatch" in v.message
+    with h5py.File(r.path, "r+") as f:
+        from pipelines.store import _digest
+        f.attrs["digest"] = _digest(f)
+    v = stages.validate(scene(n=16), tmp_path)
+    assert not v.ok and "non-finite dd_local in samples" in v.message
+    assert len(store.stored_keys()) == 16
+    # without a sensitivity the file has none of the three arrays
+    plain = stages.dataset(scene(n=16), tmp_path / "plain", physics=fakes.PHYSICS, progress=False, workers=0)
+    with h5py.File(plain.path, "r") as f:
+        assert not {"dd_local", "sens_columns", "has_sens"} & set(f)
