@@ -121,7 +121,10 @@ class TrainConfig(_FromDict):
     ``max_seconds`` of training (0 = no limit). ``joints``: the
     bones whose rotations feed the network (empty = the dataset's ``joints``
     attribute, else every bone). ``threads``: torch threads, by default every core this
-    process may run on (``available_cores``)."""
+    process may run on (``available_cores``). ``sobolev_weight``: weight of the derivative
+    term (the network's derivatives along the sampled angles against the dataset's
+    ``dd_local``, normalised like the outputs; 0 = values only); ``sobolev_directions``:
+    random unit directions per pose and batch (0 = every sampled angle, the full Jacobian)."""
     seed: int = 0
     lr: float = 1e-3
     batch_size: int = 64
@@ -133,6 +136,8 @@ class TrainConfig(_FromDict):
     progress: bool = True
     joints: tuple = ()
     max_seconds: float = 0.0
+    sobolev_weight: float = 0.0
+    sobolev_directions: int = 2
 
     def _validate(self):
         yield self.lr > 0, "lr must be > 0"
@@ -146,3 +151,5 @@ class TrainConfig(_FromDict):
             f"threads must be an int >= 1 (default: the {available_cores()} cores this process may use)"
         yield all(isinstance(j, str) for j in self.joints), "joints must be a list of bone names"
         yield self.max_seconds >= 0, "max_seconds must be >= 0 (0 = no limit)"
+        yield self.sobolev_weight >= 0, "sobolev_weight must be >= 0 (0 = no derivative term)"
+        yield self.sobolev_directions >= 0, "sobolev_directions must be >= 0 (0 = the full Jacobian)"

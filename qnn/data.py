@@ -14,6 +14,8 @@ Layout (one file per scene)::
     sample_id (P,) int64
     optional: A_rot (P, n, 3, 3) float32  local frames R (d_world = R d_local),
               the polar rotation of the blended skinning 3x3 (pipelines.store)
+    optional: dd_local (P, k, n, 3) float32  d d_local / d theta[p].ravel()[sens_columns],
+              sens_columns (k,) int64, has_sens (P,) bool (rows without one are zeros)
     /surface  uv (u, 2), face_uv (k, 3), F (k, 3), source (n,) int64
 
 Only converged samples are kept.
@@ -41,6 +43,8 @@ class QuasistaticData:
     sample_id : (P,) int64
     uv : (u, 2) float64, face_uv : (k, 3) int64, F : (k, 3) int64, source : (n,) int64
     A_rot : (P, n, 3, 3) float32 or None
+    dd_local : (P, k, n, 3) float32 or None, d d_local / d theta[p].ravel()[sens_columns]
+    sens_columns : (k,) int64 or None, has_sens : (P,) bool or None
     """
     scene: str
     rig: str
@@ -58,6 +62,9 @@ class QuasistaticData:
     F: np.ndarray
     source: np.ndarray
     A_rot: np.ndarray | None = None
+    dd_local: np.ndarray | None = None
+    sens_columns: np.ndarray | None = None
+    has_sens: np.ndarray | None = None
     qs_solve_s: float | None = None
     dropped: int = 0
 
@@ -72,8 +79,18 @@ class QuasistaticData:
     def subset(self, idx: np.ndarray) -> "QuasistaticData":
         """The samples ``idx`` (poses), surface unchanged."""
         A = None if self.A_rot is None else self.A_rot[idx]
+        dd = None if self.dd_local is None else self.dd_local[idx]
+        has = None if self.has_sens is None else self.has_sens[idx]
         return replace(self, theta=self.theta[idx], x_skin=self.x_skin[idx], x_qs=self.x_qs[idx],
-                       d_local=self.d_local[idx], sample_id=self.sample_id[idx], A_rot=A)
+                       d_local=self.d_local[idx], sample_id=self.sample_id[idx], A_rot=A,
+                       dd_local=dd, has_sens=has)
+
+    def require_sensitivity(self) -> None:
+        """Raise ``DatasetError`` unless the samples carry ``dd_local`` (Sobolev training)."""
+        if self.dd_local is None or not np.any(self.has_sens):
+            raise DatasetError(f"{self.scene}: the dataset has no sensitivity dd_local (written before it "
+                               f"was published, or the physics has none); rerun `fleshforge dataset --scene "
+                               f"{self.scene}` (it reassembles from the stored samples) or set sobolev_weight = 0")
 
 
 def identity_mismatch(data: QuasistaticData, scene: str | None = None, rig: str | None = None,
@@ -129,6 +146,7 @@ def load_quasistatic(path, scene: str | None = None, rig: str | None = None,
         qs = float(f.attrs["qs_solve_s"]) if "qs_solve_s" in f.attrs else None
         arr = {k: f[k][()] for k in need}
         A = f["A_rot"][()] if "A_rot" in f else None
+        sens = {k: f[k][()] for k in ("dd_local", "sens_columns", "has_sens")} if "dd_local" in f else {}
         surf = {k: f["surface"][k][()] for k in ("uv", "face_uv", "F", "source")}
         n_attr = int(f.attrs["surface_vertices"])
         data = QuasistaticData(
@@ -140,7 +158,10 @@ def load_quasistatic(path, scene: str | None = None, rig: str | None = None,
             sample_id=np.asarray(arr["sample_id"], np.int64),
             uv=np.asarray(surf["uv"], np.float64), face_uv=np.asarray(surf["face_uv"], np.int64),
             F=np.asarray(surf["F"], np.int64), source=np.asarray(surf["source"], np.int64),
-            A_rot=None if A is None else np.asarray(A, np.float32), qs_solve_s=qs)
+            A_rot=None if A is None else np.asarray(A, np.float32), qs_solve_s=qs,
+            dd_local=np.asarray(sens["dd_local"], np.float32) if sens else None,
+            sens_columns=np.asarray(sens["sens_columns"], np.int64) if sens else None,
+            has_sens=np.asarray(sens["has_sens"], bool) if sens else None)
     check_identity(data, scene, rig, None if bones is None else tuple(bones))
     _check_arrays(data, n_attr, arr["converged"], path)
     keep = np.flatnonzero(np.asarray(arr["converged"], bool))
@@ -163,8 +184,15 @@ def _check_arrays(d: QuasistaticData, n: int, converged, path) -> None:
         raise DatasetError(f"{path}: converged and sample_id must be (P={P},)")
     if d.A_rot is not None and d.A_rot.shape != (P, n, 3, 3):
         raise DatasetError(f"{path}: A_rot must be (P, n, 3, 3), got {d.A_rot.shape}")
+    if d.dd_local is not None:
+        k = len(d.sens_columns) if d.sens_columns is not None and d.sens_columns.ndim == 1 else -1
+        if k < 0 or d.dd_local.shape != (P, k, n, 3) or d.has_sens is None or d.has_sens.shape != (P,):
+            raise DatasetError(f"{path}: dd_local must be (P={P}, k, n={n}, 3) with sens_columns (k,) and "
+                               f"has_sens (P,), got {d.dd_local.shape}; regenerate the dataset")
+        if k and (d.sens_columns.min() < 0 or d.sens_columns.max() >= d.theta[0].size):
+            raise DatasetError(f"{path}: sens_columns must index theta[p].ravel() ({d.theta[0].size} angles)")
     ok = np.asarray(converged, bool)
-    for k in ("theta", "x_skin", "x_qs", "d_local", "A_rot"):
+    for k in ("theta", "x_skin", "x_qs", "d_local", "A_rot", "dd_local"):
         a = getattr(d, k)
         if a is not None and not np.isfinite(a[ok]).all():
             bad = np.flatnonzero(~np.isfinite(a[ok]).reshape(ok.sum(), -1).all(1))
@@ -183,12 +211,14 @@ def _check_arrays(d: QuasistaticData, n: int, converged, path) -> None:
 
 def write_quasistatic(path, *, scene: str, rig: str, bones, theta, x_skin, x_qs, d_local,
                       uv, face_uv, F, source=None, converged=None, sample_id=None, joints=None,
-                      A_rot=None, qs_solve_s=None, code_version: str = "synthetic",
+                      A_rot=None, dd_local=None, sens_columns=None, has_sens=None,
+                      qs_solve_s=None, code_version: str = "synthetic",
                       scene_hash: str = "synthetic") -> Path:
     """Write a dataset in the layout above (synthetic data, tests, fixtures).
 
     Shapes as in ``QuasistaticData``; ``converged`` defaults to all True,
-    ``sample_id`` to arange(P), ``source`` to arange(n).
+    ``sample_id`` to arange(P), ``source`` to arange(n); ``dd_local`` needs
+    ``sens_columns``, ``has_sens`` defaults to all True.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -207,6 +237,10 @@ def write_quasistatic(path, *, scene: str, rig: str, bones, theta, x_skin, x_qs,
         f["sample_id"] = np.arange(P, dtype=np.int64) if sample_id is None else np.asarray(sample_id, np.int64)
         if A_rot is not None:
             f["A_rot"] = np.asarray(A_rot, np.float32)
+        if dd_local is not None:
+            f["dd_local"] = np.asarray(dd_local, np.float32)
+            f["sens_columns"] = np.asarray(sens_columns, np.int64)
+            f["has_sens"] = np.ones(P, bool) if has_sens is None else np.asarray(has_sens, bool)
         s = f.create_group("surface")
         s["uv"] = np.asarray(uv, np.float64)
         s["face_uv"] = np.asarray(face_uv, np.int64)

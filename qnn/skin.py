@@ -32,6 +32,40 @@ def rotation_features(theta: np.ndarray, joint_index: np.ndarray) -> np.ndarray:
     return R.reshape(len(R), -1).astype(np.float32)
 
 
+_GENERATORS = np.array([[[0, 0, 0], [0, 0, -1], [0, 1, 0]],       # d/dθ Rx(θ) = K_x Rx(θ)
+                        [[0, 0, 1], [0, 0, 0], [-1, 0, 0]],
+                        [[0, -1, 0], [1, 0, 0], [0, 0, 0]]], np.float64)
+
+
+def rotation_feature_derivatives(theta: np.ndarray, joint_index: np.ndarray, columns: np.ndarray) -> np.ndarray:
+    """d rotation_features / d theta[p].ravel()[columns], exactly: with R = Rz Ry Rx,
+    dR/dθx = R K_x, dR/dθy = Rz K_y Rzᵀ R, dR/dθz = K_z R.
+
+    theta : (P, b, 3), joint_index : (J,), columns : (k,) int indices into theta[p].ravel()
+    -> (P, k, J*9) float64; zero for a column whose bone is not an input joint.
+    """
+    theta = np.asarray(theta, np.float64)
+    jidx, cols = list(np.asarray(joint_index, np.int64)), np.asarray(columns, np.int64)
+    out = np.zeros((len(theta), len(cols), 9 * len(jidx)))
+    for c, col in enumerate(cols):
+        bone, axis = divmod(int(col), 3)
+        if bone not in jidx:
+            continue
+        t = theta[:, bone]
+        R = euler_matrices(t)
+        K = _GENERATORS[axis]
+        if axis == 0:
+            dR = R @ K
+        elif axis == 2:
+            dR = K @ R
+        else:
+            Rz = euler_matrices(t * np.array([0.0, 0.0, 1.0]))
+            dR = Rz @ K @ np.swapaxes(Rz, -1, -2) @ R
+        j = jidx.index(bone)
+        out[:, c, 9 * j:9 * j + 9] = dR.reshape(len(t), 9)
+    return out
+
+
 def skinned_positions(A: np.ndarray, V: np.ndarray) -> np.ndarray:
     """x = A [V; 1].  A : (P, n, 3, 4), V : (n, 3) -> (P, n, 3)."""
     return np.einsum("pnij,nj->pni", A[..., :3], V) + A[..., 3]

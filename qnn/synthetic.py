@@ -116,9 +116,23 @@ def bar_displacements(surface: Surface, theta: np.ndarray, length: float = 0.4,
     return normal[..., None] * N + slide[..., None] * tangent
 
 
+def bar_sensitivity(surface: Surface, theta: np.ndarray, h: float = 1e-6) -> np.ndarray:
+    """d bar_displacements / d theta[p].ravel() (P, 6, n, 3) float64 by central differences
+    of the closed form (step ``h`` rad: truncation and round-off both far below float32)."""
+    P = len(theta)
+    out = np.empty((P, theta[0].size, len(surface.V), 3))
+    for c in range(theta[0].size):
+        e = np.zeros(theta[0].size)
+        e[c] = h
+        e = e.reshape(theta[0].shape)
+        out[:, c] = (bar_displacements(surface, theta + e) - bar_displacements(surface, theta - e)) / (2 * h)
+    return out
+
+
 def bar_dataset(path, poses: int = 256, resolution: int = 16, seed: int = 0, scene: str = "bar-synthetic",
-                rig: str = "procedural-two-bone", qs_solve_s: float | None = None):
-    """Write a synthetic dataset of the bar (layout of ``qnn.data``) and return its path."""
+                rig: str = "procedural-two-bone", qs_solve_s: float | None = None, sensitivity: bool = False):
+    """Write a synthetic dataset of the bar (layout of ``qnn.data``) and return its path;
+    ``sensitivity`` adds ``dd_local`` along all six angles (``bar_sensitivity``)."""
     surf = bar_surface(resolution)
     skin = bar_rig(surf)
     theta = bar_poses(poses, seed)
@@ -127,6 +141,7 @@ def bar_dataset(path, poses: int = 256, resolution: int = 16, seed: int = 0, sce
     d = bar_displacements(surf, theta)
     R = local_frames(A)
     x_qs = x_skin + world_displacements(R, d)
+    sens = dict(dd_local=bar_sensitivity(surf, theta), sens_columns=np.arange(theta[0].size)) if sensitivity else {}
     return write_quasistatic(path, scene=scene, rig=rig, bones=BONES, joints=BONES, theta=theta,
                              x_skin=x_skin, x_qs=x_qs, d_local=d, uv=surf.uv, face_uv=surf.face_uv,
-                             F=surf.F, A_rot=R, qs_solve_s=qs_solve_s)
+                             F=surf.F, A_rot=R, qs_solve_s=qs_solve_s, **sens)

@@ -22,6 +22,7 @@ from .config import CNNConfig, PCAMLPConfig, TrainConfig
 from .data import DatasetError, QuasistaticData
 from .models import QNNModel, build_model, pca_basis
 from .skin import local_frames, rotation_features, world_displacements
+from .sobolev import directions, sobolev_loss, sobolev_targets
 from .uvmap import uv_samples
 
 
@@ -63,7 +64,8 @@ def joint_selection(bones, requested=(), dataset_joints=()) -> tuple:
 class TrainResult:
     """A trained model and how it got there.
 
-    history : {'train': [...], 'val': [...]} mean normalised L2 loss per epoch
+    history : {'train': [...], 'val': [...]} mean normalised L2 loss per epoch (values only),
+        plus 'sobolev': [...] the derivative term per epoch when ``sobolev_weight > 0``
     """
     model: QNNModel
     kind: str
@@ -96,7 +98,9 @@ def train(data: QuasistaticData, kind: str, model_config, train_config: TrainCon
     """Fit a model of ``kind`` ('cnn' | 'pca') to ``data``.
 
     The features are ``rotation_features(theta, joint_index)`` (P, J*9); the
-    targets d_local (P, n, 3) normalised by their per-channel train mean/std.
+    targets d_local (P, n, 3) normalised by their per-channel train mean/std. With
+    ``sobolev_weight > 0`` the loss adds that times the derivative mismatch (``qnn.sobolev``;
+    the dataset must carry ``dd_local``).
     """
     cfg = train_config
     _set_threads(cfg.threads)
@@ -108,6 +112,7 @@ def train(data: QuasistaticData, kind: str, model_config, train_config: TrainCon
     mean = d[split.train].mean((0, 1))
     std = np.maximum(d[split.train].std((0, 1)), 1e-9)
     Y = torch.as_tensor(((d - mean) / std).astype(np.float32))
+    sob = sobolev_targets(data, jidx, std) if cfg.sobolev_weight > 0 else None
     explained, pca = None, None
     if kind == "pca":
         pca = pca_basis(Y[split.train].numpy(), model_config.components)
@@ -117,27 +122,38 @@ def train(data: QuasistaticData, kind: str, model_config, train_config: TrainCon
                         mean=mean, std=std, pca=pca)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
+    gen_dir = torch.Generator().manual_seed(cfg.seed + 1)     # the batch order does not depend on it
     tr, va = torch.as_tensor(split.train), torch.as_tensor(split.val)
-    history = {"train": [], "val": []}
+    history = {"train": [], "val": []} | ({"sobolev": []} if sob is not None else {})
     best, best_state, best_epoch, stale = np.inf, None, 0, 0
     t0 = time.perf_counter()
     bar = tqdm(range(cfg.max_epochs), desc=f"qnn[{kind}]", disable=not cfg.progress, leave=False)
     for epoch in bar:
         model.train()
-        tot, cnt = 0.0, 0
+        tot, cnt, tot_s = 0.0, 0, 0.0
         for b in _batches(len(tr), cfg.batch_size, gen):
             idx = tr[b]
-            loss = torch.mean((model.normalised(X[idx]) - Y[idx]) ** 2)
+            value = torch.mean((model.normalised(X[idx]) - Y[idx]) ** 2)
+            loss = value
+            if sob is not None:
+                s = idx[torch.as_tensor(sob.has[idx.numpy()])]
+                if len(s):
+                    V = directions(len(s), sob.dX.shape[1], cfg.sobolev_directions, gen_dir)
+                    term = sobolev_loss(model, X[s], sob.dX[s], sob.dY[s], V)
+                    loss = value + cfg.sobolev_weight * term
+                    tot_s += float(term.detach()) * len(idx)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            tot, cnt = tot + float(loss.detach()) * len(idx), cnt + len(idx)
+            tot, cnt = tot + float(value.detach()) * len(idx), cnt + len(idx)
         val = normalised_loss(model, X[va], Y[va])
         if not np.isfinite(val):
             raise FloatingPointError(f"{kind} training diverged at epoch {epoch} (validation loss {val}); "
                                      f"lower TrainConfig.lr (now {cfg.lr:g})")
         history["train"].append(tot / max(cnt, 1))
         history["val"].append(val)
+        if sob is not None:
+            history["sobolev"].append(tot_s / max(cnt, 1))
         bar.set_postfix(train=f"{history['train'][-1]:.3g}", val=f"{val:.3g}")
         if val < best:
             best, best_epoch, stale = val, epoch, 0
