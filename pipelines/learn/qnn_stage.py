@@ -16,13 +16,15 @@ class QNNSettings:
         ``components = 0`` means ``min(32, train poses // 3)``.
     train : ``qnn.config.TrainConfig`` dict shared by both kinds; stopped by epochs and
         patience only (no wall-clock budget: the same data trains the same network on any
-        machine load; torch uses every core of the process).
+        machine load; torch uses every core of the process). The Sobolev settings are spelled
+        out so the cache key changes with their defaults.
     kinds : the decoders to train ('pca', 'cnn').
     """
     pca: dict = field(default_factory=lambda: {"components": 0, "hidden": [256, 256]})
     cnn: dict = field(default_factory=lambda: {"base_resolution": 8, "base_channels": 32, "hidden": 128})
     train: dict = field(default_factory=lambda: {"max_epochs": 400, "patience": 40, "max_seconds": 0.0,
-                                                 "progress": False, "seed": 0})
+                                                 "progress": False, "seed": 0,
+                                                 "sobolev_weight": 0.0, "sobolev_directions": 2})
     kinds: tuple = ("pca", "cnn")
 
 
