@@ -85,9 +85,14 @@ class QuasistaticData:
                        d_local=self.d_local[idx], sample_id=self.sample_id[idx], A_rot=A,
                        dd_local=dd, has_sens=has)
 
+    @property
+    def has_sensitivity(self) -> bool:
+        """Whether any sample carries its ``dd_local``."""
+        return self.dd_local is not None and bool(np.any(self.has_sens))
+
     def require_sensitivity(self) -> None:
         """Raise ``DatasetError`` unless the samples carry ``dd_local`` (Sobolev training)."""
-        if self.dd_local is None or not np.any(self.has_sens):
+        if not self.has_sensitivity:
             raise DatasetError(f"{self.scene}: the dataset has no sensitivity dd_local (written before it "
                                f"was published, or the physics has none); rerun `fleshforge dataset --scene "
                                f"{self.scene}` (it reassembles from the stored samples) or set sobolev_weight = 0")

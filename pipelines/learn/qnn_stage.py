@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from pipelines import manifest
@@ -17,7 +17,8 @@ class QNNSettings:
     train : ``qnn.config.TrainConfig`` dict shared by both kinds; stopped by epochs and
         patience only (no wall-clock budget: the same data trains the same network on any
         machine load; torch uses every core of the process). The Sobolev settings are spelled
-        out so the cache key changes with their defaults.
+        out so the cache key changes with their defaults; ``sobolev_weight`` applies where the
+        dataset carries its sensitivity (``dd_local``), else the values alone are fitted, saying so.
     kinds : the decoders to train ('pca', 'cnn').
     """
     pca: dict = field(default_factory=lambda: {"components": 0, "hidden": [256, 256]})
@@ -96,6 +97,13 @@ def train_qnn(scene, out: Path, model=None, settings: QNNSettings = QNNSettings(
         raise ValueError(f"{src} has {data.n_poses} converged poses; the QNN needs >= 10: "
                          f"raise [poses] random in the scene")
     tcfg = TrainConfig.from_dict(dict(settings.train))
+    note = ""
+    if tcfg.sobolev_weight > 0 and not data.has_sensitivity:
+        tcfg = replace(tcfg, sobolev_weight=0.0)
+        note = (f" (no sensitivity dd_local in {src.name}: values only; rerun `fleshforge dataset --scene "
+                f"{scene.name}` to publish it)")
+        if verbose:
+            print(f"[qnn] {scene.name}:{note}")
     split = pose_split(data.n_poses, tcfg.fractions, tcfg.seed)
     pca = dict(settings.pca)
     if not pca.get("components"):
@@ -123,10 +131,10 @@ def train_qnn(scene, out: Path, model=None, settings: QNNSettings = QNNSettings(
     (d / "qnn.pt").write_bytes((d / f"{best}.pt").read_bytes())
     info = {"key": key, "kind": best, "models": models, "poses": int(data.n_poses),
             "split": {"train": len(split.train), "val": len(split.val), "test": len(split.test)},
-            "dataset": str(src), "seconds": time.perf_counter() - t0}
+            "dataset": str(src), "sobolev_weight": tcfg.sobolev_weight, "seconds": time.perf_counter() - t0}
     manifest.write_json(d / "manifest.json", info)
     msg = (f"[qnn] {scene.name}: trained {', '.join(models)}; using {best} "
-           f"(val {models[best]['val_mm']:.3f} mm) -> {d / 'qnn.pt'}")
+           f"(val {models[best]['val_mm']:.3f} mm) -> {d / 'qnn.pt'}{note}")
     if verbose:
         print(msg)
     return LearnReport(d / "qnn.pt", False, key, time.perf_counter() - t0, msg, info)

@@ -35,6 +35,22 @@ def test_train_qnn_trains_both_then_reuses(tiny, monkeypatch):
             != manifest.key(manifest.LEARN_VERSION, "h", TINY_QNN.__dict__))
 
 
+def test_the_qnn_fits_the_sensitivity_where_the_dataset_has_one(tiny, tmp_path):
+    import dataclasses
+    import pipeline_fakes as fakes
+    from pipelines import stages
+    sob = learn.QNNSettings(pca=TINY_QNN.pca, cnn=TINY_QNN.cnn, kinds=("pca",),
+                            train={**TINY_QNN.train, "sobolev_weight": 1.0})
+    sc, model, out = tiny                          # fake physics without a sensitivity: values only, said so
+    r = learn.train_qnn(sc, out, model=model, settings=sob, verbose=False)
+    assert r.info["sobolev_weight"] == 0.0 and "no sensitivity dd_local" in r.message
+    phys = dataclasses.replace(fakes.PHYSICS, sensitivity="pipeline_fakes:sensitivity")
+    stages.dataset(sc, tmp_path, workers=0, physics=phys, progress=False)
+    r = learn.train_qnn(sc, tmp_path, model=fakes.model(sc, tmp_path), settings=sob, verbose=False)
+    assert r.info["sobolev_weight"] == 1.0 and "no sensitivity" not in r.message
+    assert np.isfinite(r.info["models"]["pca"]["val_mm"])
+
+
 def test_fit_springs_fits_train_motion_then_reuses(tiny):
     sc, model, out = tiny
     learn.train_qnn(sc, out, model=model, settings=TINY_QNN, verbose=False)
