@@ -25,7 +25,7 @@ class QNNSettings:
     cnn: dict = field(default_factory=lambda: {"base_resolution": 8, "base_channels": 32, "hidden": 128})
     train: dict = field(default_factory=lambda: {"max_epochs": 400, "patience": 40, "max_seconds": 0.0,
                                                  "progress": False, "seed": 0,
-                                                 "sobolev_weight": 0.0, "sobolev_directions": 2})
+                                                 "sobolev_weight": 1.0, "sobolev_directions": 2})
     kinds: tuple = ("pca", "cnn")
 
 
