@@ -20,6 +20,8 @@ class QNNSettings:
         out so the cache key changes with their defaults; ``sobolev_weight`` applies where the
         dataset carries its sensitivity (``dd_local``), else the values alone are fitted, saying so.
     kinds : the decoders to train ('pca', 'cnn').
+    sobolev_kinds : the decoders trained with the derivative term; the CNN's read-back makes a
+        Sobolev step several times a values-only one, for less gain, so by default it fits values.
     """
     pca: dict = field(default_factory=lambda: {"components": 0, "hidden": [256, 256]})
     cnn: dict = field(default_factory=lambda: {"base_resolution": 8, "base_channels": 32, "hidden": 128})
@@ -27,6 +29,7 @@ class QNNSettings:
                                                  "progress": False, "seed": 0,
                                                  "sobolev_weight": 1.0, "sobolev_directions": 2})
     kinds: tuple = ("pca", "cnn")
+    sobolev_kinds: tuple = ("pca",)
 
 
 @dataclass(frozen=True)
@@ -114,7 +117,8 @@ def train_qnn(scene, out: Path, model=None, settings: QNNSettings = QNNSettings(
     models = {}
     for kind in settings.kinds:
         t1 = time.perf_counter()
-        r = train(data, kind, cfgs[kind], tcfg, split)
+        kcfg = tcfg if kind in settings.sobolev_kinds else replace(tcfg, sobolev_weight=0.0)
+        r = train(data, kind, cfgs[kind], kcfg, split)
         val = evaluate(r.model, data, r.joint_index, split.val, transforms=tf)
         test = evaluate(r.model, data, r.joint_index, split.test, transforms=tf)
         q = QNN.from_training(r, data, metrics={"val_mm": val.qnn.mean_mm, "test_mm": test.qnn.mean_mm})
@@ -123,6 +127,7 @@ def train_qnn(scene, out: Path, model=None, settings: QNNSettings = QNNSettings(
         models[kind] = {"val_mm": val.qnn.mean_mm, "test_mm": test.qnn.mean_mm, "lbs_val_mm": val.lbs.mean_mm,
                         "lbs_test_mm": test.lbs.mean_mm, "seconds": time.perf_counter() - t1,
                         "epochs": len(r.history["val"]), "best_epoch": r.best_epoch,
+                        "sobolev_weight": kcfg.sobolev_weight,
                         "config": cfgs[kind].to_dict(), "path": str(d / f"{kind}.pt")}
         if verbose:
             print(f"[qnn] {scene.name}: {kind} val {val.qnn.mean_mm:.3f} mm (skinning {val.lbs.mean_mm:.3f} mm), "
