@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from pipelines import manifest
@@ -16,14 +16,20 @@ class QNNSettings:
         ``components = 0`` means ``min(32, train poses // 3)``.
     train : ``qnn.config.TrainConfig`` dict shared by both kinds; stopped by epochs and
         patience only (no wall-clock budget: the same data trains the same network on any
-        machine load; torch uses every core of the process).
+        machine load; torch uses every core of the process). The Sobolev settings are spelled
+        out so the cache key changes with their defaults; ``sobolev_weight`` applies where the
+        dataset carries its sensitivity (``dd_local``), else the values alone are fitted, saying so.
     kinds : the decoders to train ('pca', 'cnn').
+    sobolev_kinds : the decoders trained with the derivative term; the CNN's read-back makes a
+        Sobolev step several times a values-only one, for less gain, so by default it fits values.
     """
     pca: dict = field(default_factory=lambda: {"components": 0, "hidden": [256, 256]})
     cnn: dict = field(default_factory=lambda: {"base_resolution": 8, "base_channels": 32, "hidden": 128})
     train: dict = field(default_factory=lambda: {"max_epochs": 400, "patience": 40, "max_seconds": 0.0,
-                                                 "progress": False, "seed": 0})
+                                                 "progress": False, "seed": 0,
+                                                 "sobolev_weight": 1.0, "sobolev_directions": 2})
     kinds: tuple = ("pca", "cnn")
+    sobolev_kinds: tuple = ("pca",)
 
 
 @dataclass(frozen=True)
@@ -94,6 +100,13 @@ def train_qnn(scene, out: Path, model=None, settings: QNNSettings = QNNSettings(
         raise ValueError(f"{src} has {data.n_poses} converged poses; the QNN needs >= 10: "
                          f"raise [poses] random in the scene")
     tcfg = TrainConfig.from_dict(dict(settings.train))
+    note = ""
+    if tcfg.sobolev_weight > 0 and not data.has_sensitivity:
+        tcfg = replace(tcfg, sobolev_weight=0.0)
+        note = (f" (no sensitivity dd_local in {src.name}: values only; rerun `fleshforge dataset --scene "
+                f"{scene.name}` to publish it)")
+        if verbose:
+            print(f"[qnn] {scene.name}:{note}")
     split = pose_split(data.n_poses, tcfg.fractions, tcfg.seed)
     pca = dict(settings.pca)
     if not pca.get("components"):
@@ -104,7 +117,8 @@ def train_qnn(scene, out: Path, model=None, settings: QNNSettings = QNNSettings(
     models = {}
     for kind in settings.kinds:
         t1 = time.perf_counter()
-        r = train(data, kind, cfgs[kind], tcfg, split)
+        kcfg = tcfg if kind in settings.sobolev_kinds else replace(tcfg, sobolev_weight=0.0)
+        r = train(data, kind, cfgs[kind], kcfg, split)
         val = evaluate(r.model, data, r.joint_index, split.val, transforms=tf)
         test = evaluate(r.model, data, r.joint_index, split.test, transforms=tf)
         q = QNN.from_training(r, data, metrics={"val_mm": val.qnn.mean_mm, "test_mm": test.qnn.mean_mm})
@@ -113,6 +127,7 @@ def train_qnn(scene, out: Path, model=None, settings: QNNSettings = QNNSettings(
         models[kind] = {"val_mm": val.qnn.mean_mm, "test_mm": test.qnn.mean_mm, "lbs_val_mm": val.lbs.mean_mm,
                         "lbs_test_mm": test.lbs.mean_mm, "seconds": time.perf_counter() - t1,
                         "epochs": len(r.history["val"]), "best_epoch": r.best_epoch,
+                        "sobolev_weight": kcfg.sobolev_weight,
                         "config": cfgs[kind].to_dict(), "path": str(d / f"{kind}.pt")}
         if verbose:
             print(f"[qnn] {scene.name}: {kind} val {val.qnn.mean_mm:.3f} mm (skinning {val.lbs.mean_mm:.3f} mm), "
@@ -121,10 +136,10 @@ def train_qnn(scene, out: Path, model=None, settings: QNNSettings = QNNSettings(
     (d / "qnn.pt").write_bytes((d / f"{best}.pt").read_bytes())
     info = {"key": key, "kind": best, "models": models, "poses": int(data.n_poses),
             "split": {"train": len(split.train), "val": len(split.val), "test": len(split.test)},
-            "dataset": str(src), "seconds": time.perf_counter() - t0}
+            "dataset": str(src), "sobolev_weight": tcfg.sobolev_weight, "seconds": time.perf_counter() - t0}
     manifest.write_json(d / "manifest.json", info)
     msg = (f"[qnn] {scene.name}: trained {', '.join(models)}; using {best} "
-           f"(val {models[best]['val_mm']:.3f} mm) -> {d / 'qnn.pt'}")
+           f"(val {models[best]['val_mm']:.3f} mm) -> {d / 'qnn.pt'}{note}")
     if verbose:
         print(msg)
     return LearnReport(d / "qnn.pt", False, key, time.perf_counter() - t0, msg, info)
