@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from tetmesh import code
+
 ROOT = Path(__file__).resolve().parent.parent
 
 # Bump when a stage's output changes meaning without its source changing.
@@ -63,29 +65,13 @@ def code_version(stage: str, root: Path = ROOT) -> str:
         files = sorted(p.rglob("*.py")) if p.is_dir() else [p] if p.exists() else []
         for f in files:
             h.update(str(f.relative_to(root)).encode())
-            h.update(_code_text(f.read_text()).encode())
+            h.update(code.code_text(f.read_text()).encode())
     return h.hexdigest()[:16]
 
 
 def source_digest(path: Path) -> str:
     """Hash of one module's code (its AST, as ``code_version`` reads it)."""
-    return hashlib.sha256(_code_text(Path(path).read_text()).encode()).hexdigest()[:16]
-
-
-def _code_text(source: str) -> str:
-    """The code of a module without comments, docstrings or layout (its AST), so that
-    editing documentation does not invalidate a dataset; unparsable text is kept as is."""
-    import ast
-    try:
-        tree = ast.parse(source)
-    except SyntaxError:
-        return source
-    for node in ast.walk(tree):
-        body = getattr(node, "body", None)
-        if isinstance(body, list) and body and isinstance(body[0], ast.Expr) \
-                and isinstance(body[0].value, ast.Constant) and isinstance(body[0].value.value, str):
-            node.body = body[1:] or [ast.Pass()]
-    return ast.dump(tree)
+    return code.source_digest(path)
 
 
 def physics_inputs(scene, stage: str) -> dict:

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tetmesh.code import source_digest
 from tetmesh.io import atomic_savez, atomic_write_text
 from tetmesh.mesh import TetMesh
 from tetmesh.scene import Scene, SceneError, load
@@ -86,17 +87,16 @@ def _poses(theta, b):
     return theta
 
 
-_CODE = ("build", "character", "procedural", "rig", "surface", "tetgen", "weights", "bones")
+_CODE = ("build", "character", "procedural", "rig", "surface", "tetgen", "mesh", "weights", "bones")
 
 
 def code_version() -> str:
-    """Hash of the syntax trees of the modules a model is built by: editing a
-    comment keeps stored models valid, changing the cut or the mesher does not."""
-    import ast
-    h = hashlib.sha256()
+    """Hash of the code (``tetmesh.code``) of the modules a model is built by: editing a
+    comment or docstring keeps stored models valid, changing the cut or the mesher does not."""
     here = Path(__file__).resolve().parent
+    h = hashlib.sha256()
     for name in _CODE:
-        h.update(ast.dump(ast.parse((here / f"{name}.py").read_text())).encode())
+        h.update(source_digest(here / f"{name}.py").encode())
     return h.hexdigest()[:16]
 
 
@@ -107,10 +107,9 @@ def scene_key(scene: Scene) -> str:
     h.update(code_version().encode())
     h.update(scene.digest(*_KEY_TABLES).encode())
     if scene.character.source == "gltf":      # the file's content and its reader, not only its name
-        import ast
         from tetmesh.character import file_digest
         h.update(file_digest(scene.character.path).encode())
-        h.update(ast.dump(ast.parse((Path(__file__).resolve().parent / "gltf.py").read_text())).encode())
+        h.update(source_digest(Path(__file__).resolve().parent / "gltf.py").encode())
     return h.hexdigest()[:16]
 
 
