@@ -9,6 +9,7 @@ under ``no_grad`` on held-out poses, in millimetres of world-space vertex error.
 from __future__ import annotations
 
 import copy
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -127,7 +128,9 @@ def train(data: QuasistaticData, kind: str, model_config, train_config: TrainCon
     history = {"train": [], "val": []} | ({"sobolev": []} if sob is not None else {})
     best, best_state, best_epoch, stale = np.inf, None, 0, 0
     t0 = time.perf_counter()
-    bar = tqdm(range(cfg.max_epochs), desc=f"qnn[{kind}]", disable=not cfg.progress, leave=False)
+    # a bar on a terminal only: in a log every update would be a line
+    bar = tqdm(range(cfg.max_epochs), desc=f"qnn[{kind}]", disable=not (cfg.progress and sys.stderr.isatty()),
+               leave=False)
     for epoch in bar:
         model.train()
         tot, cnt, tot_s = 0.0, 0, 0.0
