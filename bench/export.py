@@ -75,7 +75,7 @@ def onnx_vs_torch(qnn, theta, path: Path) -> dict:
 def body_runtime(qnn, tmp: Path) -> dict:
     """ms per frame of the reference runtime on the MakeHuman body, from the CMU boxing BVH."""
     from pipelines.export import write_bundle
-    from pipelines.poses import SHARED_MOTIONS
+    from pipelines.poses import MOTION_DIR
     from pipelines.runtime import Deformer
     from qnn.config import TrainConfig
     from qnn.infer import QNN
@@ -98,7 +98,7 @@ def body_runtime(qnn, tmp: Path) -> dict:
             tuple(sk.names[j] for j in joint_index), joint_index, n)
     write_bundle(tmp / "body", q, body.V, body.F, body.W, sk, np.full(n, 400.0), np.full(n, 20.0), 30.0)
     d = Deformer(tmp / "body")
-    clip = SHARED_MOTIONS / "cmu_13_18_boxing.bvh"
+    clip = MOTION_DIR / "cmu_13_18_boxing.bvh"
     m = d.bvh_motion(clip, seconds=2.0)
     d.play(m.theta[:3], m.root_translation[:3])                 # warm (numba, onnxruntime) ...
     d.play(m.theta[:3], m.root_translation[:3], stepper=True)   # ... both spring paths

@@ -161,12 +161,9 @@ def test_scene_source_gltf_loads_the_file_and_keys_on_its_content(bar_glb, tmp_p
 
 def test_motion_onto_an_imported_body_matches_the_original_and_a_foreign_rig_names_missing_bones(tmp_path):
     from pipelines.bvh import read_bvh
-    from pipelines.poses import SHARED_MOTIONS
+    from pipelines.poses import MOTION_DIR
     from pipelines.retarget import RetargetError, retarget_bvh
-    path = SHARED_MOTIONS / "cmu_13_30_jumping_jacks.bvh"
-    if not path.exists():
-        pytest.skip(f"{path} not present")
-    clip = read_bvh(path)
+    clip = read_bvh(MOTION_DIR / "cmu_13_30_jumping_jacks.bvh")      # bundled with the code
     ch = load_anny("game_engine")
     got = read_gltf(write_gltf(ch, tmp_path / "body.glb"))
     a = retarget_bvh(clip, ch.skeleton, seconds=0.3).theta
