@@ -242,7 +242,8 @@ def gather(c, futures: list, *, progress: bool = True, desc: str = "tasks",
     with steps(len(futures), desc, progress) as bar:
         while pending:
             try:
-                done, pending = wait(pending, timeout=POLL, return_when="FIRST_COMPLETED")
+                done, not_done = wait(pending, timeout=POLL, return_when="FIRST_COMPLETED")
+                pending = set(not_done)
             except TimeoutError:
                 alone_since = None if c.nthreads() else alone_since or time.monotonic()
                 if alone_since is not None and time.monotonic() - alone_since > NO_WORKER_TIMEOUT:
@@ -251,7 +252,16 @@ def gather(c, futures: list, *, progress: bool = True, desc: str = "tasks",
             for fut in sorted(done, key=lambda f: index[f.key]):
                 i = index[fut.key]
                 try:
-                    results[i] = fut.result()
+                    if fut.status != "error":
+                        try:
+                            results[i] = fut.result(timeout=max(POLL, 1.0))
+                        except TimeoutError:
+                            # its result was held by a worker that has since left: Dask computes
+                            # it again, so it is pending again (and the no-worker clock applies)
+                            pending.add(fut)
+                            continue
+                    else:
+                        fut.result()
                     if on_result is not None:
                         on_result(results[i])
                 except Exception as e:  # noqa: BLE001 - every task error is reported with its index

@@ -72,3 +72,31 @@ def test_stage_outputs_take_the_umask_mode(tmp_path):
     written += [p for p in r.path.parent.rglob("*.json") if p.is_file()]
     assert len(written) >= 5
     assert {stat.S_IMODE(p.stat().st_mode) for p in written} == {0o640}
+
+
+class _LostResult:
+    """A future reported done whose result then has to be computed again (its worker left)."""
+
+    def __init__(self, key, value):
+        self.key, self.value, self.status, self.calls = key, value, "finished", 0
+
+    def result(self, timeout=None):
+        self.calls += 1
+        if self.calls == 1:
+            if timeout is None:
+                raise AssertionError("result() without a timeout blocks forever when the data is lost")
+            raise TimeoutError
+        return self.value
+
+
+def test_a_result_lost_with_its_worker_is_waited_for_again_not_failed_or_blocked(monkeypatch):
+    import distributed
+
+    class Client:
+        def nthreads(self):
+            return {"w": 1}
+
+    monkeypatch.setattr(distributed, "wait", lambda pending, timeout, return_when: (set(pending), set()))
+    futs = [_LostResult("a", 1.0), _LostResult("b", 2.0)]
+    results, failures = cluster.gather(Client(), futs, progress=False)
+    assert results == [1.0, 2.0] and failures == [] and [f.calls for f in futs] == [2, 2]
