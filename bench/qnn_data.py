@@ -11,14 +11,21 @@ on the first m pool poses for a ladder of m:
 
 - ``random``: values only; its ground truth costs the poses' solves;
 - ``random_sobolev``: values and derivatives (``qnn.sobolev``, the stage's weight and
-  directions); its ground truth costs the solves plus the sensitivities.
+  directions); its ground truth costs the solves plus the sensitivities;
+- ``active`` / ``active_sobolev``: the same two fits, but past the first ladder step the pool
+  poses are taken where the current QNN is least trustworthy: an ensemble of ``ENSEMBLE``
+  networks (seeds) trained on the poses chosen so far predicts every remaining pool pose, and
+  the poses with the largest disagreement (mean over vertices of the ensemble's spread, mm)
+  come next (``most_disputed``). The ground truth of a chosen pose is read from the dataset,
+  as a solve would give it; deterministic for a given dataset.
 
 Error is the mean vertex distance (mm) of x_skin + R d_net to the FEM equilibrium on the test
 poses (R the dataset's frames), the median over ``--seeds`` training seeds. The target is the
 error random sampling reaches with the whole pool; ``poses_to_target_*`` is the first m of the
 ladder (log-interpolated) where a strategy gets there, ``cpu_s_to_target_*`` its cost, and
-``cost_ratio = cpu_s_to_target_best / cpu_s_to_target_random``. Active pose selection is not
-built yet: the JSON says so (``strategies``). Draws ``OUT/<scene>/qnn_data_efficiency.png``.
+``cost_ratio = cpu_s_to_target_best / cpu_s_to_target_random``. The active strategies select
+offline from the solved pool (the dataset stage still orders its waves by distance from rest:
+the JSON says so). Draws ``OUT/<scene>/qnn_data_efficiency.png``.
 """
 from __future__ import annotations
 
@@ -37,9 +44,11 @@ from pipelines.learn import QNNSettings  # noqa: E402
 from pipelines.store import SampleStore  # noqa: E402
 from qnn.config import PCAMLPConfig, TrainConfig  # noqa: E402
 from qnn.data import load_quasistatic  # noqa: E402
-from qnn.train import Split, evaluate, train  # noqa: E402
+from qnn.skin import rotation_features  # noqa: E402
+from qnn.train import Split, evaluate, predict, train  # noqa: E402
 
 LADDER = (20, 30, 45, 70, 100)
+ENSEMBLE = 3
 
 
 def sample_costs(d: Path, sample_id: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -58,6 +67,13 @@ def sample_costs(d: Path, sample_id: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return c[:, 0], c[:, 1]
 
 
+def most_disputed(predictions: np.ndarray, k: int) -> np.ndarray:
+    """Indices of the k candidates whose ensemble predictions (E, C, n, 3) disagree most: the
+    mean over vertices of the norm of the per-vertex standard deviation; ties by index."""
+    spread = np.linalg.norm(np.asarray(predictions, np.float64).std(axis=0), axis=-1).mean(axis=-1)
+    return np.argsort(-spread, kind="stable")[:k]
+
+
 def first_reaching(ms, errs, target) -> float:
     """Smallest m (log-linear between ladder points) with error <= target; inf if none."""
     for i, (m, e) in enumerate(zip(ms, errs)):
@@ -70,11 +86,12 @@ def first_reaching(ms, errs, target) -> float:
     return float("inf")
 
 
-def cost_at(m: float, cum: np.ndarray) -> float:
-    """CPU-seconds of the first m pool poses (cum[k] = cost of k poses), interpolated."""
+def cost_on_ladder(m: float, ladder, cost) -> float:
+    """CPU-seconds at a fractional pose count m, log-interpolated like ``first_reaching``
+    between the ladder's costs (cost[i] at ladder[i]); inf if never reached."""
     if not np.isfinite(m):
         return float("inf")
-    return float(np.interp(m, np.arange(len(cum)), cum))
+    return float(np.interp(np.log(m), np.log(np.asarray(ladder, float)), np.asarray(cost, float)))
 
 
 def main(argv=None) -> dict:
@@ -99,43 +116,62 @@ def main(argv=None) -> dict:
     ladder = [m for m in sorted(int(x) for x in a.ladder.split(",") if x) if m < len(pool)] + [len(pool)]
     stage = QNNSettings()
     base = TrainConfig.from_dict(dict(stage.train, progress=False))
-    strategies = {"random": 0.0, "random_sobolev": float(stage.train["sobolev_weight"])}
-    fixed = float(solve_s[val].sum())                  # the validation poses: the same for every run
-    cum = {"random": fixed + np.concatenate([[0.0], np.cumsum(solve_s[pool])]),
-           "random_sobolev": fixed + float(sens_s[val].sum())
-           + np.concatenate([[0.0], np.cumsum(solve_s[pool] + sens_s[pool])])}
-    rows, curves = [], {}
-    for name, w in strategies.items():
+    w_sob = float(stage.train["sobolev_weight"])
+    strategies = {"random": (0.0, False), "random_sobolev": (w_sob, False), "active": (0.0, True),
+                  "active_sobolev": (w_sob, True)}
+
+    def fit(idx, w, seed):
+        cfg = PCAMLPConfig.from_dict(dict(stage.pca, components=int(max(1, min(32, len(idx) // 3)))))
+        return train(data, "pca", cfg, TrainConfig.from_dict(dict(base.to_dict(), seed=seed, sobolev_weight=w)),
+                     Split(np.sort(idx), val, test))
+
+    fixed = {False: float(solve_s[val].sum()), True: float(solve_s[val].sum() + sens_s[val].sum())}
+    rows, curves, cum = [], {}, {}
+    for name, (w, active) in strategies.items():
+        per_pose = solve_s + (sens_s if w > 0 else 0.0)
+        order = list(pool[:ladder[0]])                     # every strategy starts from the same random poses
         errs = []
         for m in ladder:
+            if active and m > len(order):
+                rest = np.array([i for i in pool if i not in set(order)])
+                feats = None
+                preds = []
+                for seed in range(ENSEMBLE):
+                    r = fit(np.array(order), w, 100 + seed)
+                    feats = rotation_features(data.theta[rest], r.joint_index) if feats is None else feats
+                    preds.append(predict(r.model, feats))
+                order += list(rest[most_disputed(np.stack(preds), m - len(order))])
+            elif not active:
+                order = list(pool[:m])
             e, secs = [], []
             for seed in range(a.seeds):
-                cfg = PCAMLPConfig.from_dict(dict(stage.pca, components=int(max(1, min(32, m // 3)))))
                 t0 = time.perf_counter()
-                r = train(data, "pca", cfg, TrainConfig.from_dict(dict(base.to_dict(), seed=seed, sobolev_weight=w)),
-                          Split(np.sort(pool[:m]), val, test))
+                r = fit(np.array(order[:m]), w, seed)
                 secs.append(time.perf_counter() - t0)
                 e.append(evaluate(r.model, data, r.joint_index, test).qnn.mean_mm)
             errs.append(float(np.median(e)))
-            rows.append({"strategy": name, "poses": m, "cpu_s": cost_at(m, cum[name]), "test_mm": errs[-1],
-                         "test_mm_seeds": e, "train_s": float(np.median(secs))})
+            rows.append({"strategy": name, "poses": m, "cpu_s": fixed[w > 0] + float(per_pose[order[:m]].sum()),
+                         "test_mm": errs[-1], "test_mm_seeds": e, "train_s": float(np.median(secs))})
             print(f"{name:15s} {m:4d} poses  {rows[-1]['cpu_s']:8.0f} cpu-s  {errs[-1]:.3f} mm", flush=True)
         curves[name] = errs
+        cum[name] = [r["cpu_s"] for r in rows if r["strategy"] == name]
     target = curves["random"][-1]
     reach = {k: first_reaching(ladder, v, target) for k, v in curves.items()}
-    best = min(reach, key=lambda k: cost_at(reach[k], cum[k]))
+    spent = {k: cost_on_ladder(reach[k], ladder, cum[k]) for k in reach}
+    best = min(spent, key=spent.get)
     res = {"scene": a.scene, "dataset": str(d / "quasistatic.h5"), "fallback": None, "poses": int(P),
            "test_poses": int(a.test), "val_poses": int(a.val), "pool": int(len(pool)), "seeds": a.seeds,
            "target_mm": target, "target_poses": int(len(pool)),
            "target_note": f"random sampling's error with the whole pool ({len(pool)} poses; the dataset's "
                           f"{P} less the fixed test and validation poses)",
-           "strategies": {"random": "values", "random_sobolev": f"values + derivatives, weight "
-                          f"{strategies['random_sobolev']}", "active": "not built",
-                          "active_sobolev": "not built"},
+           "strategies": {"random": "values", "random_sobolev": f"values + derivatives, weight {w_sob}",
+                          "active": f"values; poses by the disagreement of {ENSEMBLE} networks, selected "
+                                    f"offline from the solved pool",
+                          "active_sobolev": "values + derivatives; poses as active"},
+           "poses_to_target": reach, "cpu_s_to_target": spent,
            "solve_s_median": float(np.median(solve_s)), "sensitivity_s_median": float(np.nanmedian(sens_s)),
            "poses_to_target_random": reach["random"], "poses_to_target_best": reach[best], "best": best,
-           "cpu_s_to_target_random": cost_at(reach["random"], cum["random"]),
-           "cpu_s_to_target_best": cost_at(reach[best], cum[best]), "rows": rows}
+           "cpu_s_to_target_random": spent["random"], "cpu_s_to_target_best": spent[best], "rows": rows}
     res["cost_ratio"] = res["cpu_s_to_target_best"] / res["cpu_s_to_target_random"]
     png = chart(rows, target, d / "qnn_data_efficiency.png", a.scene)
     res["chart"] = str(png)
@@ -152,7 +188,8 @@ def chart(rows, target, path: Path, scene: str) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
-    for name, label in (("random", "random poses"), ("random_sobolev", "random + Sobolev")):
+    for name, label in (("random", "random poses"), ("random_sobolev", "random + Sobolev"),
+                        ("active", "active"), ("active_sobolev", "active + Sobolev")):
         r = [x for x in rows if x["strategy"] == name]
         ax.plot([x["cpu_s"] for x in r], [x["test_mm"] for x in r], "o-", label=label)
         for x in r:

@@ -132,7 +132,7 @@ def report(scene, out: Path = Path("out"), model=None, with_status: bool = False
         if p.exists():
             shutil.copyfile(p, pics / f"qnn_loss_{k}.png")
             files[f"qnn_loss_{k}"] = f"qnn_loss_{k}.png"
-    charts = stage_charts(out, pics)
+    charts = stage_charts(out, pics, scene.name)
 
     gain = springs_gain(err["springs"], err["qnn"])
     result = {

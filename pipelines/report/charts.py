@@ -15,30 +15,34 @@ STAGE_CHARTS = (
     ("integrators: large-step stability", ("springs/stability.png",), "python3 bench/springs.py"),
     ("dynamics: symplectic vs backward Euler", ("fem/stability_dynamics.png",), "python3 bench/dynamics.py"),
     ("QNN models: error vs time", ("qnn/error_vs_time.png",), "python3 bench/qnn.py"),
+    ("QNN: held-out error vs the CPU-seconds of its ground truth", ("{scene}/qnn_data_efficiency.png",),
+     "python3 bench/qnn_data.py --scene {scene}"),
 )
 #: the scene-independent stability rows (``bench/stability.py``)
 STABILITY = (("fem/stability.json",), "python3 bench/stability.py")
 
 
-def chart_path(out: Path, rels) -> Path | None:
-    """The first of the relative paths ``rels`` found under ``out`` or the repository's ``out/``."""
+def chart_path(out: Path, rels, scene: str = "") -> Path | None:
+    """The first of the relative paths ``rels`` (``{scene}`` filled in) found under ``out`` or
+    the repository's ``out/``."""
+    rels = [rel.format(scene=scene) for rel in rels]
     return next((r / rel for r in (Path(out), REPO / "out") for rel in rels if (r / rel).exists()), None)
 
 
-def charts_found(out: Path) -> list:
+def charts_found(out: Path, scene: str = "") -> list:
     """(path, mtime) of each stage chart and of the stability rows found: a new or redrawn one
     refreshes the report."""
-    found = [chart_path(out, rels) for _, rels, _ in STAGE_CHARTS] + [chart_path(out, STABILITY[0])]
+    found = [chart_path(out, rels, scene) for _, rels, _ in STAGE_CHARTS] + [chart_path(out, STABILITY[0])]
     return [(str(p), p.stat().st_mtime_ns) if p else None for p in found]
 
 
-def stage_charts(out: Path, dest: Path) -> list[dict]:
+def stage_charts(out: Path, dest: Path, scene: str = "") -> list[dict]:
     """Copy the stage charts found in ``out/`` (or the repo's ``out/``) next to the report."""
     rows = []
     for title, rels, cmd in STAGE_CHARTS:
-        found = chart_path(out, rels)
+        found = chart_path(out, rels, scene)
         if found is None:
-            rows.append({"title": title, "file": None, "note": f"not generated (run `{cmd}`)"})
+            rows.append({"title": title, "file": None, "note": f"not generated (run `{cmd.format(scene=scene)}`)"})
             continue
         name = "stage_" + "_".join(found.parts[-2:])
         shutil.copyfile(found, dest / name)

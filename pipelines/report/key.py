@@ -24,5 +24,5 @@ def inputs_key(scene, out: Path) -> str:
     template = [hashlib.sha256(p.read_bytes()).hexdigest()[:16] for p in sorted(PACKAGE.glob("*.j2"))
                 + sorted((PACKAGE.parent / "templates").glob("*.j2"))]
     return manifest.key(REPORT_VERSION, manifest.scene_hash(d / "quasistatic.h5"), manifest.scene_hash(d / "dynamics.h5"),
-                        q.get("key", ""), s.get("key", ""), scene.dynamics.test_motion, charts_found(out),
+                        q.get("key", ""), s.get("key", ""), scene.dynamics.test_motion, charts_found(out, scene.name),
                         code, template)

@@ -113,3 +113,18 @@ def test_surface_volume_of_a_box():
     box = box_mesh((2, 3, 1), (1.0, 2.0, 3.0), (-0.5, 0.2, 1.0))
     assert rep.surface_volume(box.X, box.F) == pytest.approx(6.0)
     assert rep.surface_volume(2 * box.X, box.F) == pytest.approx(48.0)
+
+
+def test_a_scene_chart_is_found_under_its_scene_and_named_when_missing(tmp_path):
+    from pipelines.report import charts
+    title = "QNN: held-out error vs the CPU-seconds of its ground truth"
+    row = lambda rows: next(r for r in rows if r["title"] == title)          # noqa: E731
+    dest = tmp_path / "pics"
+    dest.mkdir()
+    missing = row(charts.stage_charts(tmp_path / "out", dest, "arm"))
+    assert missing["file"] is None and "bench/qnn_data.py --scene arm" in missing["note"]
+    (tmp_path / "out" / "arm").mkdir(parents=True)
+    (tmp_path / "out" / "arm" / "qnn_data_efficiency.png").write_bytes(b"png")
+    found = row(charts.stage_charts(tmp_path / "out", dest, "arm"))
+    assert (dest / found["file"]).read_bytes() == b"png"
+    assert row(charts.stage_charts(tmp_path / "out", dest, "blob"))["file"] is None   # another scene's is not
