@@ -44,28 +44,29 @@ class RetargetError(ValueError):
 
 
 def euler_xyz_angles(R: np.ndarray) -> np.ndarray:
-    """(..., 3) angles θ with ``tetmesh.rig.euler_xyz(θ) = R = Rz Ry Rx``; θy in [−π/2, π/2]."""
+    """(..., 3) angles θ with ``tetmesh.rig.euler_xyz(θ) = R = Rz Ry Rx`` (scipy's intrinsic
+    'ZYX' angles, reversed); θy in [−π/2, π/2]."""
+    from scipy.spatial.transform import Rotation
     R = np.asarray(R, np.float64)
-    sy = np.clip(-R[..., 2, 0], -1.0, 1.0)
-    y = np.arcsin(sy)
-    cy = np.sqrt(R[..., 2, 1] ** 2 + R[..., 2, 2] ** 2)
-    lock = cy < 1e-9
-    x = np.where(lock, np.arctan2(-R[..., 1, 2], R[..., 1, 1]), np.arctan2(R[..., 2, 1], R[..., 2, 2]))
-    z = np.where(lock, 0.0, np.arctan2(R[..., 1, 0], R[..., 0, 0]))
-    return np.stack([x, y, z], axis=-1)
+    zyx = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_euler("ZYX")
+    return zyx[:, ::-1].reshape(R.shape[:-2] + (3,))
 
 
 def aligning_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(3, 3) smallest rotation taking direction ``a`` onto direction ``b``."""
-    a = a / np.linalg.norm(a)
-    b = b / np.linalg.norm(b)
-    v, c = np.cross(a, b), float(a @ b)
-    if c < -1 + 1e-12:     # opposite: half turn about any axis normal to a
-        n = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
-        n /= np.linalg.norm(n)
-        return 2 * np.outer(n, n) - np.eye(3)
-    K = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-    return np.eye(3) + K + K @ K / (1 + c)
+    """(3, 3) smallest rotation taking direction ``a`` onto direction ``b`` (a half turn when
+    they are opposite)."""
+    from scipy.spatial.transform import Rotation
+    a = np.asarray(a, np.float64) / np.linalg.norm(a)
+    b = np.asarray(b, np.float64) / np.linalg.norm(b)
+    v = np.cross(a, b)
+    s, c = float(np.linalg.norm(v)), float(a @ b)
+    if s < 1e-12:
+        if c > 0:
+            return np.eye(3)
+        v = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])   # opposite: any normal axis
+        s = float(np.linalg.norm(v))
+    # the angle from atan2 keeps full precision for nearly parallel directions (arccos does not)
+    return Rotation.from_rotvec(v / s * np.arctan2(s, c)).as_matrix()
 
 
 def check_names(source: tuple, mapping: dict, ignore=()) -> None:
@@ -134,26 +135,19 @@ def _cos(a: np.ndarray, b: np.ndarray) -> float:
     return float(a @ b / max(np.linalg.norm(a) * np.linalg.norm(b), 1e-300))
 
 
-def _quat(R: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-    q = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat()
-    return q.reshape(R.shape[:-2] + (4,))
-
-
 def resample_rotations(R: np.ndarray, src_fps: float, fps: float, n: int) -> np.ndarray:
-    """(n, J, 3, 3) rotations at ``fps`` from (F, J, 3, 3) at ``src_fps`` (quaternion nlerp)."""
-    from scipy.spatial.transform import Rotation
-    q = _quat(R)
-    dots = np.sum(q[1:] * q[:-1], axis=-1)               # keep each joint's quaternions on one hemisphere
-    sign = np.concatenate([np.ones((1,) + dots.shape[1:]), np.cumprod(np.where(dots < 0, -1.0, 1.0), axis=0)])
-    q = q * sign[..., None]
-    t = np.arange(n) / fps * src_fps
-    i0 = np.clip(np.floor(t).astype(int), 0, len(R) - 1)
-    i1 = np.clip(i0 + 1, 0, len(R) - 1)
-    w = (t - i0)[:, None, None]
-    qi = (1 - w) * q[i0] + w * q[i1]
-    qi /= np.linalg.norm(qi, axis=-1, keepdims=True)
-    return Rotation.from_quat(qi.reshape(-1, 4)).as_matrix().reshape(n, R.shape[1], 3, 3)
+    """(n, J, 3, 3) rotations at ``fps`` from (F, J, 3, 3) at ``src_fps`` (scipy's Slerp, one
+    interpolant per joint; times past the last frame hold it)."""
+    from scipy.spatial.transform import Rotation, Slerp
+    R = np.asarray(R, np.float64)
+    F, J = R.shape[:2]
+    if F == 1:
+        return np.repeat(R, n, axis=0)
+    t = np.minimum(np.arange(n) / fps * src_fps, F - 1)
+    out = np.empty((n, J, 3, 3))
+    for j in range(J):       # per joint of the skeleton (tens), not per frame or vertex
+        out[:, j] = Slerp(np.arange(F), Rotation.from_matrix(R[:, j]))(t).as_matrix()
+    return out
 
 
 def resample_positions(p: np.ndarray, src_fps: float, fps: float, n: int) -> np.ndarray:

@@ -185,3 +185,12 @@ def test_rig_rest_written_as_bvh_retargets_to_zero_pose(rig):
 def test_motion_resolver_reads_the_scene_motions(rig):
     m = poses.motion("cmu_13_18_boxing", rig, fps=30, seconds=2.0)
     assert m.theta.shape == (60, rig.n_bones, 3) and m.fps == 30
+
+
+def test_rotations_are_resampled_along_the_geodesic_and_held_past_the_end():
+    from pipelines.retarget import resample_rotations
+    from tetmesh.rig import euler_xyz
+    R = np.stack([euler_xyz(np.array([0.0, 0.0, 0.0])), euler_xyz(np.array([0.0, 0.0, 2.0]))])[:, None]
+    out = resample_rotations(R, 1.0, 4.0, 6)                       # t = 0, 1/4, ..., 1, and 5/4 (held)
+    angles = np.arctan2(out[:, 0, 1, 0], out[:, 0, 0, 0])
+    np.testing.assert_allclose(angles, [0.0, 0.5, 1.0, 1.5, 2.0, 2.0], atol=1e-12)   # nlerp: 0.43 at t = 1/4
