@@ -133,14 +133,12 @@ def main(argv=None) -> dict:
         errs = []
         for m in ladder:
             if active and m > len(order):
-                rest = np.array([i for i in pool if i not in set(order)])
-                feats = None
-                preds = []
-                for seed in range(ENSEMBLE):
-                    r = fit(np.array(order), w, 100 + seed)
-                    feats = rotation_features(data.theta[rest], r.joint_index) if feats is None else feats
-                    preds.append(predict(r.model, feats))
-                order += list(rest[most_disputed(np.stack(preds), m - len(order))])
+                chosen = set(order)
+                rest = np.array([i for i in pool if i not in chosen])
+                nets = [fit(np.array(order), w, 100 + seed) for seed in range(ENSEMBLE)]
+                feats = rotation_features(data.theta[rest], nets[0].joint_index)    # one joint set for all
+                preds = np.stack([predict(r.model, feats) for r in nets])
+                order += list(rest[most_disputed(preds, m - len(order))])
             elif not active:
                 order = list(pool[:m])
             e, secs = [], []

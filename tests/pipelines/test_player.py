@@ -54,10 +54,10 @@ def test_player_refuses_bad_arrays(bad, match):
         player_data(**kw)
 
 
-@pytest.mark.skipif(not __import__("shutil").which("chromium"), reason="headless chromium not installed "
-                    "(apt-get install -y chromium)")
 def test_player_runs_in_headless_chromium(tmp_path):
+    import shutil
     import subprocess
+    assert shutil.which("chromium"), "headless chromium is not installed: run `make install` (apt-get install chromium)"
     F, pos = _motion()
     page = write_player(tmp_path / "p.html", F, 30.0, pos, {"qnn": np.ones((5, 4))})
     r = subprocess.run(["chromium", "--headless=new", "--no-sandbox", "--use-angle=swiftshader",

@@ -20,8 +20,9 @@ from pipelines import cluster, stages
 from test_resume import FAKE, SCENE, assert_same_file, reference  # noqa: F401 - the fixture
 from tetmesh.scene import parse
 
-if importlib.util.find_spec("distributed.cli.dask_worker") is None:
-    pytest.skip("dask's command line (distributed) is not installed", allow_module_level=True)
+# a declared dependency (dask[distributed]): missing, the tests fail, naming the fix
+assert importlib.util.find_spec("distributed.cli.dask_worker") is not None, \
+    "dask's command line (distributed) is not installed: run `make install`"
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent.parent
