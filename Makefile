@@ -5,7 +5,7 @@ SHELL := bash
 MAKEFLAGS += --no-builtin-rules
 
 PY      ?= python3
-SCENE   ?= blob
+SCENE   ?= shoulder
 WORKERS ?= 2
 OUT     ?= out
 SUDO    := $(shell [ "$$(id -u)" = 0 ] || echo sudo)

@@ -63,9 +63,10 @@ def _cmd_validate(a):
 
 
 def _cmd_train(a):
-    from pipelines.learn import evaluation_scene, train_qnn
+    from pipelines.learn import QNNSettings, evaluation_scene, train_qnn
     from tetmesh.scene import load
-    train_qnn(evaluation_scene(load(a.scene), a.out), a.out)
+    sc = load(a.scene)
+    train_qnn(evaluation_scene(sc, a.out), a.out, settings=QNNSettings.for_scene(sc))
 
 
 def _cmd_springs(a):
@@ -82,6 +83,22 @@ def _cmd_report(a):
 def _cmd_demo(a):
     from pipelines.demo import demo
     demo(a.scene, a.out, workers=a.workers, scheduler=a.scheduler)
+
+
+def _per_region(fn):
+    """A stage on a multi-region scene runs on each of its regions in turn (worst exit code)."""
+    def run(a):
+        import argparse as ap
+        from tetmesh.scene import load
+        sc = load(a.scene)
+        if not sc.regions:
+            return fn(a)
+        codes = []
+        for r in sc.regions:
+            print(f"[{a.command}] region '{r.region_name}' -> {Path(a.out) / r.name}")
+            codes.append(fn(ap.Namespace(**(vars(a) | {"scene": r}))) or 0)
+        return max(codes)
+    return run
 
 
 COMMANDS = {
@@ -122,7 +139,7 @@ def parser() -> argparse.ArgumentParser:
     for name, (fn, help_, workers) in COMMANDS.items():
         sp = sub.add_parser(name, help=help_, description=help_)
         _scene_args(sp, workers)
-        sp.set_defaults(fn=fn)
+        sp.set_defaults(fn=fn if name == "demo" else _per_region(fn))
     return p
 
 

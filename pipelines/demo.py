@@ -7,10 +7,11 @@ with nothing changed only checks keys.
 """
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
-from tetmesh.scene import Scene, load
+from tetmesh.scene import Scene, SceneError, load
 
 
 def demo(scene: str | Scene, out: Path = Path("out"), workers: int = 2, scheduler: str | None = None,
@@ -32,6 +33,8 @@ def demo(scene: str | Scene, out: Path = Path("out"), workers: int = 2, schedule
     from tetmesh.build import load_model
     out = Path(out)
     scene = scene if isinstance(scene, Scene) else load(scene)
+    if scene.regions:                   # a whole character: each region end to end, then composed
+        return character_demo(scene, out, workers, scheduler, progress, physics=physics, qnn_settings=qnn_settings)
     t0 = time.perf_counter()
     said: dict = {}
 
@@ -57,7 +60,7 @@ def demo(scene: str | Scene, out: Path = Path("out"), workers: int = 2, schedule
         record(name, t, rep.computed == 0 and not rep.corrupted, rep.message)
 
     t = time.perf_counter()
-    q = train_qnn(scene, out, model=model, settings=qnn_settings or QNNSettings())
+    q = train_qnn(scene, out, model=model, settings=qnn_settings or QNNSettings.for_scene(scene))
     record("qnn", t, q.reused, q.message)
     t = time.perf_counter()
     s = fit_springs(scene, out, model=model)
@@ -68,7 +71,87 @@ def demo(scene: str | Scene, out: Path = Path("out"), workers: int = 2, schedule
     said["report_path"] = str(path)
     said["seconds"] = time.perf_counter() - t0
     every = all(v["reused"] for v in said.values() if isinstance(v, dict))
+    stamp_run(out / scene.name, said["seconds"], every)
     print(f"[demo] {scene.name}: done in {said['seconds']:.1f} s"
           + (" — reused everything, nothing recomputed" if every else "")
           + f"; report: {path}")
     return said
+
+
+def character_demo(scene: str | Scene, out: Path = Path("out"), workers: int = 2, scheduler: str | None = None,
+                   progress: bool = True, *, physics=None, qnn_settings=None) -> dict:
+    """Run every region of a multi-region scene end to end, then the character report.
+
+    Returns the per-region ``pipelines.demo.demo`` records under 'regions', the report path
+    under 'report_path' and the total wall time under 'seconds'."""
+    from pipelines.character import character_report, cut_error, qs_motion_error, region_models
+    from pipelines.store import claim_output, stage_lock
+    out = Path(out)
+    scene = scene if isinstance(scene, Scene) else load(scene)
+    if not scene.regions:
+        raise SceneError(f"scene '{scene.name}' has no [[regions]]: run it with pipelines.demo")
+    t0 = time.perf_counter()
+    d = out / scene.name
+    d.mkdir(parents=True, exist_ok=True)
+    claim_output(d, scene)
+    models = region_models(scene, out, physics)
+    print(f"[character] {scene.name}: {len(models)} regions, "
+          + ", ".join(f"{r.region_name} {models[r.name].mesh.n_tets} tets" for r in scene.regions))
+    per = {}
+    for r in scene.regions:
+        print(f"[character] region '{r.region_name}'")
+        per[r.region_name] = demo(r, out, workers=workers, scheduler=scheduler, progress=progress,
+                                   physics=physics, qnn_settings=qnn_settings)
+    for r in scene.regions:
+        t = time.perf_counter()
+        c = cut_error(r, out, models[r.name], physics=physics)
+        print(f"[character] cut error of '{r.region_name}': mean {c['cut_err_mm']:.3g} mm, max "
+              f"{c['cut_err_max_mm']:.3g} mm over {c['vertices']} vertices, {c['poses']} poses "
+              f"(grown: {c['grown_tets']} tets) ({time.perf_counter() - t:.1f} s)")
+        t = time.perf_counter()
+        q = qs_motion_error(r, out, models[r.name], physics=physics)
+        print(f"[character] QNN at quasistatic solves of {len(q['frames'])} test-motion frames of "
+              f"'{r.region_name}': {q['qnn_qs_motion_err_mm']:.3g} mm (skinning {q['lbs_qs_motion_err_mm']:.3g} mm) "
+              f"({time.perf_counter() - t:.1f} s)")
+    with stage_lock(d, "character report"):
+        path, reused = character_report(scene, out, models)
+    every = reused and all(v["reused"] for run in per.values() for v in run.values() if isinstance(v, dict))
+    seconds = time.perf_counter() - t0
+    stamp_run(d, seconds, every)
+    print(f"[character] {scene.name}: done in {seconds:.1f} s"
+          + (" — reused everything, nothing recomputed" if every else "") + f"; report: {path}")
+    return {"regions": per, "report_path": str(path), "seconds": seconds}
+
+
+#: the file under OUT/<scene>/ listing the demo's completed runs
+RUNS = "runs.json"
+
+
+def record_run(d: Path, seconds: float, reused: bool) -> list:
+    """Append this completed run (wall seconds, whether it reused everything) to ``d/runs.json``."""
+    from pipelines.store import atomic_write_text
+    p = Path(d) / RUNS
+    try:
+        runs = json.loads(p.read_text())
+    except (OSError, ValueError):
+        runs = []
+    runs.append({"seconds": float(seconds), "reused_everything": bool(reused),
+                 "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
+    atomic_write_text(p, json.dumps(runs, indent=1))
+    return runs
+
+
+def first_run_seconds(runs: list) -> float:
+    """The wall time of the first recorded run that computed something (the first run otherwise)."""
+    return float(next((r["seconds"] for r in runs if not r["reused_everything"]), runs[0]["seconds"]))
+
+
+def stamp_run(d: Path, seconds: float, reused: bool) -> None:
+    """Record this run and write ``first_run_s``, ``this_run_s`` and ``runs`` into ``d/report.json``
+    (not part of its key: the report is still reused when its inputs are)."""
+    from pipelines.store import atomic_write_text
+    runs = record_run(d, seconds, reused)
+    rj = Path(d) / "report.json"
+    r = json.loads(rj.read_text())
+    r |= {"first_run_s": first_run_seconds(runs), "this_run_s": float(seconds), "runs": len(runs)}
+    atomic_write_text(rj, json.dumps(r, indent=1))

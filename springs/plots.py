@@ -132,7 +132,8 @@ def param_heatmap_png(path, V, F, values, title: str, up=(0.0, 1.0, 0.0),
     Parameters
     ----------
     V : (n, 3) float vertex positions; F : (k, 3) int outward-oriented triangles.
-    values : (n,) float per-vertex value (e.g. ks, kd or kd² − 4ks).
+    values : (n,) float per-vertex value (e.g. ks, kd or kd² − 4ks); NaN marks vertices the
+        quantity does not exist on (drawn light grey), at least one must be finite.
     title : str
     up : (3,) float, the model's up direction (the anny body: (0, 0, 1)).
     front : (3,) float, the direction the model faces, toward the viewer of the
@@ -146,8 +147,10 @@ def param_heatmap_png(path, V, F, values, title: str, up=(0.0, 1.0, 0.0),
         raise ValueError(f"V must be (n, 3), got {V.shape}")
     if F.ndim != 2 or F.shape[1] != 3 or F.size == 0 or F.min() < 0 or F.max() >= len(V):
         raise ValueError(f"F must be (k, 3) indices into V's {len(V)} vertices")
-    if values.shape != (len(V),) or not np.all(np.isfinite(values)):
-        raise ValueError(f"values must be finite (n,) = ({len(V)},), got {values.shape}")
+    if values.shape != (len(V),) or np.isinf(values).any() or not np.isfinite(values).any():
+        raise ValueError(f"values must be (n,) = ({len(V)},), finite or NaN (not shown), got {values.shape}")
+    shown = np.isfinite(values)
+    values_all, values = values, values[shown]
     up = np.asarray(up, float) / np.linalg.norm(up)
     depth = np.asarray(front, float)
     depth = depth - (depth @ up) * up            # toward the viewer in the front view
@@ -166,11 +169,12 @@ def param_heatmap_png(path, V, F, values, title: str, up=(0.0, 1.0, 0.0),
                          else values.min() + 1.0)
         cmap = cmap or "viridis"
     cm = plt.get_cmap(cmap)
-    face_val = values[F].mean(1)
+    face_val = values_all[F].mean(1)
     fig, axs = plt.subplots(1, 2, figsize=(9, 7))
     for ax, sign, name in ((axs[0], 1.0, "front"), (axs[1], -1.0, "back")):
         polys, keep = _view_polygons(V, F, sign * right, up, sign * depth)
-        colours = cm(norm(face_val[keep]))
+        colours = cm(norm(np.nan_to_num(face_val[keep])))
+        colours[~np.isfinite(face_val[keep])] = (0.85, 0.85, 0.85, 1.0)   # where the quantity does not exist
         # edges in the face colour hide anti-aliasing seams between triangles
         ax.add_collection(PolyCollection(polys, facecolors=colours, edgecolors=colours,
                                          linewidths=0.3))

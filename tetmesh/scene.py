@@ -15,6 +15,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import re
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -26,6 +27,11 @@ SCENE_DIR = Path(__file__).resolve().parent.parent / "scenes"
 class SceneError(ValueError):
     """A scene file that cannot be used; the message names the key and the fix."""
 
+
+#: tables a ``[[regions]]`` entry may override, merged key by key over the scene's own table
+REGION_TABLES = ("mesh", "material", "pins", "contact", "poses")
+#: a region's name: its outputs go to ``OUT/<scene>/<region>/``
+_REGION_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]*\Z")
 
 
 @dataclass(frozen=True)
@@ -197,6 +203,29 @@ class DynamicsSpec:
 
 
 @dataclass(frozen=True)
+class QNNSpec:
+    """Which QNN decoders the scene trains ('pca': PCA + MLP, 'cnn': the UV displacement-map
+    CNN); the better on validation is kept. A small scene may train PCA + MLP alone."""
+    kinds: tuple[str, ...] = ("pca", "cnn")
+
+    def _validate(self):
+        yield (len(self.kinds) > 0 and set(self.kinds) <= {"pca", "cnn"} and len(set(self.kinds)) == len(self.kinds),
+               "kinds must list 'pca' and/or 'cnn', each once")
+
+
+@dataclass(frozen=True)
+class ComposeSpec:
+    """How the regions of a multi-region scene are composed onto the whole character surface:
+    a region's weight rises from 0 at its caps to 1 at ``width`` metres from them (along the
+    surface); a vertex's displacement is the weighted mean of the regions holding it, so where
+    two regions overlap the one farther from its own caps (less bound by them) counts more."""
+    width: float = 0.15
+
+    def _validate(self):
+        yield self.width > 0, "width must be > 0 (metres along the surface from a region's caps)"
+
+
+@dataclass(frozen=True)
 class Scene:
     name: str
     description: str = ""
@@ -208,12 +237,17 @@ class Scene:
     contact: ContactSpec = field(default_factory=ContactSpec)
     poses: PoseSpec = field(default_factory=PoseSpec)
     dynamics: DynamicsSpec = field(default_factory=DynamicsSpec)
+    qnn: QNNSpec = field(default_factory=QNNSpec)
+    compose: ComposeSpec = field(default_factory=ComposeSpec)
+    #: a multi-region scene's regions, each a whole single-region scene named ``<scene>/<region>``
+    regions: tuple["Scene", ...] = ()
     # the file it was read from ("" when built in memory): where its outputs belong, not a setting
     path: str = field(default="", compare=False, repr=False)
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
-        d.pop("path")
+        for x in (d, *d["regions"]):       # where a file lies is not a setting
+            x.pop("path")
         return d
 
     def digest(self, *parts: str) -> str:
@@ -224,11 +258,18 @@ class Scene:
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
     def bones_named(self) -> set[str]:
-        """Every bone name the scene mentions (checked against the rig)."""
+        """Every bone name the scene (and each of its regions) mentions (checked against the rig)."""
         names = set(self.region.bones) | set(self.pins.bones) | set(self.poses.joints)
         for a, b in self.contact.pairs:
             names |= set(a) | set(b)
+        for r in self.regions:
+            names |= r.bones_named()
         return names
+
+    @property
+    def region_name(self) -> str:
+        """A region scene's own name (after ``<scene>/``); the scene's name otherwise."""
+        return self.name.rpartition("/")[2]
 
 
 def _tuplify(v):
@@ -292,15 +333,89 @@ def parse(data: dict, name: str = "<memory>") -> Scene:
     if "description" in data:
         kw["description"] = str(data["description"])
     for k, v in data.items():
-        if k in ("name", "description"):
+        if k in ("name", "description", "regions"):
             continue
         kw[k] = _coerce(hints[k], v, k, kw["name"])
     if kw.get("contact") and kw["contact"].pairs:
-        for p in kw["contact"].pairs:
-            if len(p) != 2 or not all(isinstance(g, tuple) and g for g in p):
-                raise SceneError(f"scene '{kw['name']}': contact.pairs entries must be "
-                                 f"[[bones...], [bones...]], got {p!r}")
+        _check_pairs(kw["contact"].pairs, kw["name"], "contact.pairs")
+        bones = kw["region"].bones if "region" in kw else ()
+        if bones:
+            _pairs_inside(kw["contact"].pairs, set(bones), kw["name"], "contact.pairs", "[region] bones")
+    if "regions" in data:
+        kw["regions"] = _regions(data, kw["name"])
     return Scene(**kw)
+
+
+def _check_pairs(pairs, scene: str, key: str) -> None:
+    for p in pairs:
+        if len(p) != 2 or not all(isinstance(g, tuple) and g for g in p):
+            raise SceneError(f"scene '{scene}': {key} entries must be [[bones...], [bones...]], got {p!r}")
+
+
+def _pairs_inside(pairs, bones: set, scene: str, key: str, where: str) -> None:
+    """Both parts of every contact pair must be flesh of the region that simulates them."""
+    for a, b in pairs:
+        out = sorted((set(a) | set(b)) - bones)
+        if out:
+            raise SceneError(f"scene '{scene}': {key} pair {[list(a), list(b)]} has parts outside the region "
+                             f"({', '.join(out)} not in {where}): add them to the region's bones, or move "
+                             "the pair to the region that holds both parts")
+
+
+def _regions(data: dict, name: str) -> tuple[Scene, ...]:
+    """The ``[[regions]]`` of a multi-region scene, each parsed as a whole single-region scene:
+    the scene's tables, with the entry's ``bones``/``threshold`` as its ``[region]`` and its
+    ``mesh``/``pins``/``contact``/``poses`` tables merged over the scene's. A scene-level contact
+    pair goes to every region holding both its parts; a pair no region holds is an error."""
+    entries = data["regions"]
+    if not isinstance(entries, list) or not entries or not all(isinstance(e, dict) for e in entries):
+        raise SceneError(f"scene '{name}': regions must be an array of tables ([[regions]] with name, bones, ...)")
+    if "region" in data:
+        raise SceneError(f"scene '{name}': give either [region] (one region) or [[regions]] (several), not both")
+    base = {k: v for k, v in data.items() if k not in ("name", "description", "regions", "region", "contact")}
+    shared = data.get("contact", {}) if isinstance(data.get("contact", {}), dict) else {}
+    shared_pairs = _tuplify(shared.get("pairs", []))
+    out, seen, held = [], set(), [False] * len(shared_pairs)
+    allowed = {"name", "bones", "threshold", *REGION_TABLES}
+    for i, e in enumerate(entries):
+        rname = e.get("name")
+        where = f"regions[{i}]" + (f" ('{rname}')" if isinstance(rname, str) else "")
+        if not isinstance(rname, str) or not _REGION_NAME.match(rname):
+            raise SceneError(f"scene '{name}': {where}.name must be a name of letters, digits, '_' or '-', "
+                             f"got {rname!r}")
+        if rname in seen:
+            raise SceneError(f"scene '{name}': two regions are named '{rname}': give each its own name")
+        seen.add(rname)
+        unknown = sorted(set(e) - allowed)
+        if unknown:
+            raise SceneError(f"scene '{name}': unknown key {where}.{unknown[0]} (known: {', '.join(sorted(allowed))})")
+        if not isinstance(e.get("bones"), list) or not e["bones"]:
+            raise SceneError(f"scene '{name}': {where}.bones must be a non-empty list of the region's bones")
+        region = {"bones": e["bones"]} | ({"threshold": e["threshold"]} if "threshold" in e else {})
+        rdata = dict(base, name=f"{name}/{rname}", region=region)
+        for t in REGION_TABLES:
+            if t in e and not isinstance(e[t], dict):
+                raise SceneError(f"scene '{name}': {where}.{t} must be a table")
+            merged = dict(base.get(t, {}) if isinstance(base.get(t, {}), dict) else {}) | e.get(t, {})
+            if t == "contact":
+                own = _tuplify(merged.get("pairs", []))
+                _check_pairs(own, name, f"{where}.contact.pairs")
+                _pairs_inside(own, set(e["bones"]), name, f"{where}.contact.pairs", f"{where}.bones")
+                mine = [j for j, p in enumerate(shared_pairs) if len(p) == 2 and set(p[0]) | set(p[1]) <= set(e["bones"])]
+                for j in mine:
+                    held[j] = True
+                merged = dict(shared, **{k: v for k, v in merged.items() if k != "pairs"})
+                merged["pairs"] = [list(map(list, p)) for p in own + tuple(shared_pairs[j] for j in mine)]
+            if merged:
+                rdata[t] = merged
+        out.append(parse(rdata, f"{name}/{rname}"))
+    _check_pairs(shared_pairs, name, "contact.pairs")
+    for j, ok in enumerate(held):
+        if not ok:
+            a, b = shared_pairs[j]
+            raise SceneError(f"scene '{name}': contact.pairs pair {[list(a), list(b)]} has parts no single region "
+                             "holds: add both parts' bones to one region, or drop the pair")
+    return tuple(out)
 
 
 def path_of(name_or_path: str | Path) -> Path:
@@ -313,8 +428,10 @@ def path_of(name_or_path: str | Path) -> Path:
     return shipped
 
 
-def load(name_or_path: str | Path) -> Scene:
-    """Load ``scenes/<name>.toml`` (or a path to a TOML file)."""
+def load(name_or_path: "str | Path | Scene") -> Scene:
+    """Load ``scenes/<name>.toml`` (or a path to a TOML file); a ``Scene`` is returned as is."""
+    if isinstance(name_or_path, Scene):
+        return name_or_path
     p = path_of(name_or_path)
     known = ", ".join(sorted(q.stem for q in SCENE_DIR.glob("*.toml")))
     if p.is_dir():
@@ -327,7 +444,10 @@ def load(name_or_path: str | Path) -> Scene:
         raise SceneError(f"scene file {p} is not valid TOML: {e}") from None
     except (OSError, UnicodeDecodeError) as e:
         raise SceneError(f"scene file {p} cannot be read ({e}); pass a readable .toml file") from None
-    return dataclasses.replace(parse(data, p.stem), path=str(p.resolve()))
+    scene = parse(data, p.stem)
+    src = str(p.resolve())
+    return dataclasses.replace(scene, path=src,
+                               regions=tuple(dataclasses.replace(r, path=src) for r in scene.regions))
 
 
 def available() -> list[str]:

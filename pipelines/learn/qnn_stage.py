@@ -31,6 +31,11 @@ class QNNSettings:
     kinds: tuple = ("pca", "cnn")
     sobolev_kinds: tuple = ("pca",)
 
+    @classmethod
+    def for_scene(cls, scene) -> "QNNSettings":
+        """The defaults with the decoders the scene's ``[qnn] kinds`` names."""
+        return cls(kinds=tuple(scene.qnn.kinds))
+
 
 @dataclass(frozen=True)
 class LearnReport:

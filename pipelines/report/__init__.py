@@ -148,6 +148,8 @@ def report(scene, out: Path = Path("out"), model=None, with_status: bool = False
         "runtime_ms_per_frame": cost["qnn_springs_ms"], "cost_ms_per_frame": cost,
         "sim_s_per_frame": sim_s, "speedup_vs_sim": 1000.0 * sim_s / cost["qnn_springs_ms"],
         "qnn": {"kind": qman["kind"], "models": qman["models"], "split": qman["split"]},
+        "qnn_heldout_err_mm": qman["models"][qman["kind"]]["test_mm"],
+        "lbs_heldout_err_mm": qman["models"][qman["kind"]]["lbs_test_mm"],
         "springs": {k: sman[k] for k in sman if k != "key"},
         "springs_params": {f"{name}_p{q}": float(np.percentile(v, q)) for name, v in
                            (("ks", params.ks), ("kd", params.kd), ("disc", params.discriminant))

@@ -8,7 +8,7 @@ from pipelines import manifest
 
 from .charts import charts_found
 
-REPORT_VERSION = "fleshforge-report/2"
+REPORT_VERSION = "fleshforge-report/3"
 PACKAGE = Path(__file__).resolve().parent
 
 

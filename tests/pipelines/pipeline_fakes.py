@@ -45,6 +45,7 @@ class FakeCharacter:
     uv: np.ndarray
     face_uv: np.ndarray
     skeleton: Skeleton
+    W: np.ndarray = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -57,6 +58,7 @@ class FakeModel:
     surface_source: np.ndarray
     key: str
     config: dict
+    cap: np.ndarray = None
 
     @property
     def skeleton(self):
@@ -93,8 +95,16 @@ def model(scene, out) -> FakeModel:
     kin = mesh.X[:, 0] < 1e-9
     n = mesh.n_surface
     uv = mesh.X[:n, :2] * 2
-    ch = FakeCharacter(mesh.X[:n], mesh.F, uv, mesh.F.copy(), skeleton())
-    return FakeModel(scene, ch, mesh, W, kin, np.arange(n), "fakemesh-" + cfg.get("mesh", "1"), cfg)
+    ch = FakeCharacter(mesh.X[:n], mesh.F, uv, mesh.F.copy(), skeleton(), W[:n])
+    # a region of one bone holds its half of the bar and a little more, capped where it ends
+    x = mesh.X[:n, 0]
+    keep, at = {("upper",): (x <= 0.3 + 1e-9, 0.3), ("lower",): (x >= 0.1 - 1e-9, 0.1)}.get(
+        tuple(scene.region.bones), (np.ones(n, bool), None))
+    source = np.where(keep, np.arange(n), -1)
+    cap = np.zeros(mesh.n_nodes, bool)
+    if at is not None:
+        cap[:n] = np.isclose(x, at)
+    return FakeModel(scene, ch, mesh, W, kin, source, "fakemesh-" + cfg.get("mesh", "1"), cfg, cap)
 
 
 ALPHA = 1e9       # cubic stiffness: far from the root Newton crawls, near it it flies

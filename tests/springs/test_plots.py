@@ -51,3 +51,15 @@ def test_heatmap_bad_input(tmp_path):
     with pytest.raises(ValueError, match="front must not be parallel"):
         param_heatmap_png(tmp_path / "x.png", V, F, np.ones(6), "t", up=(0, 0, 1),
                           front=(0, 0, 2))
+
+
+def test_heatmap_draws_nan_vertices_grey(tmp_path):
+    V, F = _octahedron()
+    vals = np.where(V[:, 0] > 0, np.nan, 1.0 + V[:, 1])      # the +x vertex has no value
+    img = _image(param_heatmap_png(tmp_path / "n.png", V, F, vals, "t"))[..., :3]
+    grey = (np.abs(img - 0.85) < 0.02).all(axis=-1)
+    assert grey.sum() > 100
+    with pytest.raises(ValueError, match="values"):
+        param_heatmap_png(tmp_path / "x.png", V, F, np.full(6, np.nan), "t")
+    with pytest.raises(ValueError, match="values"):
+        param_heatmap_png(tmp_path / "x.png", V, F, np.r_[np.inf, np.ones(5)], "t")

@@ -4,7 +4,7 @@ from tetmesh import scene
 from tetmesh.scene import SceneError
 
 
-@pytest.mark.parametrize("name", ["bar", "blob", "arm", "torso", "body"])
+@pytest.mark.parametrize("name", ["bar", "blob", "arm", "shoulder", "torso", "body", "character"])
 def test_shipped_scenes_load(name):
     s = scene.load(name)
     assert s.name == name

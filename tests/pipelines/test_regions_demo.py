@@ -1,0 +1,69 @@
+"""A multi-region scene end to end on the fake physics: regions run, composed, reported, reused."""
+import json
+
+import numpy as np
+import pytest
+
+import pipeline_fakes as fakes
+from learn_fixtures import TINY_QNN
+from pipelines.character import composition, grown, region_models
+from pipelines.demo import character_demo, demo
+from tetmesh.scene import SceneError, parse
+
+# two regions of the fake bar, overlapping on 0.1 <= x <= 0.3 (pipeline_fakes.model)
+SCENE = {"name": "fakebody", "poses": {"random": 24, "joints": ["lower"], "seed": 3},
+         "dynamics": {"fps": 30.0, "seconds": 1.0, "train_motion": "sweep", "test_motion": "sweep"},
+         "qnn": {"kinds": ["pca"]}, "compose": {"width": 0.1},
+         "regions": [{"name": "up", "bones": ["upper"]}, {"name": "low", "bones": ["lower"]}]}
+
+
+def test_a_character_runs_each_region_then_composes_them(tmp_path, capsys):
+    sc = parse(SCENE)
+    first = demo(sc, tmp_path, workers=0, progress=False, physics=fakes.PHYSICS, qnn_settings=TINY_QNN)
+    assert set(first["regions"]) == {"up", "low"}
+    r = json.loads((tmp_path / "fakebody" / "report.json").read_text())
+    models = region_models(sc, tmp_path, fakes.PHYSICS)
+    comp = composition(sc, models)
+    assert r["surface_vertices"] == comp.n and r["simulated_vertices"] == int(comp.simulated.sum())
+    assert [x["name"] for x in r["regions"]] == ["up", "low"]
+    # the fake solve does not depend on the region: the regions agree where they overlap
+    assert r["overlap_err_mm"] < 1e-9 and r["overlap_pair"] == "up / low"
+    # composed skinning error = each vertex's error in (either) region holding it, averaged over the simulated ones
+    import h5py
+    per_vertex = np.zeros(comp.n)
+    for reg, rows, target in zip(sc.regions, comp.rows, comp.target):
+        with h5py.File(tmp_path / reg.name / "dynamics.h5", "r") as f:
+            g = f["sweep"]
+            e = 1000 * np.linalg.norm(g["x_skin"][:] - g["x_D"][:], axis=-1).mean(axis=0)
+        per_vertex[target] = e[rows]
+    assert r["lbs_err_mm"] == pytest.approx(per_vertex[comp.simulated].mean(), rel=1e-6)
+    # the cut error: the grown region (both bones) solves the same fake problem, to the solver's tolerance
+    assert all(0 <= x["cut_err_mm"] < 1e-3 for x in r["regions"])
+    assert r["runs"] == 1 and r["first_run_s"] == r["this_run_s"] > 0
+    capsys.readouterr()
+    second = demo(sc, tmp_path, workers=0, progress=False, physics=fakes.PHYSICS, qnn_settings=TINY_QNN)
+    assert all(v["reused"] for run in second["regions"].values() for v in run.values() if isinstance(v, dict))
+    assert "reused everything" in capsys.readouterr().out
+    r2 = json.loads((tmp_path / "fakebody" / "report.json").read_text())
+    assert r2["runs"] == 2 and r2["first_run_s"] == r["first_run_s"] and r2["lbs_err_mm"] == r["lbs_err_mm"]
+
+
+def test_a_region_bone_the_rig_lacks_is_named_before_any_solve(tmp_path):
+    bad = dict(SCENE, regions=[{"name": "up", "bones": ["upper"]}, {"name": "low", "bones": ["lowr"]}])
+    with pytest.raises(SceneError, match=r"lowr \(close: lower\).*regions\[1\] \('low'\)"):
+        character_demo(parse(bad), tmp_path, workers=0, progress=False, physics=fakes.PHYSICS)
+    assert not list(tmp_path.rglob("*.h5"))
+
+
+def test_a_region_that_cannot_be_meshed_is_named_before_any_solve(tmp_path):
+    (tmp_path / "fake.json").write_text(json.dumps({"unmeshable": True}))
+    with pytest.raises(SceneError, match=r"regions\[0\] \('up'\) cannot be meshed: .*Change regions\[0\]\.bones"):
+        character_demo(parse(SCENE), tmp_path, workers=0, progress=False, physics=fakes.PHYSICS)
+    assert not list(tmp_path.rglob("*.h5"))
+
+
+def test_the_grown_region_adds_the_bones_around_each_cut():
+    sc = parse(SCENE)
+    g = grown(sc.regions[0])
+    assert g.name == "fakebody/up_grown" and g.region.bones == ("upper", "lower")
+    assert grown(sc.regions[1]).region.bones == ("lower", "upper")
