@@ -67,3 +67,18 @@ def test_the_grown_region_adds_the_bones_around_each_cut():
     g = grown(sc.regions[0])
     assert g.name == "fakebody/up_grown" and g.region.bones == ("upper", "lower")
     assert grown(sc.regions[1]).region.bones == ("lower", "upper")
+
+
+def test_a_stage_on_a_multi_region_scene_runs_each_region(monkeypatch, tmp_path, capsys):
+    from pipelines import cli
+    monkeypatch.setenv("FLESHFORGE_PHYSICS", "pipeline_fakes:PHYSICS")
+    p = tmp_path / "fakebody.toml"
+    p.write_text('name = "fakebody"\n[poses]\nrandom = 6\njoints = ["lower"]\n'
+                 '[[regions]]\nname = "up"\nbones = ["upper"]\n[[regions]]\nname = "low"\nbones = ["lower"]\n')
+    out = tmp_path / "out"
+    assert cli.main(["dataset", "--scene", str(p), "--out", str(out), "--workers", "0"]) == 0
+    said = capsys.readouterr().out
+    assert "region 'up'" in said and "region 'low'" in said
+    for r in ("up", "low"):
+        assert (out / "fakebody" / r / "quasistatic.h5").exists()
+    assert not (out / "fakebody" / "quasistatic.h5").exists()      # the character itself is no region
