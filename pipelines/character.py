@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 
 import tetmesh.compose
-
 from tetmesh.scene import Scene, SceneError, load
+
 
 def region_models(scene: Scene, out: Path, physics=None) -> dict:
     """Every region's model (cut, cap, TetGen, weights), built or reused, before any solve.
@@ -112,7 +112,9 @@ def character_report(scene: Scene, out: Path, models: dict) -> tuple[Path, bool]
                "lbs_qs_motion_err_mm": qsm.get("lbs_qs_motion_err_mm"), "vertices": int(len(comp_rows(m)))}
         rows.append(row)
         per_region[r.region_name] = (m, qnn, params)
-        test = test or (r.dynamics.test_motion, float(mo.fps), len(mo.t))
+        test = (r.dynamics.test_motion, float(mo.fps), min(len(mo.t), test[2] if test else len(mo.t)))
+    # a region whose test motion stopped early (a frame that did not converge) shortens the composed one
+    disp = {k: [u[:test[2]] for u in v] for k, v in disp.items()}
     sim = comp.simulated
     zero = np.zeros((test[2], comp.n, 3))
     truth = comp.compose(zero, disp["truth"])
@@ -135,8 +137,9 @@ def character_report(scene: Scene, out: Path, models: dict) -> tuple[Path, bool]
     pics = d / "report"
     pics.mkdir(parents=True, exist_ok=True)
     result["files"] = _pictures(models, comp, err, per_region, pics)
-    (d / "report.json").write_text(json.dumps(result, indent=1))
-    (d / "report.html").write_text(_html(result))
+    from pipelines.store import atomic_write_text
+    atomic_write_text(d / "report.json", json.dumps(result, indent=1))
+    atomic_write_text(d / "report.html", _html(result))
     print(f"[report] {scene.name}: {int(sim.sum())} of {comp.n} vertices simulated; lbs {mean['skinning']:.3f} mm, "
           f"qnn {mean['qnn']:.3f} mm, springs {mean['springs']:.3f} mm (gain {result['springs_gain']:.2f}); "
           f"overlap {1000 * overlap:.3g} mm; {runtime['total_ms']:.3g} ms/frame on {comp.n} vertices")
