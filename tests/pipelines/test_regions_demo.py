@@ -39,6 +39,16 @@ def test_a_character_runs_each_region_then_composes_them(tmp_path, capsys):
     assert r["lbs_err_mm"] == pytest.approx(per_vertex[comp.simulated].mean(), rel=1e-6)
     # the cut error: the grown region (both bones) solves the same fake problem, to the solver's tolerance
     assert all(0 <= x["cut_err_mm"] < 1e-3 for x in r["regions"])
+    # skinning against quasistatic solves at the test motion's frames, recomputed here from the fake
+    q = json.loads((tmp_path / "fakebody" / "up" / "qs_motion.json").read_text())
+    m = models["fakebody/up"]
+    with h5py.File(tmp_path / "fakebody" / "up" / "dynamics.h5", "r") as f:
+        th = f["sweep/theta"][:][q["frames"]]
+    rows = np.flatnonzero(m.surface_source >= 0)
+    n = m.mesh.n_surface
+    lbs = [np.linalg.norm((fakes.solve(m, t)[0][:n] - m.skin(t[None])[0][:n])[rows], axis=1) for t in th]
+    assert q["lbs_qs_motion_err_mm"] == pytest.approx(1000 * np.mean(lbs), rel=1e-6)
+    assert 0 < r["regions"][0]["qnn_qs_motion_err_mm"] == q["qnn_qs_motion_err_mm"]
     assert r["runs"] == 1 and r["first_run_s"] == r["this_run_s"] > 0
     capsys.readouterr()
     second = demo(sc, tmp_path, workers=0, progress=False, physics=fakes.PHYSICS, qnn_settings=TINY_QNN)
