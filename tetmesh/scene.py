@@ -135,10 +135,13 @@ class PinSpec:
 @dataclass(frozen=True)
 class ContactSpec:
     """Self-contact between pairs of surface parts, each part named by bones
-    (e.g. ``pairs = [[["upperarm_l"], ["spine_02", "spine_03"]]]``)."""
+    (e.g. ``pairs = [[["upperarm_l"], ["spine_02", "spine_03"]]]``); with ``whole_surface``
+    every vertex–triangle and edge–edge pair of the region surface that comes within the
+    barrier distance (the named pairs then only name the parts the pose filter checks)."""
     pairs: tuple[tuple[tuple[str, ...], tuple[str, ...]], ...] = ()
     dhat: float = 0.0
     stiffness: float = 0.0
+    whole_surface: bool = False
 
     def _validate(self):
         yield self.dhat >= 0, "dhat must be >= 0 (0 = 1 % of the mean edge length)"
@@ -146,7 +149,7 @@ class ContactSpec:
 
     @property
     def enabled(self) -> bool:
-        return len(self.pairs) > 0
+        return len(self.pairs) > 0 or self.whole_surface
 
 
 @dataclass(frozen=True)
