@@ -8,6 +8,7 @@ with nothing changed only checks keys.
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 
@@ -36,6 +37,7 @@ def demo(scene: str | Scene, out: Path = Path("out"), workers: int = 2, schedule
     if scene.regions:                   # a whole character: each region end to end, then composed
         return character_demo(scene, out, workers, scheduler, progress, physics=physics, qnn_settings=qnn_settings)
     t0 = time.perf_counter()
+    token = start_run(out / scene.name)
     said: dict = {}
 
     def record(name, t, reused, message):
@@ -71,7 +73,7 @@ def demo(scene: str | Scene, out: Path = Path("out"), workers: int = 2, schedule
     said["report_path"] = str(path)
     said["seconds"] = time.perf_counter() - t0
     every = all(v["reused"] for v in said.values() if isinstance(v, dict))
-    stamp_run(out / scene.name, said["seconds"], every)
+    stamp_run(out / scene.name, token, said["seconds"], every)
     print(f"[demo] {scene.name}: done in {said['seconds']:.1f} s"
           + (" — reused everything, nothing recomputed" if every else "")
           + f"; report: {path}")
@@ -94,6 +96,7 @@ def character_demo(scene: str | Scene, out: Path = Path("out"), workers: int = 2
     d = out / scene.name
     d.mkdir(parents=True, exist_ok=True)
     claim_output(d, scene)
+    token = start_run(d)
     models = region_models(scene, out, physics)
     print(f"[character] {scene.name}: {len(models)} regions, "
           + ", ".join(f"{r.region_name} {models[r.name].mesh.n_tets} tets" for r in scene.regions))
@@ -117,7 +120,7 @@ def character_demo(scene: str | Scene, out: Path = Path("out"), workers: int = 2
         path, reused = character_report(scene, out, models)
     every = reused and all(v["reused"] for run in per.values() for v in run.values() if isinstance(v, dict))
     seconds = time.perf_counter() - t0
-    stamp_run(d, seconds, every)
+    stamp_run(d, token, seconds, every)
     print(f"[character] {scene.name}: done in {seconds:.1f} s"
           + (" — reused everything, nothing recomputed" if every else "") + f"; report: {path}")
     return {"regions": per, "report_path": str(path), "seconds": seconds}
@@ -127,31 +130,56 @@ def character_demo(scene: str | Scene, out: Path = Path("out"), workers: int = 2
 RUNS = "runs.json"
 
 
-def record_run(d: Path, seconds: float, reused: bool) -> list:
-    """Append this completed run (wall seconds, whether it reused everything) to ``d/runs.json``."""
-    from pipelines.store import atomic_write_text
-    p = Path(d) / RUNS
+def _runs(d: Path) -> list:
     try:
-        runs = json.loads(p.read_text())
+        return json.loads((Path(d) / RUNS).read_text())
     except (OSError, ValueError):
-        runs = []
-    runs.append({"seconds": float(seconds), "reused_everything": bool(reused),
-                 "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
-    atomic_write_text(p, json.dumps(runs, indent=1))
+        return []
+
+
+def start_run(d: Path) -> str:
+    """Note in ``d/runs.json`` that a run started (a run killed before it ends stays so marked);
+    returns the run's token for ``stamp_run``."""
+    from pipelines.store import atomic_write_text
+    Path(d).mkdir(parents=True, exist_ok=True)
+    runs = _runs(d)
+    token = f"{time.time():.6f}-{os.getpid()}"
+    runs.append({"token": token, "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "seconds": None})
+    atomic_write_text(Path(d) / RUNS, json.dumps(runs, indent=1))
+    return token
+
+
+def record_run(d: Path, token: str, seconds: float, reused: bool) -> list:
+    """Complete the run ``token`` in ``d/runs.json`` with its wall seconds and whether it reused
+    everything; returns every run recorded."""
+    from pipelines.store import atomic_write_text
+    runs = _runs(d)
+    mine = next((r for r in runs if r.get("token") == token), None)
+    if mine is None:
+        mine = {"token": token}
+        runs.append(mine)
+    mine |= {"seconds": float(seconds), "reused_everything": bool(reused)}
+    atomic_write_text(Path(d) / RUNS, json.dumps(runs, indent=1))
     return runs
 
 
-def first_run_seconds(runs: list) -> float:
-    """The wall time of the first recorded run that computed something (the first run otherwise)."""
-    return float(next((r["seconds"] for r in runs if not r["reused_everything"]), runs[0]["seconds"]))
+def first_run_seconds(runs: list) -> tuple[float, int]:
+    """The wall time of the first completed run that computed something, and how many runs were
+    started before it and never completed (killed: their work was resumed by it)."""
+    done = [i for i, r in enumerate(runs) if r.get("seconds") is not None]
+    first = next((i for i in done if not runs[i]["reused_everything"]), done[0])
+    return float(runs[first]["seconds"]), sum(r.get("seconds") is None for r in runs[:first])
 
 
-def stamp_run(d: Path, seconds: float, reused: bool) -> None:
-    """Record this run and write ``first_run_s``, ``this_run_s`` and ``runs`` into ``d/report.json``
-    (not part of its key: the report is still reused when its inputs are)."""
+def stamp_run(d: Path, token: str, seconds: float, reused: bool) -> None:
+    """Record this run and write ``first_run_s`` (with ``first_run_resumed``: killed runs before
+    it), ``this_run_s`` and ``runs`` into ``d/report.json`` (not part of its key: the report is
+    still reused when its inputs are)."""
     from pipelines.store import atomic_write_text
-    runs = record_run(d, seconds, reused)
+    runs = record_run(d, token, seconds, reused)
+    first, killed = first_run_seconds(runs)
     rj = Path(d) / "report.json"
     r = json.loads(rj.read_text())
-    r |= {"first_run_s": first_run_seconds(runs), "this_run_s": float(seconds), "runs": len(runs)}
+    r |= {"first_run_s": first, "first_run_resumed": killed, "this_run_s": float(seconds),
+          "runs": sum(x.get("seconds") is not None for x in runs)}
     atomic_write_text(rj, json.dumps(r, indent=1))

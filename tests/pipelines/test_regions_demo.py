@@ -56,6 +56,14 @@ def test_a_character_runs_each_region_then_composes_them(tmp_path, capsys):
     assert "reused everything" in capsys.readouterr().out
     r2 = json.loads((tmp_path / "fakebody" / "report.json").read_text())
     assert r2["runs"] == 2 and r2["first_run_s"] == r["first_run_s"] and r2["lbs_err_mm"] == r["lbs_err_mm"]
+    assert r2["first_run_resumed"] == 0
+
+
+def test_first_run_seconds_names_the_killed_runs_before_it():
+    from pipelines.demo import first_run_seconds
+    runs = [{"seconds": None}, {"seconds": 12.0, "reused_everything": False}, {"seconds": 1.0, "reused_everything": True}]
+    assert first_run_seconds(runs) == (12.0, 1)
+    assert first_run_seconds(runs[1:]) == (12.0, 0)
 
 
 def test_a_region_bone_the_rig_lacks_is_named_before_any_solve(tmp_path):
