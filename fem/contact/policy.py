@@ -94,7 +94,7 @@ def solve_with_contact(potential, x0, contact: SelfContact, fixed=None, settings
     Raises
     ------
     fem.newton.NewtonError when a phase does not converge, PenetrationError when the penalty
-    cannot separate the parts.
+    cannot separate the parts (or, for the whole surface, the start still intersects itself).
     """
     from fem.newton import NewtonSettings, newton
     from fem.potentials import Sum
@@ -115,6 +115,14 @@ def solve_with_contact(potential, x0, contact: SelfContact, fixed=None, settings
             raise PenetrationError(f"{st.penetrating} vertices still interpenetrate (deepest "
                                    f"{st.max_penetration:.3g} m) after {contact.settings.max_rounds} penalty "
                                    "rounds: raise penalty_stiffness or depth, or start from a less extreme pose")
+    if contact.surface.whole:
+        # the whole surface's inside test is vertex-based and local: an edge through a face that no
+        # vertex followed (or one in a concave nook) is caught here, never simulated through
+        cross = contact.surface.intersections(x.reshape(-1, 3))
+        if len(cross):
+            raise PenetrationError(f"the start intersects itself ({len(cross)} surface edges cross a triangle) "
+                                   "where no vertex reads as inside: start from a less extreme pose or "
+                                   "sub-step the motion")
     r = newton(Sum([potential, wrap(contact.barrier)]), x, fixed, settings)
     r.stats.iterations += iters
     return r, contact.stats(r.x)

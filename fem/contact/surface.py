@@ -1,17 +1,23 @@
-"""A closed contact surface and its named face groups: candidate pairs, signed distances,
-penetration, and CCD step limits."""
+"""A closed contact surface, either its named face groups or the whole surface: candidate
+vertex-triangle and edge-edge pairs, signed distances, penetration, and CCD step limits."""
 from __future__ import annotations
 
 from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from fem.distance import (PT, PE0, PP2, TRIANGLE_EDGES, closest_point_weights, point_triangle_distance,
                           point_triangle_distance_type)
 
-from .ccd import additive_ccd, additive_ccd_times, swept_pairs
+from fem.edge_distance import edge_edge_distance, edge_edge_distance_type, MOLLIFIER_SCALE
+
+from .broadphase import edge_pairs, primitive_spheres, sphere_pairs
+from .intersection import segment_triangle_intersects
+from .ccd import additive_ccd, additive_ccd_times, share_vertex, swept_edge_pairs, swept_pairs
 
 
 class ContactRegionError(ValueError):
@@ -22,15 +28,18 @@ class ContactRegionError(ValueError):
 class ContactStats:
     """Contact state of one configuration.
 
-    pairs : active barrier pairs (s < d_hat^2) or penalised vertices.
-    min_distance : smallest unsigned vertex-triangle distance between groups (inf if none near).
+    pairs : active barrier pairs (s < d_hat^2, vertex-triangle plus edge-edge) or penalised vertices.
+    min_distance : smallest unsigned vertex-triangle or edge-edge distance of the candidate
+        pairs (inf if none near).
     max_penetration : deepest vertex inside the other part (0 if none), metres.
     penetrating : number of vertices inside the other part.
+    ee_pairs : the active edge-edge pairs among ``pairs``.
     """
     pairs: int
     min_distance: float
     max_penetration: float
     penetrating: int
+    ee_pairs: int = 0
 
 
 @dataclass(frozen=True, eq=False)
@@ -47,36 +56,72 @@ class Pairs:
     kind: np.ndarray
     s: np.ndarray
 
+
+@dataclass(frozen=True, eq=False)
+class EdgePairs:
+    """Edge-edge candidate pairs with their geometry at one configuration.
+
+    e : (P, 2) int edge ids into ``ContactSurface.edges`` (a < b);
+    nodes : (P, 4) int (ea0, ea1, eb0, eb1); kind : (P,) int region code (fem.edge_distance);
+    s : (P,) float64 squared distances; eps_x : (P,) float64 mollifier thresholds from the rest edges.
+    """
+    e: np.ndarray
+    nodes: np.ndarray
+    kind: np.ndarray
+    s: np.ndarray
+    eps_x: np.ndarray
+
+
 def face_normals(x, F):
     """(k, 3) unit normals of the triangles F (k, 3) at positions x (n, 3)."""
     n = np.cross(x[F[:, 1]] - x[F[:, 0]], x[F[:, 2]] - x[F[:, 0]])
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
 
 class ContactSurface:
-    """A closed triangle surface and the face groups that may touch.
+    """A closed triangle surface and the face groups that may touch (or all of it).
 
     Parameters
     ----------
     F : (k, 3) int
         Outward-oriented closed surface triangles indexing mesh nodes.
-    pairs : sequence of (faces_a, faces_b)
+    pairs : sequence of (faces_a, faces_b), or None for the whole surface
         Each an array of face indices into ``F``; vertices of ``faces_a`` are
-        tested against triangles of ``faces_b`` and the other way round.
+        tested against triangles of ``faces_b`` and the other way round (and, with
+        ``edge_edge``, edges of one against edges of the other). None: every vertex
+        against every triangle and every edge against every edge of F (self-contact of
+        the whole surface), minus the pairs adjacent at rest (see ``rest_gap``).
+    rest : (n, 3) float64 or None
+        Rest positions: the edge-edge mollifier thresholds and the rest exclusions need them.
+    edge_edge : bool or None
+        Also edge-edge pairs (default: only for the whole surface, so named-pair scenes keep
+        their point-triangle numbers).
+    rest_gap : float
+        Whole surface only: pairs closer than this at rest whose primitives are within two
+        edges of each other on the surface (a vertex of one in the 2-ring of a vertex of the
+        other) never count (pass the barrier's d_hat). Those are neighbours that badly shaped
+        or sharply creased rest triangles put inside the barrier; the elements between them
+        keep them apart, and excluding them keeps the rest state barrier-free. Pairs far
+        apart on the surface stay candidates however close at rest: a fold of skin touching
+        itself is contact.
 
     Raises
     ------
     ContactRegionError
-        no pairs, a group with no faces, or face indices outside ``[0, k)``.
+        no pairs, a group with no faces, face indices outside ``[0, k)``, or edge-edge
+        contact without ``rest``.
     """
 
-    def __init__(self, F: np.ndarray, pairs: Sequence[tuple[np.ndarray, np.ndarray]]):
+    def __init__(self, F: np.ndarray, pairs: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
+                 rest: np.ndarray | None = None, edge_edge: bool | None = None, rest_gap: float = 0.0):
         F = np.ascontiguousarray(F, dtype=np.int64)
         if F.ndim != 2 or F.shape[1] != 3 or len(F) == 0:
             raise ContactRegionError(f"F must be a non-empty (k, 3) int array of surface triangles, got {F.shape}")
-        if len(pairs) == 0:
-            raise ContactRegionError("no contact pairs given: pass at least one (faces_a, faces_b) pair of face-index arrays")
-        directed = []
-        for i, (fa, fb) in enumerate(pairs):
+        self.whole = pairs is None
+        if not self.whole and len(pairs) == 0:
+            raise ContactRegionError("no contact pairs given: pass at least one (faces_a, faces_b) pair of "
+                                     "face-index arrays, or pairs=None for the whole surface")
+        directed, face_pairs = [], []
+        for i, (fa, fb) in enumerate(pairs or ()):
             groups = []
             for name, g in (("first", fa), ("second", fb)):
                 g = np.unique(np.asarray(g, dtype=np.int64).ravel())
@@ -87,19 +132,33 @@ class ContactSurface:
                     raise ContactRegionError(f"contact pair {i}: {name} region has face ids outside [0, {len(F)})")
                 groups.append(g)
             fa, fb = groups
+            face_pairs.append((fa, fb))
             directed.append((np.unique(F[fa]), fb))
             directed.append((np.unique(F[fb]), fa))
+        if self.whole:
+            directed.append((np.unique(F), np.arange(len(F))))
         self.F = F
         self.directed = tuple(directed)           # (vertex ids, face ids) tested one way
         self.vertices = np.unique(np.concatenate([v for v, _ in directed]))
         e = np.sort(F[:, TRIANGLE_EDGES].reshape(-1, 2), axis=1)
-        _, self._edge_of, counts = np.unique(e, axis=0, return_inverse=True, return_counts=True)
+        self.edges, self._edge_of, counts = np.unique(e, axis=0, return_inverse=True, return_counts=True)
         self._edge_of = self._edge_of.reshape(-1, 3)   # (k, 3) edge id of face edge (t0t1, t1t2, t2t0)
         self.closed = bool(np.all(counts == 2))
+        # edge groups tested against each other (None: all pairs of the whole surface)
+        self.edge_groups = None if self.whole else tuple(
+            (np.unique(self._edge_of[fa]), np.unique(self._edge_of[fb])) for fa, fb in face_pairs)
+        self.edge_edge = self.whole if edge_edge is None else bool(edge_edge)
+        self.rest = None if rest is None else np.ascontiguousarray(rest, dtype=np.float64)
+        if self.edge_edge and self.rest is None:
+            raise ContactRegionError("edge-edge contact needs the rest positions for its mollifier: "
+                                     "pass rest=X (n, 3)")
+        if self.rest is not None:
+            d = self.rest[self.edges[:, 1]] - self.rest[self.edges[:, 0]]
+            self._rest_len2 = (d * d).sum(1)            # (m,) rest squared edge lengths
+        n_edges = self._edge_of.max() + 1
         # features on the rim of a group: a vertex near the rim can pass round it (onto faces of
         # no group) and flip the pseudo-normal sign without crossing anything, so the "inside"
         # test only trusts closest features interior to their group
-        n_edges = self._edge_of.max() + 1
         self._rim_face = np.zeros((len(F), 3), bool)       # per face corner-edge: rim edge?
         self._rim_vertex = np.zeros((len(F), 3), bool)     # per face corner: rim vertex?
         for _, faces in directed:
@@ -111,6 +170,13 @@ class ContactSurface:
             all_faces = np.bincount(F.ravel(), minlength=nv)
             group_faces = np.bincount(F[faces].ravel(), minlength=nv)
             self._rim_vertex[faces] |= (group_faces < all_faces)[F[faces]]
+        self._ring = self._excluded_vf = self._excluded_ee = None
+        if self.whole:
+            self._ring = _two_ring(self.edges, F.max() + 1)
+            if rest_gap > 0:
+                if self.rest is None:
+                    raise ContactRegionError("rest_gap needs the rest positions: pass rest=X (n, 3)")
+                self._excluded_vf, self._excluded_ee = self._rest_exclusions(float(rest_gap))
 
     # ---------------------------------------------------------------- queries
     def candidates(self, x: np.ndarray, radius: float, distinct: bool = True) -> Pairs:
@@ -134,14 +200,17 @@ class ContactSurface:
                 continue
             vs.append(np.repeat(verts, lens))
             fs.append(faces[np.concatenate([h for h in hits if h]).astype(np.int64)])
-        return self._pairs(x, vs, fs, radius, distinct)
+        return self._pairs(x, vs, fs, radius, distinct,
+                           None if self._excluded_vf is None else self._rest_excluded_vf)
 
-    def _pairs(self, x, vs, fs, radius, distinct=True):
+    def _pairs(self, x, vs, fs, radius, distinct=True, drop=None):
         if not vs:
             z = np.zeros(0, dtype=np.int64)
             return Pairs(z, z, np.zeros((0, 4), dtype=np.int64), z, np.zeros(0))
         v, f = np.concatenate(vs), np.concatenate(fs)
         keep = np.all(self.F[f] != v[:, None], axis=1)          # a vertex never contacts its own triangle
+        if drop is not None:
+            keep &= ~drop(v, f)
         if len(self.directed) > 2:                              # groups of several pairs may overlap
             vf = np.unique(np.stack([v[keep], f[keep]], 1), axis=0)
             v, f = vf[:, 0], vf[:, 1]
@@ -203,6 +272,8 @@ class ContactSurface:
         rim[pe] = self._rim_face[c.f[pe], c.kind[pe] - PE0]
         rim[pp] = self._rim_vertex[c.f[pp], c.kind[pp]]
         sign = np.where(facing & ~rim, sign, 1.0)
+        if self.whole and np.any(sign < 0):
+            sign = np.where(self._certified(x, c.v, sign < 0), sign, 1.0)
         dist = np.sqrt(c.s)
         unit = np.where(dist[:, None] > 1e-12 * (1 + np.abs(p).max()), r / np.maximum(dist, 1e-300)[:, None], pseudo)
         return c, sign * dist, sign[:, None] * unit
@@ -228,7 +299,98 @@ class ContactSurface:
             if lens.sum():
                 vs.append(np.repeat(verts, lens))
                 fs.append(faces[np.concatenate([hh for hh in hits if hh]).astype(np.int64)])
-        return self._pairs(x, vs, fs, depth, distinct=False)
+        return self._pairs(x, vs, fs, depth, distinct=False, drop=self._ring_vf if self.whole else None)
+
+    # ------------------------------------------------------- whole-surface rules
+    def _ring_vf(self, v, f):
+        """(P,) True where face f has a vertex in the 2-ring of vertex v."""
+        if len(v) == 0:
+            return np.zeros(0, bool)
+        return np.asarray(self._ring[np.repeat(v, 3), self.F[f].ravel()]).reshape(-1, 3).any(1)
+
+    def _ring_ee(self, nodes):
+        """(P,) True where an end of edge a is in the 2-ring of an end of edge b (nodes (P, 4))."""
+        if len(nodes) == 0:
+            return np.zeros(0, bool)
+        a, b = np.repeat(nodes[:, :2], 2, axis=1), np.tile(nodes[:, 2:], (1, 2))
+        return np.asarray(self._ring[a.ravel(), b.ravel()]).reshape(-1, 4).any(1)
+
+    def _rest_excluded_vf(self, v, f):
+        if self._excluded_vf is None:
+            return np.zeros(len(v), bool)
+        return np.isin(v * len(self.F) + f, self._excluded_vf)
+
+    def _rest_excluded_ee(self, e):
+        if self._excluded_ee is None:
+            return np.zeros(len(e), bool)
+        return np.isin(e[:, 0] * len(self.edges) + e[:, 1], self._excluded_ee)
+
+    def _rest_exclusions(self, gap):
+        """Keys of the vertex-face (v k + f) and edge-edge (a m + b) pairs closer than ``gap`` at rest
+        and within each other's 2-ring (see the class docstring)."""
+        c = self.candidates(self.rest, gap, distinct=False)
+        near = self._ring_vf(c.v, c.f)
+        vf = np.unique(c.v[near] * len(self.F) + c.f[near])
+        ee = np.zeros(0, dtype=np.int64)
+        if self.edge_edge:
+            e = self.edge_candidates(self.rest, gap)
+            near = self._ring_ee(e.nodes)
+            ee = np.unique(e.e[near, 0] * len(self.edges) + e.e[near, 1])
+        return vf, ee
+
+    def _certified(self, x, v, inside):
+        """(P,) bool: the flagged vertices v[inside] whose connected patch of flagged vertices has an
+        edge through a triangle. A part pushed into another is bounded by such edges; a concave
+        nook of the whole surface (a vertex in front of nothing but behind a nearby face's plane)
+        has none, and the flag is dropped."""
+        cross = self.intersections(x)
+        if len(cross) == 0:
+            return np.zeros(len(v), bool)
+        n = len(x)
+        flag = np.zeros(n, bool)
+        flag[v[inside]] = True
+        E = self.edges[flag[self.edges].all(1)]
+        A = sp.coo_matrix((np.ones(len(E)), (E[:, 0], E[:, 1])), shape=(n, n))
+        _, label = connected_components(A, directed=False)
+        hit = np.zeros(label.max() + 1, bool)
+        ends = self.edges[cross[:, 0]].ravel()
+        hit[label[ends[flag[ends]]]] = True
+        return inside & hit[label[v]]
+
+    def intersections(self, x: np.ndarray) -> np.ndarray:
+        """(P, 2) int (edge id, face id): surface edges crossing a triangle they do not touch, at x (n, 3)."""
+        ce, re = primitive_spheres(x, self.edges)
+        cf, rf = primitive_spheres(x, self.F)
+        ij = sphere_pairs(ce, re, cf, rf, 0.0)
+        E, T = self.edges[ij[:, 0]], self.F[ij[:, 1]]
+        ij = ij[~(E[:, :, None] == T[:, None, :]).any(axis=(1, 2))]
+        E, T = self.edges[ij[:, 0]], self.F[ij[:, 1]]
+        return ij[segment_triangle_intersects(x[E[:, 0]], x[E[:, 1]], x[T[:, 0]], x[T[:, 1]], x[T[:, 2]])]
+
+    def rest_exclusions(self) -> tuple[int, int]:
+        """Numbers of vertex-face and edge-edge pairs excluded as adjacent at rest."""
+        return (0 if self._excluded_vf is None else len(self._excluded_vf),
+                0 if self._excluded_ee is None else len(self._excluded_ee))
+
+    def edge_candidates(self, x: np.ndarray, radius: float) -> EdgePairs:
+        """Edge-edge pairs closer than ``radius`` that share no vertex (and are not excluded at rest).
+
+        Parameters
+        ----------
+        x : (n, 3) float64 current node positions.
+        radius : float, metres.
+        """
+        ab = edge_pairs(x, self.edges, self.edge_groups, radius)
+        nodes = self.edges[ab].reshape(-1, 4)
+        keep = ~share_vertex(nodes) & ~self._rest_excluded_ee(ab)
+        ab, nodes = ab[keep], nodes[keep]
+        q = x[nodes].transpose(1, 0, 2)
+        kind = edge_edge_distance_type(*q)
+        s = edge_edge_distance(*q, kind)
+        near = np.flatnonzero(s < radius * radius)
+        ab = ab[near]
+        eps_x = MOLLIFIER_SCALE * self._rest_len2[ab[:, 0]] * self._rest_len2[ab[:, 1]]
+        return EdgePairs(ab, nodes[near], kind[near], s[near], eps_x)
 
     def _vertex_normals(self, x):
         n = np.cross(x[self.F[:, 1]] - x[self.F[:, 0]], x[self.F[:, 2]] - x[self.F[:, 0]])
@@ -282,13 +444,36 @@ class ContactSurface:
         min_distance : also stop before a pair comes closer than ``min(min_distance, d0 / 2)``
             (a warm start should not land deep in the barrier).
         """
-        nodes = swept_pairs(self.F, self.directed, x, dx, exclude)
-        return additive_ccd(x[nodes], dx[nodes], eta, max_iters, min_distance)
+        nodes = self._swept(x, dx, exclude)
+        t = additive_ccd(x[nodes], dx[nodes], eta, max_iters, min_distance)
+        if self.edge_edge:
+            en = self._swept_edges(x, dx, exclude)
+            t = min(t, additive_ccd(x[en], dx[en], eta, max_iters, min_distance, kind="ee"))
+        return t
+
+    def _swept(self, x, dx, exclude=None):
+        if self._excluded_vf is None:
+            return swept_pairs(self.F, self.directed, x, dx, exclude)
+        nodes, f = swept_pairs(self.F, self.directed, x, dx, exclude, return_faces=True)
+        return nodes[~self._rest_excluded_vf(nodes[:, 0], f)]
+
+    def _swept_edges(self, x, dx, exclude=None):
+        nodes, ab = swept_edge_pairs(self.edges, self.edge_groups, x, dx, exclude, return_edges=True)
+        return nodes[~self._rest_excluded_ee(ab)]
+
     def vertex_steps(self, x: np.ndarray, dx: np.ndarray, min_distance: float = 0.0) -> np.ndarray:
         """(n,) per-vertex step fractions: each pair's CCD time applied to its four vertices
         (1 for vertices in no limiting pair). Used to clamp a warm start locally."""
-        nodes = swept_pairs(self.F, self.directed, x, dx)
-        t = additive_ccd_times(x[nodes], dx[nodes], min_distance=min_distance)
         out = np.ones(len(x))
-        np.minimum.at(out, nodes.ravel(), np.repeat(t, 4))
+        for nodes, kind in ((self._swept(x, dx), "pt"),) + (((self._swept_edges(x, dx), "ee"),)
+                                                            if self.edge_edge else ()):
+            t = additive_ccd_times(x[nodes], dx[nodes], min_distance=min_distance, kind=kind)
+            np.minimum.at(out, nodes.ravel(), np.repeat(t, 4))
         return out
+
+
+def _two_ring(E, n):
+    """(n, n) bool CSR: vertices within two edges of each other (E (m, 2) edges)."""
+    A = sp.coo_matrix((np.ones(2 * len(E), bool), (E.ravel(), E[:, ::-1].ravel())), shape=(n, n)).tocsr()
+    A = (A + sp.identity(n, dtype=bool, format="csr")).astype(np.int32)
+    return ((A @ A) > 0).tocsr()

@@ -1,0 +1,187 @@
+"""Self-contact of the whole surface with edge-edge pairs: barrier derivatives (IPC Toolkit
+agreement, finite differences), EE-only crossings, a fork whose prongs are pressed together."""
+import numpy as np
+import pytest
+
+from fem.contact import BarrierContact, ContactSettings, ContactSurface, SelfContact, solve_with_contact
+from fem.contact.ccd import additive_ccd
+from fem.edge_distance import EA_EB, edge_edge_distance_type
+from fem.materials import InvertibleNeoHookean
+from fem.newton import NewtonSettings, newton
+from fem.potentials import Elastic, PinSprings, Sum
+from fem.problem import grid_tets
+from tetmesh.mesh import boundary_faces
+
+DHAT = 0.05
+
+
+def _crossing_triangles(dist, angle=np.pi / 2, slide=(0.0, 0.0), seed=0):
+    """Two triangles whose edges (0, 1) and (3, 4) cross like an X at distance `dist`, the second
+    turned by `angle` about z and slid by ``slide`` = (past the crossing along its own edge: a
+    point-edge region, along the first edge: then past its end, point-point); their third
+    corners far from the other triangle. Randomly rotated."""
+    A = np.array([[-1.0, 0, 0], [1, 0, 0], [0, -0.3, -1]])
+    c, s = np.cos(angle), np.sin(angle)
+    B = np.array([[-1.0, 0, 0], [1, 0, 0], [0, 0.3, 1]]) @ np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]])
+    B = B + [0, 0, dist]
+    if slide[0]:
+        B = B + (1 + slide[0]) * (B[1] - B[0]) / 2 + [slide[1], 0, 0]
+    q, _ = np.linalg.qr(np.random.default_rng(seed).normal(size=(3, 3)))
+    return np.vstack([A, B]) @ q.T, np.array([[0, 1, 2], [3, 5, 4]])
+
+
+@pytest.mark.parametrize("frac", [0.9, 0.5, 1e-2])
+@pytest.mark.parametrize("angle, slide, kind", [(np.pi / 2, (0, 0), 8), (0.4, (0, 0), 8), (0.01, (0, 0), None),
+                                                (np.pi / 2, (0.3, 0), 4), (0.7, (0.1, 1.0), 2)])
+def test_edge_edge_barrier_derivatives_match_finite_differences(frac, angle, slide, kind):
+    """Every EE region (interior, point-edge, point-point; near-parallel: mollified), with the
+    point-triangle pairs that come with them."""
+    d = frac * DHAT
+    X, F = _crossing_triangles(d, angle, (slide[0] * d, slide[1] * (1 + slide[0] * d)))
+    rest, _ = _crossing_triangles(d, np.pi / 2)          # rest edges: mollifier off unless near-parallel now
+    S = ContactSurface(F, None, rest=rest)
+    B = BarrierContact(S, DHAT, 1e4, project=False)
+    x = X.ravel()
+    st = B.stats(x)
+    assert st.ee_pairs >= 1
+    e = S.edge_candidates(X, DHAT)
+    if kind is not None:
+        assert kind in e.kind                           # the region this case is for
+    if angle > 0.3 and not slide[0]:
+        assert st.ee_pairs == 1 and st.pairs == 1                      # the edge pair only
+    g, H = B.gradient(x), B.hessian(x).toarray()
+    assert np.linalg.norm(g) > 1e-8 and np.linalg.norm(H) > 1e-8
+    eps = 1e-5 * frac * DHAT
+    fd_g = np.array([(B.energy(x + eps * e) - B.energy(x - eps * e)) / (2 * eps) for e in np.eye(len(x))])
+    fd_H = np.array([(B.gradient(x + eps * e) - B.gradient(x - eps * e)) / (2 * eps) for e in np.eye(len(x))])
+    np.testing.assert_allclose(g, fd_g, rtol=1e-5, atol=1e-6 * np.abs(g).max())
+    np.testing.assert_allclose(H, fd_H, rtol=1e-4, atol=1e-5 * np.abs(H).max())
+    Hp = BarrierContact(S, DHAT, 1e4).hessian(x).toarray()
+    np.testing.assert_allclose(Hp, Hp.T, atol=1e-9 * np.abs(Hp).max())
+    assert np.linalg.eigvalsh(Hp).min() > -1e-9 * np.abs(Hp).max()
+
+
+@pytest.mark.parametrize("angle", [np.pi / 2, 0.3, 0.1])
+def test_edge_edge_barrier_matches_ipc_toolkit(angle):
+    """One interior edge-edge pair: the same energy, gradient and Hessian as ipctk's
+    BarrierPotential. The rest shape is 3x larger, so the mollifier is on below ~0.28 rad."""
+    import ipctk
+    X, F = _crossing_triangles(0.4 * DHAT, angle)
+    rest = 3.0 * X
+    q = X[[0, 1, 3, 4]]
+    assert edge_edge_distance_type(*q[:, None])[0] == EA_EB
+    S = ContactSurface(F, None, rest=rest)
+    mine = BarrierContact(S, DHAT, 1e3, project=False)
+    mesh = ipctk.CollisionMesh(rest, ipctk.edges(F.astype(np.int32)), F.astype(np.int32))
+    col = ipctk.NormalCollisions()
+    col.build(mesh, X, DHAT)
+    assert len(col) == 1 and len(col.ee_collisions) == 1
+    ref = ipctk.BarrierPotential(DHAT, 1e3)
+    x = X.ravel()
+    assert mine.energy(x) == pytest.approx(ref(col, mesh, X), rel=1e-10)
+    np.testing.assert_allclose(mine.gradient(x), ref.gradient(col, mesh, X), rtol=1e-9, atol=1e-12)
+    H_ref = ref.hessian(col, mesh, X, project_hessian_to_psd=ipctk.PSDProjectionMethod.NONE).toarray()
+    np.testing.assert_allclose(mine.hessian(x).toarray(), H_ref, rtol=1e-8, atol=1e-8 * np.abs(H_ref).max())
+
+
+def test_edge_edge_energy_is_the_mollified_barrier_fading_as_the_edges_turn_parallel():
+    """E(angle) = m(|e_a x e_b|^2) b(d^2) with m from ipctk; rest 3x larger (mollifier on below
+    ~0.28 rad); down to 0.06 rad no corner comes within d_hat, so the edge pair is alone."""
+    import ipctk
+    rest, F = _crossing_triangles(0.5 * DHAT)
+    rest = 3.0 * rest
+    S = ContactSurface(F, None, rest=rest)
+    B = BarrierContact(S, DHAT, 1e3)
+    full = B.energy(_crossing_triangles(0.5 * DHAT)[0].ravel())
+    es = []
+    for a in (0.4, 0.25, 0.1, 0.06):
+        X = _crossing_triangles(0.5 * DHAT, a)[0]
+        eps = ipctk.edge_edge_mollifier_threshold(*rest[[0, 1, 3, 4]])
+        assert B.stats(X.ravel()).pairs == 1
+        es.append(B.energy(X.ravel()))
+        assert es[-1] == pytest.approx(full * ipctk.edge_edge_mollifier(*X[[0, 1, 3, 4]], eps), rel=1e-10)
+    assert es[0] == pytest.approx(full, rel=1e-12) and full > es[1] > es[2] > es[3] > 0
+
+
+def test_edge_edge_ccd_stops_crossing_edges():
+    x = np.array([[[-1.0, 0, 0], [1, 0, 0], [0, -1, 0.1], [0, 1, 0.1]]])
+    dx = np.zeros_like(x)
+    dx[0, 2:, 2] = -0.4                                                 # meet at t = 0.25
+    t = additive_ccd(x, dx, kind="ee")
+    assert 0.2 <= t < 0.25
+    assert additive_ccd(x, -dx, kind="ee") == 1.0                       # moving apart: full step
+
+
+def _two_sticks(gap):
+    """Two thin tets crossing like an X: stick A's top edge along x at z = 0, stick B's bottom edge
+    along y at z = gap. Their corners are far from the other stick's faces."""
+    A = np.array([[-1.0, 0, 0], [1, 0, 0], [0, -1, -0.2], [0, 1, -0.2]])
+    B = np.array([[0.0, -1, 0], [0, 1, 0], [-1, 0, 0.2], [1, 0, 0.2]]) + [0, 0, gap]
+    X = np.vstack([A, B])
+    T = np.array([[0, 1, 2, 3], [4, 5, 6, 7]])
+    T[np.linalg.det(X[T[:, 1:]] - X[T[:, :1]]) < 0] = T[np.linalg.det(X[T[:, 1:]] - X[T[:, :1]]) < 0][:, [0, 2, 1, 3]]
+    return X, T, boundary_faces(T)
+
+
+@pytest.mark.parametrize("edge_edge", [False, True])
+def test_crossing_edges_pass_through_with_point_triangle_only_and_stop_with_edge_edge(edge_edge):
+    X, T, F = _two_sticks(0.05)
+    dhat = 0.02
+    springs = PinSprings(np.arange(4, 8), X[4:] - [0, 0, 0.15], 100.0, 8)   # pulls B 0.1 through A
+    fixed = np.zeros(24, bool)
+    fixed[:12] = True
+    S = ContactSurface(F, None, rest=X, edge_edge=edge_edge)
+    B = BarrierContact(S, dhat, 1e3)
+    r = newton(Sum([springs, B]), X.ravel(), fixed, NewtonSettings(tol=1e-8, max_iters=100, check_rigid_modes=False))
+    x = r.x.reshape(-1, 3)
+    assert r.stats.converged
+    pt = S.candidates(x, 0.09)                                          # no corner ever near a face
+    assert len(pt.s) == 0
+    if edge_edge:
+        st = B.stats(r.x)
+        assert st.ee_pairs == 1 and 0 < st.min_distance < dhat
+        assert x[4, 2] > 0 and len(S.intersections(x)) == 0             # B's edge stays above A's
+    else:
+        assert x[4, 2] == pytest.approx(-0.1)                           # straight through
+        assert len(S.intersections(x)) > 0
+
+
+def _fork(cells=(5, 2, 6), h=0.1):
+    """A tuning fork: a box of hex cells with the middle column above the base removed, so two
+    prongs face each other across a one-cell slot. Nodes compacted, surface from the tets."""
+    X, T = grid_tets([h * np.arange(c + 1) for c in cells])
+    centre = X[T].mean(axis=1)
+    slot = (np.abs(centre[:, 0] - 0.5 * cells[0] * h) < 0.5 * h) & (centre[:, 2] > h)
+    T = T[~slot]
+    used, T = np.unique(T, return_inverse=True)
+    return X[used], T.reshape(-1, 4), boundary_faces(T.reshape(-1, 4))
+
+
+@pytest.mark.parametrize("mode", ["none", "whole"])
+def test_fork_prongs_pressed_together_do_not_pass_through_each_other(mode):
+    """Springs pull each prong tip 0.08 across the 0.1 slot: without contact the prongs cross;
+    whole-surface contact (no named pairs: the slot faces are one surface) stops them apart."""
+    X, T, F = _fork()
+    h = 0.1
+    top = np.flatnonzero(X[:, 2] > X[:, 2].max() - 1e-9)
+    inward = np.where(X[top, 0] < X[:, 0].mean(), 1.0, -1.0)
+    targets = X[top] + 0.08 * np.column_stack([inward, 0 * inward, 0 * inward])
+    E = 1e4
+    psi = Elastic(X, T, InvertibleNeoHookean.from_youngs(E, 0.3))
+    pot = Sum([psi, PinSprings(top, targets, 50 * E * h, len(X))])
+    fixed = np.repeat(X[:, 2] < 1e-9, 3)
+    S = ContactSurface(F, None, rest=X, rest_gap=0.01 * h)
+    settings = NewtonSettings(tol=1e-6, max_iters=200)
+    if mode == "none":
+        r = newton(pot, X.ravel(), fixed, settings)
+        assert len(S.intersections(r.x.reshape(-1, 3))) > 0              # the load really crosses them
+        return
+    dhat = 0.01 * h
+    from fem.contact import barrier_stiffness
+    contact = SelfContact(S, ContactSettings(dhat, barrier_stiffness(E * h * h, dhat), E * h, 3 * h))
+    r, st = solve_with_contact(pot, X.ravel(), contact, fixed, settings)
+    x = r.x.reshape(-1, 3)
+    assert r.stats.converged
+    assert len(S.intersections(x)) == 0
+    assert st.pairs >= 4 and st.ee_pairs >= 1 and 0 < st.min_distance < dhat   # pressed together
+    assert st.penetrating == 0
