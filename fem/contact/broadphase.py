@@ -62,3 +62,57 @@ def edge_pairs(x, E, groups, radius: float) -> np.ndarray:
         out.append(np.column_stack([ga[ij[:, 0]], gb[ij[:, 1]]]))
     ab = np.sort(np.concatenate(out), axis=1)
     return np.unique(ab[ab[:, 0] != ab[:, 1]], axis=0)          # groups may share edges
+
+
+def ipctk_available() -> bool:
+    try:
+        import ipctk  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+class IpcBroadPhase:
+    """IPC Toolkit's LBVH broad phase over a whole surface (optional dependency ``ipctk``).
+
+    Parameters
+    ----------
+    F : (k, 3) int surface triangles indexing mesh nodes; E : (m, 2) int our edge list of F
+        (candidate edge ids are returned in its numbering).
+    """
+
+    def __init__(self, F, E):
+        import ipctk
+        self.ipctk = ipctk
+        self.ids = np.unique(F)                                   # surface nodes, in mesh numbering
+        local = np.full(int(F.max()) + 1, -1, dtype=np.int64)
+        local[self.ids] = np.arange(len(self.ids))
+        Fl = local[F].astype(np.int32)
+        El = ipctk.edges(Fl)
+        self.mesh = ipctk.CollisionMesh(np.zeros((len(self.ids), 3)), El, Fl)
+        # ipctk numbers edges its own way: map them onto E through their sorted end points
+        n = int(F.max()) + 1
+        keys = E[:, 0] * n + E[:, 1]
+        e = np.sort(self.ids[El], axis=1)
+        self.to_ours = np.searchsorted(keys, e[:, 0] * n + e[:, 1])
+
+    def _read(self, c):
+        from operator import attrgetter
+        fv, ee = c.fv_candidates, c.ee_candidates
+        get = lambda lst, name: np.fromiter(map(attrgetter(name), lst), np.int64, len(lst))
+        v, f = self.ids[get(fv, "vertex_id")], get(fv, "face_id")
+        ab = np.column_stack([self.to_ours[get(ee, "edge0_id")], self.to_ours[get(ee, "edge1_id")]])
+        return v, f, np.sort(ab, axis=1)
+
+    def pairs(self, x, radius: float):
+        """Candidates at x (n, 3) within ``radius``: vertices (P,), faces (P,), edge-id pairs (Q, 2)."""
+        c = self.ipctk.Candidates()
+        c.build(self.mesh, np.asfortranarray(x[self.ids]), radius / 2, self.ipctk.LBVH())
+        return self._read(c)
+
+    def swept_pairs(self, x, dx):
+        """Candidates whose swept boxes over x -> x + dx (n, 3) overlap, as :meth:`pairs`."""
+        c = self.ipctk.Candidates()
+        c.build(self.mesh, np.asfortranarray(x[self.ids]), np.asfortranarray((x + dx)[self.ids]), 0.0,
+                self.ipctk.LBVH())
+        return self._read(c)

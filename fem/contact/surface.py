@@ -15,7 +15,7 @@ from fem.distance import (PT, PE0, PP2, TRIANGLE_EDGES, closest_point_weights, p
 
 from fem.edge_distance import edge_edge_distance, edge_edge_distance_type, MOLLIFIER_SCALE
 
-from .broadphase import edge_pairs, primitive_spheres, sphere_pairs
+from .broadphase import IpcBroadPhase, edge_pairs, ipctk_available, primitive_spheres, sphere_pairs
 from .intersection import segment_triangle_intersects
 from .ccd import additive_ccd, additive_ccd_times, share_vertex, swept_edge_pairs, swept_pairs
 
@@ -103,6 +103,10 @@ class ContactSurface:
         keep them apart, and excluding them keeps the rest state barrier-free. Pairs far
         apart on the surface stay candidates however close at rest: a fold of skin touching
         itself is contact.
+    broad_phase : "auto" | "ipctk" | "kdtree"
+        Whole surface only: IPC Toolkit's LBVH (fewer, tighter candidates; ``auto`` when
+        ``ipctk`` imports) or our k-d tree over bounding spheres (``bench/contact_broadphase.py``
+        compares them; the pairs are the same).
 
     Raises
     ------
@@ -112,7 +116,8 @@ class ContactSurface:
     """
 
     def __init__(self, F: np.ndarray, pairs: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
-                 rest: np.ndarray | None = None, edge_edge: bool | None = None, rest_gap: float = 0.0):
+                 rest: np.ndarray | None = None, edge_edge: bool | None = None, rest_gap: float = 0.0,
+                 broad_phase: str = "auto"):
         F = np.ascontiguousarray(F, dtype=np.int64)
         if F.ndim != 2 or F.shape[1] != 3 or len(F) == 0:
             raise ContactRegionError(f"F must be a non-empty (k, 3) int array of surface triangles, got {F.shape}")
@@ -170,7 +175,12 @@ class ContactSurface:
             all_faces = np.bincount(F.ravel(), minlength=nv)
             group_faces = np.bincount(F[faces].ravel(), minlength=nv)
             self._rim_vertex[faces] |= (group_faces < all_faces)[F[faces]]
-        self._ring = self._excluded_vf = self._excluded_ee = None
+        self._ring = self._excluded_vf = self._excluded_ee = self._ipc = None
+        if broad_phase not in ("auto", "ipctk", "kdtree"):
+            raise ValueError(f"broad_phase must be 'auto', 'ipctk' or 'kdtree', got {broad_phase!r}")
+        if self.whole and (broad_phase == "ipctk" or (broad_phase == "auto" and ipctk_available())):
+            self._ipc = IpcBroadPhase(F, self.edges)
+        self._ipc_last = None
         if self.whole:
             self._ring = _two_ring(self.edges, F.max() + 1)
             if rest_gap > 0:
@@ -190,7 +200,10 @@ class ContactSurface:
             shared by two triangles counts once (as in IPC's collision set); False: every pair.
         """
         vs, fs = [], []
-        for verts, faces in self.directed:
+        if self._ipc is not None:
+            v, f, _ = self._ipc_pairs(x, radius)
+            vs, fs = ([v], [f]) if len(v) else ([], [])
+        for verts, faces in self.directed if self._ipc is None else ():
             tri = x[self.F[faces]]
             centre = tri.mean(axis=1)
             reach = np.sqrt(((tri - centre[:, None]) ** 2).sum(2).max())
@@ -380,7 +393,7 @@ class ContactSurface:
         x : (n, 3) float64 current node positions.
         radius : float, metres.
         """
-        ab = edge_pairs(x, self.edges, self.edge_groups, radius)
+        ab = edge_pairs(x, self.edges, self.edge_groups, radius) if self._ipc is None else self._ipc_pairs(x, radius)[2]
         nodes = self.edges[ab].reshape(-1, 4)
         keep = ~share_vertex(nodes) & ~self._rest_excluded_ee(ab)
         ab, nodes = ab[keep], nodes[keep]
@@ -451,14 +464,39 @@ class ContactSurface:
             t = min(t, additive_ccd(x[en], dx[en], eta, max_iters, min_distance, kind="ee"))
         return t
 
+    def _ipc_pairs(self, x, radius, dx=None):
+        """ipctk's candidates at x (or swept by dx), kept for the PT and EE queries of the same x."""
+        key = self._ipc_last
+        if (key is None or key[0] != radius or not np.array_equal(key[1], x)
+                or (dx is None) != (key[2] is None) or (dx is not None and not np.array_equal(key[2], dx))):
+            out = self._ipc.pairs(x, radius) if dx is None else self._ipc.swept_pairs(x, dx)
+            self._ipc_last = key = (radius, x.copy(), None if dx is None else dx.copy(), out)
+        return key[3]
+
     def _swept(self, x, dx, exclude=None):
-        if self._excluded_vf is None:
+        if self._ipc is not None:
+            v, f, _ = self._ipc_pairs(x, 0.0, dx)
+            keep = np.all(self.F[f] != v[:, None], axis=1)
+            if exclude is not None:
+                keep &= ~np.isin(v, exclude)
+            v, f = v[keep], f[keep]
+            nodes = np.column_stack([v, self.F[f]]).astype(np.int64).reshape(-1, 4)
+        elif self._excluded_vf is None:
             return swept_pairs(self.F, self.directed, x, dx, exclude)
-        nodes, f = swept_pairs(self.F, self.directed, x, dx, exclude, return_faces=True)
-        return nodes[~self._rest_excluded_vf(nodes[:, 0], f)]
+        else:
+            nodes, f = swept_pairs(self.F, self.directed, x, dx, exclude, return_faces=True)
+        return nodes if self._excluded_vf is None else nodes[~self._rest_excluded_vf(nodes[:, 0], f)]
 
     def _swept_edges(self, x, dx, exclude=None):
-        nodes, ab = swept_edge_pairs(self.edges, self.edge_groups, x, dx, exclude, return_edges=True)
+        if self._ipc is not None:
+            ab = self._ipc_pairs(x, 0.0, dx)[2]
+            nodes = self.edges[ab].reshape(-1, 4)
+            keep = ~share_vertex(nodes)
+            if exclude is not None:
+                keep &= ~np.isin(nodes, exclude).any(1)
+            nodes, ab = nodes[keep], ab[keep]
+        else:
+            nodes, ab = swept_edge_pairs(self.edges, self.edge_groups, x, dx, exclude, return_edges=True)
         return nodes[~self._rest_excluded_ee(ab)]
 
     def vertex_steps(self, x: np.ndarray, dx: np.ndarray, min_distance: float = 0.0) -> np.ndarray:

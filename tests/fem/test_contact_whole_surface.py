@@ -123,14 +123,15 @@ def _two_sticks(gap):
     return X, T, boundary_faces(T)
 
 
+@pytest.mark.parametrize("broad_phase", ["kdtree", "ipctk"])
 @pytest.mark.parametrize("edge_edge", [False, True])
-def test_crossing_edges_pass_through_with_point_triangle_only_and_stop_with_edge_edge(edge_edge):
+def test_crossing_edges_pass_through_with_point_triangle_only_and_stop_with_edge_edge(edge_edge, broad_phase):
     X, T, F = _two_sticks(0.05)
     dhat = 0.02
     springs = PinSprings(np.arange(4, 8), X[4:] - [0, 0, 0.15], 100.0, 8)   # pulls B 0.1 through A
     fixed = np.zeros(24, bool)
     fixed[:12] = True
-    S = ContactSurface(F, None, rest=X, edge_edge=edge_edge)
+    S = ContactSurface(F, None, rest=X, edge_edge=edge_edge, broad_phase=broad_phase)
     B = BarrierContact(S, dhat, 1e3)
     r = newton(Sum([springs, B]), X.ravel(), fixed, NewtonSettings(tol=1e-8, max_iters=100, check_rigid_modes=False))
     x = r.x.reshape(-1, 3)
@@ -157,7 +158,25 @@ def _fork(cells=(5, 2, 6), h=0.1):
     return X[used], T.reshape(-1, 4), boundary_faces(T.reshape(-1, 4))
 
 
-@pytest.mark.parametrize("mode", ["none", "whole"])
+def test_broad_phases_find_the_same_pairs_and_steps():
+    X, T, F = _fork()
+    rng = np.random.default_rng(2)
+    x = X + rng.normal(scale=0.01, size=X.shape)
+    dx = rng.normal(scale=0.05, size=X.shape)
+    kd, ipc = (ContactSurface(F, None, rest=X, rest_gap=1e-3, broad_phase=b) for b in ("kdtree", "ipctk"))
+    for r in (1e-3, 0.07, 0.12):
+        a, b = kd.candidates(x, r, distinct=False), ipc.candidates(x, r, distinct=False)
+        assert len(a.v) > 10 or r < 0.01
+        assert set(zip(a.v, a.f)) == set(zip(b.v, b.f))
+        a, b = kd.edge_candidates(x, r), ipc.edge_candidates(x, r)
+        assert set(map(tuple, a.e)) == set(map(tuple, b.e))
+    # the k-d tree's spheres hold more swept pairs than ipctk's boxes; additive CCD also stops
+    # pairs that only come close, so its steps are at most ipctk's (both never collide)
+    assert kd.max_step(x, dx) <= ipc.max_step(x, dx) < 1.0
+    assert np.all(kd.vertex_steps(x, dx) <= ipc.vertex_steps(x, dx))
+
+
+@pytest.mark.parametrize("mode", ["none", "kdtree", "ipctk"])
 def test_fork_prongs_pressed_together_do_not_pass_through_each_other(mode):
     """Springs pull each prong tip 0.08 across the 0.1 slot: without contact the prongs cross;
     whole-surface contact (no named pairs: the slot faces are one surface) stops them apart."""
@@ -170,7 +189,7 @@ def test_fork_prongs_pressed_together_do_not_pass_through_each_other(mode):
     psi = Elastic(X, T, InvertibleNeoHookean.from_youngs(E, 0.3))
     pot = Sum([psi, PinSprings(top, targets, 50 * E * h, len(X))])
     fixed = np.repeat(X[:, 2] < 1e-9, 3)
-    S = ContactSurface(F, None, rest=X, rest_gap=0.01 * h)
+    S = ContactSurface(F, None, rest=X, rest_gap=0.01 * h, broad_phase="kdtree" if mode == "none" else mode)
     settings = NewtonSettings(tol=1e-6, max_iters=200)
     if mode == "none":
         r = newton(pot, X.ravel(), fixed, settings)
