@@ -45,12 +45,31 @@ def contact_settings(scene, mesh, mean_edge: float):
                            depth=3.0 * mean_edge, penalty_ccd=False)
 
 
+# whole surface: 2-ring neighbours closer than this many d_hat at rest never count (on the arm:
+# 68 vertex-face and 208 edge-edge pairs of sliver triangles, all 2-ring; none at 1 d_hat)
+REST_GAP_DHATS = 5.0
+
+
+def whole_surface(scene) -> bool:
+    """``[contact] whole_surface``: self-contact of the whole region surface (default false)."""
+    return bool(getattr(scene.contact, "whole_surface", False))
+
+
+def contact_surface(scene, mesh, contact_faces, dhat: float):
+    """The model's ContactSurface: the named face-group pairs, or with ``whole_surface`` every
+    vertex-triangle and edge-edge pair of the region surface (the named pairs then add nothing)."""
+    from fem.contact import ContactSurface
+    if whole_surface(scene):
+        return ContactSurface(mesh.F, None, rest=mesh.X, rest_gap=REST_GAP_DHATS * dhat)
+    return ContactSurface(mesh.F, contact_faces)
+
+
 def model_physics(model) -> ModelPhysics:
     """The model's ``ModelPhysics``, built once per process (the last model is cached)."""
     key = (id(model), model.key, model.scene.digest())
     if key in _CACHE:
         return _CACHE[key]
-    from fem.contact import ContactSurface, SelfContact
+    from fem.contact import SelfContact
     from fem.dynamics import lumped_mass
     from fem.potentials import Elastic, PinSprings
     scene, mesh = model.scene, model.mesh
@@ -60,8 +79,9 @@ def model_physics(model) -> ModelPhysics:
     if len(model.spring_nodes):
         pins = PinSprings(model.spring_nodes, mesh.X[model.spring_nodes], scene.pins.stiffness, mesh.n_nodes)
     contact = None
-    if len(model.contact_faces):
-        contact = SelfContact(ContactSurface(mesh.F, model.contact_faces), contact_settings(scene, mesh, h))
+    if whole_surface(scene) or len(model.contact_faces):
+        settings = contact_settings(scene, mesh, h)
+        contact = SelfContact(contact_surface(scene, mesh, model.contact_faces, settings.dhat), settings)
     fixed = np.repeat(np.asarray(model.kinematic, bool), 3)
     _CACHE.clear()
     _CACHE[key] = ModelPhysics(elastic, pins, contact, lumped_mass(mesh.X, mesh.T, scene.material.density),

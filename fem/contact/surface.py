@@ -98,11 +98,11 @@ class ContactSurface:
     rest_gap : float
         Whole surface only: pairs closer than this at rest whose primitives are within two
         edges of each other on the surface (a vertex of one in the 2-ring of a vertex of the
-        other) never count (pass the barrier's d_hat). Those are neighbours that badly shaped
-        or sharply creased rest triangles put inside the barrier; the elements between them
-        keep them apart, and excluding them keeps the rest state barrier-free. Pairs far
-        apart on the surface stay candidates however close at rest: a fold of skin touching
-        itself is contact.
+        other) never count (a few d_hat; the pipeline passes 5). Those are neighbours that
+        badly shaped or sharply creased rest triangles put at or near the barrier, where any
+        strain would switch it on; the elements between them keep them apart, and excluding
+        them keeps the rest state and its neighbourhood barrier-free. Pairs far apart on the
+        surface stay candidates however close at rest: a fold of skin touching itself is contact.
     broad_phase : "auto" | "ipctk" | "kdtree"
         Whole surface only: IPC Toolkit's LBVH (fewer, tighter candidates; ``auto`` when
         ``ipctk`` imports) or our k-d tree over bounding spheres (``bench/contact_broadphase.py``
@@ -111,8 +111,14 @@ class ContactSurface:
     Raises
     ------
     ContactRegionError
-        no pairs, a group with no faces, face indices outside ``[0, k)``, or edge-edge
-        contact without ``rest``.
+        no pairs, a group with no faces, face indices outside ``[0, k)``, edge-edge contact
+        or ``rest_gap`` without ``rest``, or ``rest`` of the wrong shape.
+
+    Notes
+    -----
+    For the whole surface the "inside" test (penalty phase, ``penetration``) only trusts a
+    vertex behind a face when its patch of such vertices has an edge through a triangle: a
+    concave nook reads as "behind a nearby face" without crossing anything.
     """
 
     def __init__(self, F: np.ndarray, pairs: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
@@ -154,6 +160,9 @@ class ContactSurface:
             (np.unique(self._edge_of[fa]), np.unique(self._edge_of[fb])) for fa, fb in face_pairs)
         self.edge_edge = self.whole if edge_edge is None else bool(edge_edge)
         self.rest = None if rest is None else np.ascontiguousarray(rest, dtype=np.float64)
+        if self.rest is not None and (self.rest.ndim != 2 or self.rest.shape[1] != 3 or len(self.rest) <= F.max()):
+            raise ContactRegionError(f"rest must be (n, 3) positions of every node F indexes (n > {F.max()}), "
+                                     f"got {self.rest.shape}")
         if self.edge_edge and self.rest is None:
             raise ContactRegionError("edge-edge contact needs the rest positions for its mollifier: "
                                      "pass rest=X (n, 3)")

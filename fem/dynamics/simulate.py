@@ -51,7 +51,8 @@ class DynamicsSettings:
 @dataclass(frozen=True)
 class FrameStats:
     """One frame: Newton iterations (all sub-steps), sub-steps used, contact pairs and deepest
-    penetration (m) at the frame's end, wall seconds, seconds inside contact, converged."""
+    penetration (m) at the frame's end, wall seconds, seconds inside contact, converged, and the
+    edge-edge pairs among the contact pairs."""
     frame: int
     newton_iterations: int
     substeps: int
@@ -60,6 +61,7 @@ class FrameStats:
     seconds: float
     contact_seconds: float
     converged: bool = True
+    contact_ee_pairs: int = 0
 
 
 @dataclass(frozen=True, eq=False)
@@ -175,4 +177,5 @@ def frame_stats(f, iters, sub, contact, x, seconds, csec):
     t = time.perf_counter()
     st = contact.stats(x)
     csec += time.perf_counter() - t
-    return FrameStats(f, iters, sub, st.pairs, st.max_penetration, seconds + time.perf_counter() - t, csec)
+    return FrameStats(f, iters, sub, st.pairs, st.max_penetration, seconds + time.perf_counter() - t, csec,
+                      contact_ee_pairs=st.ee_pairs)
