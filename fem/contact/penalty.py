@@ -65,12 +65,13 @@ class PenetrationPenalty:
         return self._cache.get(x, make)
 
     def max_step(self, x, dx) -> float:
-        """CCD for every vertex not already inside: the penalty phase never makes new intersections
-        (1.0 when built with ``ccd=False``)."""
+        """Point-triangle CCD for every vertex not already inside: the penalty phase makes no new
+        vertex-face intersection (1.0 when built with ``ccd=False``). Edge-edge pairs are left
+        out: separating a crossing moves its edges back through each other."""
         if not self.ccd:
             return 1.0
         return self.surface.max_step(np.asarray(x, float).reshape(-1, 3), np.asarray(dx, float).reshape(-1, 3),
-                                     exclude=self.nodes[:, 0])
+                                     exclude=self.nodes[:, 0], edge_edge=False)
 
     def energy(self, x) -> float:
         _, phi, _ = self._state(np.asarray(x, dtype=np.float64))

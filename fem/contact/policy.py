@@ -102,8 +102,12 @@ def solve_with_contact(potential, x0, contact: SelfContact, fixed=None, settings
     wrap = wrap or (lambda p: p)
     x = np.array(x0, dtype=np.float64).ravel()
     iters = 0
+    whole = contact.surface.whole
+    # the whole surface's inside test is vertex-based and local: an edge through a face that no
+    # vertex followed (or one in a concave nook) shows only as an edge-triangle crossing
+    crossings = lambda x: len(contact.surface.intersections(x.reshape(-1, 3))) if whole else 0
     for k in range(contact.settings.max_rounds):
-        if not contact.penetrating(x):
+        if not (contact.penetrating(x) or crossings(x)):
             break
         pen = contact.penalty_at(x, contact.settings.penalty_stiffness * 4.0 ** k)
         # this phase only has to separate the parts: the barrier phase converges tightly
@@ -115,14 +119,10 @@ def solve_with_contact(potential, x0, contact: SelfContact, fixed=None, settings
             raise PenetrationError(f"{st.penetrating} vertices still interpenetrate (deepest "
                                    f"{st.max_penetration:.3g} m) after {contact.settings.max_rounds} penalty "
                                    "rounds: raise penalty_stiffness or depth, or start from a less extreme pose")
-    if contact.surface.whole:
-        # the whole surface's inside test is vertex-based and local: an edge through a face that no
-        # vertex followed (or one in a concave nook) is caught here, never simulated through
-        cross = contact.surface.intersections(x.reshape(-1, 3))
-        if len(cross):
-            raise PenetrationError(f"the start intersects itself ({len(cross)} surface edges cross a triangle) "
-                                   "where no vertex reads as inside: start from a less extreme pose or "
-                                   "sub-step the motion")
+    if crossings(x):
+        raise PenetrationError(f"the start intersects itself ({crossings(x)} surface edges cross a triangle) "
+                               f"after {contact.settings.max_rounds} penalty rounds, where no vertex reads as "
+                               "inside: start from a less extreme pose or sub-step the motion")
     r = newton(Sum([potential, wrap(contact.barrier)]), x, fixed, settings)
     r.stats.iterations += iters
     return r, contact.stats(r.x)

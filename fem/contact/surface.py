@@ -451,7 +451,8 @@ class ContactSurface:
         inside = phi < 0
         return c.v[inside], -phi[inside]
     def max_step(self, x: np.ndarray, dx: np.ndarray, eta: float = 0.9, max_iters: int = 200,
-                 exclude: np.ndarray | None = None, min_distance: float = 0.0) -> float:
+                 exclude: np.ndarray | None = None, min_distance: float = 0.0,
+                 edge_edge: bool | None = None) -> float:
         """Largest fraction of ``dx`` keeping every vertex-triangle pair apart.
 
         Additive CCD (Li et al. 2021, conservative rescaling ``eta``): each pair
@@ -465,10 +466,12 @@ class ContactSurface:
         exclude : (q,) int vertices whose pairs are skipped (already inside the other part).
         min_distance : also stop before a pair comes closer than ``min(min_distance, d0 / 2)``
             (a warm start should not land deep in the barrier).
+        edge_edge : also edge-edge pairs (default: ``self.edge_edge``). The penalty phase turns
+            them off: undoing a crossing moves crossed edges back through each other.
         """
         nodes = self._swept(x, dx, exclude)
         t = additive_ccd(x[nodes], dx[nodes], eta, max_iters, min_distance)
-        if self.edge_edge:
+        if self.edge_edge if edge_edge is None else edge_edge:
             en = self._swept_edges(x, dx, exclude)
             t = min(t, additive_ccd(x[en], dx[en], eta, max_iters, min_distance, kind="ee"))
         return t

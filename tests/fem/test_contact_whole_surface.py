@@ -204,3 +204,75 @@ def test_fork_prongs_pressed_together_do_not_pass_through_each_other(mode):
     assert len(S.intersections(x)) == 0
     assert st.pairs >= 4 and st.ee_pairs >= 1 and 0 < st.min_distance < dhat   # pressed together
     assert st.penetrating == 0
+
+
+@pytest.mark.parametrize("with_contact", [False, True])
+def test_fork_squeezed_in_backward_euler_keeps_its_prongs_apart(with_contact):
+    """The prong tips' outer edges are driven 0.08 inward each over 12 frames (the slot is 0.1):
+    without contact the tips cross; with whole-surface contact no frame intersects."""
+    from fem.contact import barrier_stiffness
+    from fem.dynamics import DynamicsSettings, lumped_mass, simulate
+    X, T, F = _fork()
+    h, E = 0.1, 1e4
+    base = np.flatnonzero(X[:, 2] < 1e-9)
+    tip = np.flatnonzero((X[:, 2] > X[:, 2].max() - 1e-9) & ((X[:, 0] < 1e-9) | (X[:, 0] > X[:, 0].max() - 1e-9)))
+    kin = np.r_[base, tip]
+    ramp = np.linspace(0, 0.08, 13)
+    frames = np.repeat(X[kin][None], len(ramp), axis=0)
+    frames[:, len(base):, 0] += ramp[:, None] * np.where(X[tip, 0] < 0.25, 1.0, -1.0)
+    psi = Elastic(X, T, InvertibleNeoHookean.from_youngs(E, 0.3))
+    S = ContactSurface(F, None, rest=X, rest_gap=0.05 * h)
+    dhat = 0.01 * h
+    contact = SelfContact(S, ContactSettings(dhat, barrier_stiffness(E * h * h, dhat), E * h, 3 * h)) if with_contact else None
+    tr = simulate(psi, lumped_mass(X, T, 1000.0), X, kin, frames, DynamicsSettings(dt=1 / 30),
+                  contact, mean_edge=h)
+    crossings = [len(S.intersections(x)) for x in tr.positions]
+    if not with_contact:
+        assert crossings[-1] > 0
+        return
+    assert max(crossings) == 0
+    assert tr.stat("contact_pairs")[-1] >= 4 and tr.stat("contact_ee_pairs")[-1] >= 1
+
+
+def test_a_start_with_only_edges_crossed_is_named_in_an_error_not_simulated_through():
+    """The sticks crossed (no vertex inside anything, so no penalty pair): an error, not a solve."""
+    from fem.contact import PenetrationError
+    X, T, F = _two_sticks(0.05)
+    start = X.copy()
+    start[4:, 2] -= 0.15                                               # B's edge 0.1 below A's
+    S = ContactSurface(F, None, rest=X)
+    assert len(S.intersections(start)) > 0 and len(S.penetration(start, 0.3)[0]) == 0
+    springs = PinSprings(np.arange(4, 8), start[4:], 100.0, 8)
+    contact = SelfContact(S, ContactSettings(0.02, 1e3, 1e3, 0.3))
+    fixed = np.zeros(24, bool)
+    fixed[:12] = True
+    with pytest.raises(PenetrationError, match="intersects itself"):
+        solve_with_contact(springs, start.ravel(), contact, fixed, NewtonSettings(check_rigid_modes=False))
+
+
+@pytest.mark.parametrize("pull", [0.02, 0.06])
+def test_fork_started_with_crossed_prongs_is_separated_or_named_in_an_error(pull):
+    """Prongs crossed by 0.06 at the start, pins then pulling each tip `pull` inward: at 0.02 the
+    penalty phase (no CCD, as the pipeline runs it) separates them and the barrier takes over;
+    at 0.06 (0.02 of overlap wanted) it cannot and says so. Never a solve through."""
+    from fem.contact import PenetrationError, barrier_stiffness
+    X, T, F = _fork()
+    h, E = 0.1, 1e4
+    top = np.flatnonzero(X[:, 2] > X[:, 2].max() - 1e-9)
+    inward = np.where(X[top, 0] < X[:, 0].mean(), 1.0, -1.0)[:, None] * [1.0, 0.0, 0.0]
+    psi = Elastic(X, T, InvertibleNeoHookean.from_youngs(E, 0.3))
+    fixed = np.repeat(X[:, 2] < 1e-9, 3)
+    crossed = newton(Sum([psi, PinSprings(top, X[top] + 0.08 * inward, 50 * E * h, len(X))]), X.ravel(), fixed,
+                     NewtonSettings(tol=1e-6, max_iters=200)).x
+    S = ContactSurface(F, None, rest=X, rest_gap=0.05 * h)
+    assert len(S.intersections(crossed.reshape(-1, 3))) > 0 and len(S.penetration(crossed.reshape(-1, 3), 3 * h)[0]) > 0
+    dhat = 0.01 * h
+    contact = SelfContact(S, ContactSettings(dhat, barrier_stiffness(E * h * h, dhat), E * h, 3 * h, penalty_ccd=False))
+    pot = Sum([psi, PinSprings(top, X[top] + pull * inward, 50 * E * h, len(X))])
+    if pull > 0.05:
+        with pytest.raises(PenetrationError, match="interpenetrate|intersects itself"):
+            solve_with_contact(pot, crossed, contact, fixed, NewtonSettings(tol=1e-6, max_iters=200))
+        return
+    r, st = solve_with_contact(pot, crossed, contact, fixed, NewtonSettings(tol=1e-6, max_iters=200))
+    assert r.stats.converged and st.penetrating == 0
+    assert len(S.intersections(r.x.reshape(-1, 3))) == 0
