@@ -15,7 +15,8 @@ from fem.distance import (PT, PE0, PP2, TRIANGLE_EDGES, closest_point_weights, p
 
 from fem.edge_distance import edge_edge_distance, edge_edge_distance_type, MOLLIFIER_SCALE
 
-from .broadphase import IpcBroadPhase, edge_pairs, ipctk_available, primitive_spheres, sphere_pairs
+from .broadphase import (IpcBroadPhase, edge_pairs, ipctk_available, primitive_spheres, sphere_pairs,
+                         vertex_face_pairs)
 from .intersection import segment_triangle_intersects
 from .ccd import additive_ccd, additive_ccd_times, share_vertex, swept_edge_pairs, swept_pairs
 
@@ -209,10 +210,10 @@ class ContactSurface:
             shared by two triangles counts once (as in IPC's collision set); False: every pair.
         """
         vs, fs = [], []
-        if self._ipc is not None:
-            v, f, _ = self._ipc_pairs(x, radius)
+        if self.whole:
+            v, f = self._whole_vf(x, radius)
             vs, fs = ([v], [f]) if len(v) else ([], [])
-        for verts, faces in self.directed if self._ipc is None else ():
+        for verts, faces in self.directed if not self.whole else ():
             tri = x[self.F[faces]]
             centre = tri.mean(axis=1)
             reach = np.sqrt(((tri - centre[:, None]) ** 2).sum(2).max())
@@ -485,19 +486,21 @@ class ContactSurface:
             self._ipc_last = key = (radius, x.copy(), None if dx is None else dx.copy(), out)
         return key[3]
 
-    def _swept(self, x, dx, exclude=None):
+    def _whole_vf(self, x, radius, dx=None):
+        """Whole surface: candidate (v, f) within radius at x, or swept over x -> x + dx."""
         if self._ipc is not None:
-            v, f, _ = self._ipc_pairs(x, 0.0, dx)
-            keep = np.all(self.F[f] != v[:, None], axis=1)
-            if exclude is not None:
-                keep &= ~np.isin(v, exclude)
-            v, f = v[keep], f[keep]
-            nodes = np.column_stack([v, self.F[f]]).astype(np.int64).reshape(-1, 4)
-        elif self._excluded_vf is None:
+            return self._ipc_pairs(x, radius, dx)[:2]
+        verts, faces = self.directed[0]
+        return vertex_face_pairs(x if dx is None else np.stack([x, x + dx], axis=1), verts, self.F, faces, radius)
+
+    def _swept(self, x, dx, exclude=None):
+        if not self.whole:
             return swept_pairs(self.F, self.directed, x, dx, exclude)
-        else:
-            nodes, f = swept_pairs(self.F, self.directed, x, dx, exclude, return_faces=True)
-        return nodes if self._excluded_vf is None else nodes[~self._rest_excluded_vf(nodes[:, 0], f)]
+        v, f = self._whole_vf(x, 0.0, dx)
+        keep = np.all(self.F[f] != v[:, None], axis=1) & ~self._rest_excluded_vf(v, f)
+        if exclude is not None:
+            keep &= ~np.isin(v, exclude)
+        return np.column_stack([v[keep], self.F[f[keep]]]).astype(np.int64).reshape(-1, 4)
 
     def _swept_edges(self, x, dx, exclude=None):
         if self._ipc is not None:
