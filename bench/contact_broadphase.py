@@ -163,7 +163,8 @@ def run(out: Path, runs: int) -> dict:
                 row = dict(surface=name, state=state, radius=label, r=r, vertices=int(len(np.unique(F))),
                            faces=int(len(F)), edges=int(len(S.edges)), vf_pairs=int(len(ref[0])),
                            ee_pairs=int(len(ref[1])), ours_s=t0)
-                t, got = median_time(lambda: (setattr(SI, "_ipc_last", None), ours(SI, x, r))[1], runs)  # no cached build
+                fresh = lambda: (setattr(SI, "_ipc_last", None), ours(SI, x, r))[1]   # no cached build
+                t, got = median_time(fresh, runs)
                 assert all(np.array_equal(a, b) for a, b in zip(got, ref)), "surface+ipctk pairs differ"
                 row["surface_ipctk_ratio"] = t / t0
                 t, got = median_time(lambda: fcl_pairs(S, x, r), max(1, runs // 2))

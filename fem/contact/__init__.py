@@ -28,15 +28,17 @@ shares no vertex and is not adjacent at rest):
   the separated state. The same function serves a quasistatic solve and one
   backward-Euler step (``fem.dynamics``).
 
-Modules: ``surface`` (the surface and its queries), ``broadphase`` (k-d tree sphere pairs),
+Modules: ``surface`` (the surface and its queries), ``broadphase`` (k-d tree sphere pairs, ipctk's LBVH),
+``intersection`` (segment-triangle crossings),
 ``ccd`` (additive CCD, point-triangle and edge-edge), ``barrier``, ``penalty``, ``policy``
 (``SelfContact``, ``solve_with_contact``), ``scatter`` (assembly).
 
 Why own code and not python-fcl or ipctk (``bench/contact_compare.py`` compares them): all find
 the same near pairs, but ipctk and fcl search *all* pairs of the surface, which then need
-filtering to the named groups; the barrier matches ipctk per primitive pair (tests). ipctk needs
-an intersection-free start and cannot resolve a skinned interpenetration; fcl reports
-intersecting triangles but no depths. Edge-edge pairs are on for the whole surface and optional
+filtering to the named groups (for the whole surface that is the query, and ipctk's LBVH is
+its broad phase when ipctk imports: ``bench/contact_broadphase.py``); the barrier matches
+ipctk per primitive pair (tests). ipctk needs an intersection-free start and cannot resolve a
+skinned interpenetration; fcl reports intersecting triangles but no depths. Edge-edge pairs are on for the whole surface and optional
 for named groups (off by default there, which keeps their point-triangle numbers); without them
 an edge-edge crossing is not seen. The penalty phase is vertex-based for both.
 """

@@ -223,7 +223,8 @@ def test_fork_squeezed_in_backward_euler_keeps_its_prongs_apart(with_contact):
     psi = Elastic(X, T, InvertibleNeoHookean.from_youngs(E, 0.3))
     S = ContactSurface(F, None, rest=X, rest_gap=0.05 * h)
     dhat = 0.01 * h
-    contact = SelfContact(S, ContactSettings(dhat, barrier_stiffness(E * h * h, dhat), E * h, 3 * h)) if with_contact else None
+    settings = ContactSettings(dhat, barrier_stiffness(E * h * h, dhat), E * h, 3 * h)
+    contact = SelfContact(S, settings) if with_contact else None
     tr = simulate(psi, lumped_mass(X, T, 1000.0), X, kin, frames, DynamicsSettings(dt=1 / 30),
                   contact, mean_edge=h)
     crossings = [len(S.intersections(x)) for x in tr.positions]
