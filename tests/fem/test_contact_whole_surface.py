@@ -123,15 +123,20 @@ def _two_sticks(gap):
     return X, T, boundary_faces(T)
 
 
-@pytest.mark.parametrize("broad_phase", ["kdtree", "ipctk"])
+@pytest.mark.parametrize("broad_phase", ["kdtree", "ipctk", "named"])
 @pytest.mark.parametrize("edge_edge", [False, True])
 def test_crossing_edges_pass_through_with_point_triangle_only_and_stop_with_edge_edge(edge_edge, broad_phase):
+    """Whole surface (either broad phase) or the two sticks as named groups with edge_edge on."""
     X, T, F = _two_sticks(0.05)
     dhat = 0.02
     springs = PinSprings(np.arange(4, 8), X[4:] - [0, 0, 0.15], 100.0, 8)   # pulls B 0.1 through A
     fixed = np.zeros(24, bool)
     fixed[:12] = True
-    S = ContactSurface(F, None, rest=X, edge_edge=edge_edge, broad_phase=broad_phase)
+    if broad_phase == "named":
+        a = np.all(F < 4, axis=1)
+        S = ContactSurface(F, [(np.flatnonzero(a), np.flatnonzero(~a))], rest=X, edge_edge=edge_edge)
+    else:
+        S = ContactSurface(F, None, rest=X, edge_edge=edge_edge, broad_phase=broad_phase)
     B = BarrierContact(S, dhat, 1e3)
     r = newton(Sum([springs, B]), X.ravel(), fixed, NewtonSettings(tol=1e-8, max_iters=100, check_rigid_modes=False))
     x = r.x.reshape(-1, 3)
