@@ -45,8 +45,8 @@ def contact_settings(scene, mesh, mean_edge: float):
                            depth=3.0 * mean_edge, penalty_ccd=False)
 
 
-# whole surface: 2-ring neighbours closer than this many d_hat at rest never count (on the arm:
-# 68 vertex-face and 208 edge-edge pairs of sliver triangles, all 2-ring; none at 1 d_hat)
+# whole surface: 2-ring neighbours closer than this many d_hat at rest never count (sliver and
+# creased rest triangles, which any strain would push into the barrier; README, benchmarks)
 REST_GAP_DHATS = 5.0
 
 
