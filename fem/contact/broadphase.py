@@ -126,6 +126,7 @@ class IpcBroadPhase:
     def __init__(self, F, E):
         import ipctk
         self.ipctk = ipctk
+        self._args = (F, E)
         self.ids = np.unique(F)                                   # surface nodes, in mesh numbering
         local = np.full(int(F.max()) + 1, -1, dtype=np.int64)
         local[self.ids] = np.arange(len(self.ids))
@@ -137,6 +138,9 @@ class IpcBroadPhase:
         keys = E[:, 0] * n + E[:, 1]
         e = np.sort(self.ids[El], axis=1)
         self.to_ours = np.searchsorted(keys, e[:, 0] * n + e[:, 1])
+
+    def __reduce__(self):                  # ipctk objects do not pickle: rebuild on the other side
+        return IpcBroadPhase, self._args
 
     def _read(self, c):
         from operator import attrgetter

@@ -282,3 +282,14 @@ def test_fork_started_with_crossed_prongs_is_separated_or_named_in_an_error(pull
     r, st = solve_with_contact(pot, crossed, contact, fixed, NewtonSettings(tol=1e-6, max_iters=200))
     assert r.stats.converged and st.penetrating == 0
     assert len(S.intersections(r.x.reshape(-1, 3))) == 0
+
+
+def test_whole_surface_pickles_with_its_ipctk_broad_phase():
+    """Dask ships potentials to workers: the ipctk broad phase is rebuilt on unpickling."""
+    import pickle
+    X, T, F = _fork()
+    S = ContactSurface(F, None, rest=X, rest_gap=1e-3, broad_phase="ipctk")
+    S2 = pickle.loads(pickle.dumps(S))
+    x = X + np.random.default_rng(0).normal(scale=0.01, size=X.shape)
+    assert len(S.edge_candidates(x, 0.07).e) > 10
+    np.testing.assert_array_equal(S.edge_candidates(x, 0.07).e, S2.edge_candidates(x, 0.07).e)
