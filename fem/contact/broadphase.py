@@ -156,6 +156,10 @@ class IpcBroadPhase:
         c.build(self.mesh, np.asfortranarray(x[self.ids]), radius / 2, self.ipctk.LBVH())
         return self._read(c)
 
+    def has_intersections(self, x) -> bool:
+        """True when some edge of the surface at x (n, 3) crosses one of its triangles."""
+        return bool(self.ipctk.has_intersections(self.mesh, np.asfortranarray(x[self.ids])))
+
     def swept_pairs(self, x, dx):
         """Candidates whose swept boxes over x -> x + dx (n, 3) overlap, as :meth:`pairs`."""
         c = self.ipctk.Candidates()

@@ -273,7 +273,15 @@ class ContactSurface:
         pairs : Pairs, one per vertex (its closest triangle of the other group).
         phi : (P,) float64 signed distance (< 0 inside), metres.
         normal : (P, 3) float64 unit outward direction of the other part at the closest point.
+
+        For the whole surface only a self-intersecting x has inside vertices (a part swallowed
+        whole by another component, with no crossing, is not seen), and then every face within
+        ``depth`` outside the vertex's 2-ring is searched.
         """
+        cross = self._crossings(x) if self.whole else None
+        if cross is not None and len(cross) == 0:
+            z = np.zeros(0, dtype=np.int64)
+            return Pairs(z, z, np.zeros((0, 4), dtype=np.int64), z, np.zeros(0)), np.zeros(0), np.zeros((0, 3))
         c = self._nearest(x, depth)
         if len(c.v) == 0:
             return c, np.zeros(0), np.zeros((0, 3))
@@ -296,7 +304,7 @@ class ContactSurface:
         rim[pp] = self._rim_vertex[c.f[pp], c.kind[pp]]
         sign = np.where(facing & ~rim, sign, 1.0)
         if self.whole and np.any(sign < 0):
-            sign = np.where(self._certified(x, c.v, sign < 0), sign, 1.0)
+            sign = np.where(self._certified(x, c.v, sign < 0, cross), sign, 1.0)
         dist = np.sqrt(c.s)
         unit = np.where(dist[:, None] > 1e-12 * (1 + np.abs(p).max()), r / np.maximum(dist, 1e-300)[:, None], pseudo)
         return c, sign * dist, sign[:, None] * unit
@@ -304,7 +312,11 @@ class ContactSurface:
     def _nearest(self, x, depth, k=4):
         """Pairs of each vertex with every triangle of the other group that can be its closest
         one: the k nearest triangle centres bound the distance d_v, then a ball of radius
-        d_v + (largest centre-to-corner distance) around the vertex holds the closest triangle."""
+        d_v + (largest centre-to-corner distance) around the vertex holds the closest triangle.
+        Whole surface: every face within ``depth`` (the nearest ones are the vertex's own)."""
+        if self.whole:
+            v, f = vertex_face_pairs(x, *self.directed[0][:1], self.F, self.directed[0][1], depth)
+            return self._pairs(x, [v], [f], depth, distinct=False, drop=self._ring_vf)
         vs, fs = [], []
         for verts, faces in self.directed:
             tri = x[self.F[faces]]
@@ -322,7 +334,7 @@ class ContactSurface:
             if lens.sum():
                 vs.append(np.repeat(verts, lens))
                 fs.append(faces[np.concatenate([hh for hh in hits if hh]).astype(np.int64)])
-        return self._pairs(x, vs, fs, depth, distinct=False, drop=self._ring_vf if self.whole else None)
+        return self._pairs(x, vs, fs, depth, distinct=False)
 
     # ------------------------------------------------------- whole-surface rules
     def _ring_vf(self, v, f):
@@ -361,12 +373,17 @@ class ContactSurface:
             ee = np.unique(e.e[near, 0] * len(self.edges) + e.e[near, 1])
         return vf, ee
 
-    def _certified(self, x, v, inside):
+    def _crossings(self, x):
+        """(P, 2) (edge, face) crossings at x; ipctk's has_intersections answers "none" first."""
+        if self._ipc is not None and not self._ipc.has_intersections(x):
+            return np.zeros((0, 2), dtype=np.int64)
+        return self.intersections(x)
+
+    def _certified(self, x, v, inside, cross):
         """(P,) bool: the flagged vertices v[inside] whose connected patch of flagged vertices has an
         edge through a triangle. A part pushed into another is bounded by such edges; a concave
         nook of the whole surface (a vertex in front of nothing but behind a nearby face's plane)
         has none, and the flag is dropped."""
-        cross = self.intersections(x)
         if len(cross) == 0:
             return np.zeros(len(v), bool)
         n = len(x)
