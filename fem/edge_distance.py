@@ -14,7 +14,7 @@ Region codes follow IPC Toolkit's ``EdgeEdgeDistanceType``: 0-3 corners EA0_EB0,
 EA1_EB0, EA1_EB1; 4-5 EA_EB0, EA_EB1 (a point of edge b against edge a); 6-7 EA0_EB,
 EA1_EB; 8 EA_EB. DOF order per pair is ``(ea0, ea1, eb0, eb1)``, 12 values.
 
-The mollifier (Li et al. 2020, eq. 16) ``m(c) = (2 - c/eps_x) c/eps_x`` for ``c < eps_x``
+The mollifier (Li et al. 2020) ``m(c) = (2 - c/eps_x) c/eps_x`` for ``c < eps_x``
 (else 1), ``c = |e_a x e_b|^2``, ``eps_x = 1e-3 |e_a|^2 |e_b|^2`` at rest, multiplies the
 edge-edge barrier so that it fades to zero as the edges turn parallel (where the EE region
 and its derivatives degenerate).

@@ -32,8 +32,8 @@ class BarrierContact:
     -----
     x is (3n,) node-major. ``energy`` is ``inf`` when a pair touches (s <= 0):
     a line search then backs off. With ``surface.edge_edge`` every edge-edge pair closer than
-    d_hat adds ``m(c) b(s)`` (Li et al. 2020, eq. 17: ``s`` the squared segment distance of
-    any region, ``m`` the mollifier of ``c = |e_a x e_b|^2``), summed without reweighting.
+    d_hat adds ``m(c) b(s)`` (Li et al. 2020: ``s`` the squared segment distance of any
+    region, ``m`` the mollifier of ``c = |e_a x e_b|^2``), summed without reweighting.
     """
 
     def __init__(self, surface: ContactSurface, dhat: float, stiffness: float, project: bool = True):
@@ -101,11 +101,11 @@ class BarrierContact:
         X = x.reshape(-1, 3)
         p, t = X[c.nodes[:, 0]], X[c.nodes[:, 1:]]
         g = point_triangle_distance_gradient(p, t[:, 0], t[:, 1], t[:, 2], c.kind)
-        out = scatter_gradient(c.nodes, self._db(c.s)[:, None] * g, len(X))
+        g = self._db(c.s)[:, None] * g
         e = self._edge_pairs(x)
-        if e is not None and len(e.s):
-            out += scatter_gradient(e.nodes, self._edge_terms(X, e, 1)[1], len(X))
-        return out
+        if e is None or len(e.s) == 0:
+            return scatter_gradient(c.nodes, g, len(X))
+        return scatter_gradient(np.vstack([c.nodes, e.nodes]), np.vstack([g, self._edge_terms(X, e, 1)[1]]), len(X))
 
     has_exact_hessian = True
 
@@ -121,12 +121,10 @@ class BarrierContact:
         H = point_triangle_distance_hessian(p, t[:, 0], t[:, 1], t[:, 2], c.kind)
         H = self._d2b(c.s)[:, None, None] * g[:, :, None] * g[:, None, :] + self._db(c.s)[:, None, None] * H
         project = self.project if project is None else project
-        out = scatter_hessian(c.nodes, psd_projection(H) if project else H, len(X))
-        e = self._edge_pairs(x)
-        if e is not None and len(e.s):
-            He = self._edge_terms(X, e, 2)[2]
-            out = out + scatter_hessian(e.nodes, psd_projection(He) if project else He, len(X))
-        return out
+        nodes, e = c.nodes, self._edge_pairs(x)
+        if e is not None and len(e.s):                  # both are 4-node pairs: one 12x12 block each
+            nodes, H = np.vstack([nodes, e.nodes]), np.concatenate([H, self._edge_terms(X, e, 2)[2]])
+        return scatter_hessian(nodes, psd_projection(H) if project else H, len(X))
 
     def max_step(self, x, dx) -> float:
         return self.surface.max_step(np.asarray(x, float).reshape(-1, 3), np.asarray(dx, float).reshape(-1, 3))
