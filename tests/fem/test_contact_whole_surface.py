@@ -293,3 +293,31 @@ def test_whole_surface_pickles_with_its_ipctk_broad_phase():
     x = X + np.random.default_rng(0).normal(scale=0.01, size=X.shape)
     assert len(S.edge_candidates(x, 0.07).e) > 10
     np.testing.assert_array_equal(S.edge_candidates(x, 0.07).e, S2.edge_candidates(x, 0.07).e)
+
+
+def test_rest_gap_excludes_creased_neighbours_but_keeps_far_pairs_close_at_rest():
+    """Two triangles sharing an edge, folded to 0.01 at rest (a crease: 2-ring neighbours), and a
+    separate triangle 0.02 above them (far on the surface). With rest_gap = d_hat the crease
+    pairs never count, the far pair stays contact; without, the crease is in the barrier at rest."""
+    X = np.array([[0, 0, 0], [1, 0, 0], [0.5, 1, 0], [0.5, 1, 0.01],
+                  [0.3, 0.3, 0.02], [0.6, 0.3, 0.02], [0.45, 0.6, 0.02]], float)
+    F = np.array([[0, 1, 2], [0, 1, 3], [4, 5, 6]])
+    bare = ContactSurface(F, None, rest=X)
+    gapped = ContactSurface(F, None, rest=X, rest_gap=DHAT)
+    assert gapped.rest_exclusions()[0] >= 1 and bare.rest_exclusions() == (0, 0)
+    crease = lambda c: {tuple(p) for p in c.nodes[:, :1]} & {(2,), (3,)}
+    assert crease(bare.candidates(X, DHAT)) and not crease(gapped.candidates(X, DHAT))
+    far = gapped.candidates(X, DHAT)
+    assert len(far.v) > 0 and np.all((far.v >= 4) | (far.f == 2))          # only the separate triangle's pairs
+    assert 0.01 < np.sqrt(far.s).min() <= 0.02 + 1e-12                           # above both folded triangles
+    assert BarrierContact(gapped, DHAT, 1e3).energy(X.ravel()) > 0             # the far pair: contact at rest
+
+
+def test_whole_surface_of_a_box_bar_is_barrier_free_and_not_inside_at_rest():
+    from fem.problem import box_mesh
+    m = box_mesh((8, 2, 2), (0.8, 0.2, 0.2))
+    S = ContactSurface(m.F, None, rest=m.X, rest_gap=0.01)
+    B = BarrierContact(S, 0.01, 1e3)
+    st = B.stats(m.X.ravel(), depth=0.3)
+    assert B.energy(m.X.ravel()) == 0.0 and st.pairs == 0 and st.penetrating == 0
+    assert S.rest_exclusions() == (0, 0) and len(S.intersections(m.X)) == 0
