@@ -147,8 +147,10 @@ class IpcBroadPhase:
         fv, ee = c.fv_candidates, c.ee_candidates
         get = lambda lst, name: np.fromiter(map(attrgetter(name), lst), np.int64, len(lst))
         v, f = self.ids[get(fv, "vertex_id")], get(fv, "face_id")
-        ab = np.column_stack([self.to_ours[get(ee, "edge0_id")], self.to_ours[get(ee, "edge1_id")]])
-        return v, f, np.sort(ab, axis=1)
+        ab = np.sort(np.column_stack([self.to_ours[get(ee, "edge0_id")], self.to_ours[get(ee, "edge1_id")]]), axis=1)
+        # ipctk's threads return candidates in any order: sort, so that sums (and results) repeat
+        i, j = np.lexsort((f, v)), np.lexsort((ab[:, 1], ab[:, 0]))
+        return v[i], f[i], ab[j]
 
     def pairs(self, x, radius: float):
         """Candidates at x (n, 3) within ``radius``: vertices (P,), faces (P,), edge-id pairs (Q, 2)."""

@@ -193,6 +193,9 @@ class ContactSurface:
         self._ipc_last = None
         if self.whole:
             self._ring = _two_ring(self.edges, F.max() + 1)
+            n = int(F.max()) + 1
+            self._adjacency = sp.coo_matrix((np.ones(2 * len(self.edges)), (self.edges.ravel(),
+                                             self.edges[:, ::-1].ravel())), shape=(n, n)).tocsr()
             if rest_gap > 0:
                 if self.rest is None:
                     raise ContactRegionError("rest_gap needs the rest positions: pass rest=X (n, 3)")
@@ -275,16 +278,20 @@ class ContactSurface:
         normal : (P, 3) float64 unit outward direction of the other part at the closest point.
 
         For the whole surface only a self-intersecting x has inside vertices (a part swallowed
-        whole by another component, with no crossing, is not seen), and then every face within
-        ``depth`` outside the vertex's 2-ring is searched.
+        whole by another component, with no crossing, is not seen); the pairs returned are those
+        of the vertices searched from the crossings outward (every face within ``depth`` outside
+        the vertex's 2-ring), not of every vertex.
         """
-        cross = self._crossings(x) if self.whole else None
-        if cross is not None and len(cross) == 0:
-            z = np.zeros(0, dtype=np.int64)
-            return Pairs(z, z, np.zeros((0, 4), dtype=np.int64), z, np.zeros(0)), np.zeros(0), np.zeros((0, 3))
+        if self.whole:
+            return self._whole_signed_distances(x, depth)
         c = self._nearest(x, depth)
         if len(c.v) == 0:
             return c, np.zeros(0), np.zeros((0, 3))
+        c, sign, dist, unit = self._closest_signed(x, c)
+        return c, sign * dist, sign[:, None] * unit
+
+    def _closest_signed(self, x, c):
+        """Each vertex's closest pair of c, its inside sign (-1 / +1), distance and unit direction."""
         order = np.lexsort((c.s, c.v))
         first = np.ones(len(order), dtype=bool)
         first[1:] = c.v[order][1:] != c.v[order][:-1]
@@ -303,20 +310,40 @@ class ContactSurface:
         rim[pe] = self._rim_face[c.f[pe], c.kind[pe] - PE0]
         rim[pp] = self._rim_vertex[c.f[pp], c.kind[pp]]
         sign = np.where(facing & ~rim, sign, 1.0)
-        if self.whole and np.any(sign < 0):
-            sign = np.where(self._certified(x, c.v, sign < 0, cross), sign, 1.0)
         dist = np.sqrt(c.s)
         unit = np.where(dist[:, None] > 1e-12 * (1 + np.abs(p).max()), r / np.maximum(dist, 1e-300)[:, None], pseudo)
+        return c, sign, dist, unit
+
+    def _whole_signed_distances(self, x, depth):
+        """:meth:`signed_distances` of the whole surface, searched outward from the crossings:
+        starting at the crossing edges' and faces' vertices, then the neighbours of every vertex
+        found inside, until no new one is (a certified inside patch is connected to a crossing)."""
+        cross = self._crossings(x)
+        parts, known = [], np.zeros(len(x), bool)
+        frontier = np.unique(np.r_[self.edges[cross[:, 0]].ravel(), self.F[cross[:, 1]].ravel()])
+        while len(frontier):
+            known[frontier] = True
+            v, f = vertex_face_pairs(x, frontier, self.F, self.directed[0][1], depth)
+            c = self._pairs(x, [v], [f], depth, distinct=False, drop=self._ring_vf)
+            if len(c.v) == 0:
+                break
+            parts.append(self._closest_signed(x, c))
+            inside = parts[-1][0].v[parts[-1][1] < 0]
+            nb = np.unique(self._adjacency[inside].indices)
+            frontier = nb[~known[nb]]
+        if not parts:
+            z = np.zeros(0, dtype=np.int64)
+            return Pairs(z, z, np.zeros((0, 4), dtype=np.int64), z, np.zeros(0)), np.zeros(0), np.zeros((0, 3))
+        c = Pairs(*(np.concatenate([getattr(p[0], k) for p in parts]) for k in ("v", "f", "nodes", "kind", "s")))
+        sign, dist, unit = (np.concatenate([p[i] for p in parts]) for i in (1, 2, 3))
+        if np.any(sign < 0):
+            sign = np.where(self._certified(x, c.v, sign < 0, cross), sign, 1.0)
         return c, sign * dist, sign[:, None] * unit
 
     def _nearest(self, x, depth, k=4):
         """Pairs of each vertex with every triangle of the other group that can be its closest
         one: the k nearest triangle centres bound the distance d_v, then a ball of radius
-        d_v + (largest centre-to-corner distance) around the vertex holds the closest triangle.
-        Whole surface: every face within ``depth`` (the nearest ones are the vertex's own)."""
-        if self.whole:
-            v, f = vertex_face_pairs(x, *self.directed[0][:1], self.F, self.directed[0][1], depth)
-            return self._pairs(x, [v], [f], depth, distinct=False, drop=self._ring_vf)
+        d_v + (largest centre-to-corner distance) around the vertex holds the closest triangle."""
         vs, fs = [], []
         for verts, faces in self.directed:
             tri = x[self.F[faces]]
