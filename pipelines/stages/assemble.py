@@ -37,10 +37,16 @@ def sensitivity_arrays(good, n: int) -> dict:
     return {"dd_local": (dd, np.float32), "sens_columns": (cols, np.int64), "has_sens": (has, bool)}
 
 
-def quasistatic(scene, model, store: SampleStore, keys, thetas, content, code, path) -> dict:
+def quasistatic(scene, model, store: SampleStore, keys, thetas, content, code, path, *, unchosen: int = 0,
+                pool_index=None, wave=None, disagreement=None, selection: dict | None = None) -> dict:
     """Gather the per-sample files into ``quasistatic.h5`` (atomically); returns the counts of
-    failed, missing and multi-equilibrium samples."""
-    good, bad, missing = [], [], 0
+    failed, missing and multi-equilibrium samples.
+
+    unchosen : poses of the budget not chosen yet (active waves that could not run: missing);
+    pool_index, wave, disagreement : (len(keys),) per key, how it was chosen
+    (``pipelines.stages.quasistatic.Schedule``), kept as ``stats/`` of the converged samples;
+    selection : extra attributes (what chose the poses)."""
+    good, bad, missing = [], [], int(unchosen)
     for i, k in enumerate(keys):
         s = store.load(k)
         if s is not None:
@@ -66,7 +72,7 @@ def quasistatic(scene, model, store: SampleStore, keys, thetas, content, code, p
                          content if not missing else "incomplete:" + content)
     attrs.update(d_local_frame="R^T (x_qs - x_skin), R = polar rotation of the blended LBS 3x3",
                  qs_solve_s=float(np.median(secs)) if len(secs) else 0.0,
-                 poses_total=len(keys), poses_missing=missing)
+                 poses_total=len(keys) + int(unchosen), poses_missing=missing, **(selection or {}))
     root = {"theta": (stack(good, "theta", (b, 3), np.float64), np.float64),
             "x_skin": (stack(good, "x_skin", (n, 3), np.float32), np.float32),
             "x_qs": (np.stack([s["x"][:n] for _, s in good]) if good else np.zeros((0, n, 3)), np.float32),
@@ -85,6 +91,11 @@ def quasistatic(scene, model, store: SampleStore, keys, thetas, content, code, p
              "compared": (np.array(["other_converged" in s["stats"] for _, s in good], bool), bool),
              "other_energy": (stat(good, "other_energy", np.float64, np.nan), np.float64),
              "multi_equilibrium": (multi, bool)}
+    gi = np.array([i for i, _ in good], np.int64)
+    per_key = {"pool_index": (np.arange(len(keys)) if pool_index is None else pool_index, np.int64),
+               "wave": (np.full(len(keys), -1) if wave is None else wave, np.int64),
+               "disagreement": (np.full(len(keys), np.nan) if disagreement is None else disagreement, np.float64)}
+    stats.update({k: (np.asarray(v, t)[gi], t) for k, (v, t) in per_key.items()})
     failed = {"theta": (np.stack([thetas[i] for i, _ in bad]) if bad else np.zeros((0, b, 3)), np.float64),
               "sample_id": (np.array([i for i, _ in bad], np.int64), np.int64)}
     failed_stats = {"iterations": (stat(bad, "iterations", np.int64), np.int64),

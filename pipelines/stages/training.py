@@ -19,18 +19,19 @@ def pose_filter(scene, model):
     return lambda th: skin_penetration(model, th) <= limit
 
 
-def training_thetas(scene, model, d: Path) -> np.ndarray:
-    """(P, b, 3) the scene's training poses (``poses.training_poses`` with ``pose_filter``).
+def training_thetas(scene, model, d: Path, random: int | None = None) -> np.ndarray:
+    """(P, b, 3) the scene's training poses (``poses.training_poses`` with ``pose_filter``;
+    ``random`` draws instead of ``[poses] random``, the active selection's candidate pool).
 
     With a pose filter the accepted draws are kept in ``d/poses.npz`` under a key of what
     decides them (the poses and contact tables, the mesh, the filter's and the pose sources' code), so a re-run
     does not skin and test the draws again."""
     accept = pose_filter(scene, model)
     if accept is None:
-        return poses.training_poses(scene, model.skeleton)
+        return poses.training_poses(scene, model.skeleton, random=random)
     key = manifest.sample_key(manifest.inputs_digest({"poses": scene.digest("poses", "contact")}), model.key,
                               np.zeros(0), manifest.code_version("quasistatic"),
-                              "training_thetas|" + "|".join(manifest.source_digest(Path(m.__file__))
+                              "training_thetas|" + ("" if random is None else f"random={random}|") + "|".join(manifest.source_digest(Path(m.__file__))
                                                        for m in (poses, keyframes, walkcycle, motion)))
     path = Path(d) / "poses.npz"
     if path.exists():
@@ -40,7 +41,7 @@ def training_thetas(scene, model, d: Path) -> np.ndarray:
                     return z["theta"]
         except (OSError, ValueError, KeyError, EOFError):
             pass                                  # unreadable: recompute and overwrite
-    thetas = poses.training_poses(scene, model.skeleton, accept=accept)
+    thetas = poses.training_poses(scene, model.skeleton, accept=accept, random=random)
     Path(d).mkdir(parents=True, exist_ok=True)
     atomic_savez(path, theta=thetas, key=np.array(key))
     return thetas
