@@ -29,10 +29,11 @@ def training_thetas(scene, model, d: Path, random: int | None = None) -> np.ndar
     accept = pose_filter(scene, model)
     if accept is None:
         return poses.training_poses(scene, model.skeleton, random=random)
+    count = "" if random is None else f"random={random}|"          # the active pool: more draws
     key = manifest.sample_key(manifest.inputs_digest({"poses": scene.digest("poses", "contact")}), model.key,
                               np.zeros(0), manifest.code_version("quasistatic"),
-                              "training_thetas|" + ("" if random is None else f"random={random}|") + "|".join(manifest.source_digest(Path(m.__file__))
-                                                       for m in (poses, keyframes, walkcycle, motion)))
+                              "training_thetas|" + count + "|".join(manifest.source_digest(Path(m.__file__))
+                                                                    for m in (poses, keyframes, walkcycle, motion)))
     path = Path(d) / "poses.npz"
     if path.exists():
         try:
