@@ -35,6 +35,8 @@ import numpy as np
 
 # solved poses before the first active wave: the 8 continuation poses and two inside-out waves
 ACTIVE_FROM = 24
+# networks in the ensemble (bench/qnn_data.py's offline selection uses as many)
+ENSEMBLE_MEMBERS = 3
 
 
 def _stage_pca() -> dict:
@@ -54,7 +56,7 @@ class Ensemble:
     ``min(32, train poses // 3)``), member m seeded ``train["seed"] + m`` and validated on the
     history poses at positions p % ``folds`` == m (key order), trained on the rest; the Sobolev
     term applies where the history carries its sensitivity."""
-    members: int = 3
+    members: int = ENSEMBLE_MEMBERS
     folds: int = 5
     pca: dict = field(default_factory=_stage_pca)
     train: dict = field(default_factory=_stage_train)
