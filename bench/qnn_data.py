@@ -79,7 +79,7 @@ def stage_selection(path: Path) -> tuple[np.ndarray, np.ndarray]:
     then most disputed first, then pool index) and the ensemble seconds of each row's wave
     ((P,), 0 for inside-out waves and for all but a wave's first row)."""
     with h5py.File(path, "r") as f:
-        wave, dis, pool = f["stats/wave"][()], f["stats/disagreement"][()], f["stats/pool_index"][()]
+        wave, dis, pool = f["stats/wave"][()], f["stats/disagreement"][()], f["sample_id"][()]
         secs = json.loads(f.attrs["selection_s"]) if "selection_s" in f.attrs else []
     order = np.lexsort((pool, -np.nan_to_num(dis, nan=0.0), wave))
     active_waves = np.unique(wave[np.isfinite(dis)])

@@ -82,12 +82,15 @@ def most_disputed(predictions: np.ndarray, k: int) -> np.ndarray:
 
 @contextlib.contextmanager
 def one_torch_thread():
-    """Torch on one thread and a private RNG state inside; the caller's both restored after."""
+    """Torch, BLAS and numba on one thread (``cluster.one_thread``) and a private torch RNG
+    state inside, the caller's restored after: the client's core count never changes a sum."""
     import torch
+
+    from pipelines.cluster import one_thread
     n = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        with torch.random.fork_rng(devices=[]):
+        with one_thread(), torch.random.fork_rng(devices=[]):
             yield
     finally:
         torch.set_num_threads(n)

@@ -37,7 +37,7 @@ def test_stage_selection_orders_by_wave_then_dispute_and_charges_each_ensemble_o
     with h5py.File(tmp_path / "q.h5", "w") as f:
         f["stats/wave"] = np.array([1, 0, 2, 2, 1, 2])
         f["stats/disagreement"] = np.array([np.nan, np.nan, 0.1, 0.3, np.nan, 0.2])
-        f["stats/pool_index"] = np.array([5, 9, 7, 3, 2, 8])
+        f["sample_id"] = np.array([5, 9, 7, 3, 2, 8])
         f.attrs["selection_s"] = json.dumps([4.0])                    # one active wave: 2
     order, cost = qd.stage_selection(tmp_path / "q.h5")
     assert order.tolist() == [1, 4, 0, 3, 5, 2]                       # wave 0; wave 1 by pool index; wave 2 by dispute

@@ -50,7 +50,7 @@ def _run(out: Path, workers=0, fake=FAKE, **kw):
 
 def _read(path: Path) -> dict:
     with h5py.File(path, "r") as f:
-        return {k: f[k][()] for k in ("theta", "stats/wave", "stats/pool_index", "stats/disagreement")} \
+        return {k: f[k][()] for k in ("theta", "stats/wave", "sample_id", "stats/disagreement")} \
             | {"selection": json.loads(f.attrs["selection"])}
 
 
@@ -94,17 +94,17 @@ def test_the_ensemble_runs_on_one_torch_thread_and_restores_the_callers():
 def test_active_waves_follow_the_inside_out_ones_and_store_why(reference):
     d = _read(reference)
     pool = stages.poses.training_poses(parse(SCENE), fakes.skeleton(), random=4 * 48)
-    np.testing.assert_array_equal(d["theta"], pool[d["stats/pool_index"]])
+    np.testing.assert_array_equal(d["theta"], pool[d["sample_id"]])
     first = np.concatenate([g for g in plan(pool[:48])])[:ACTIVE_FROM]       # the order mode's first poses
     initial = d["stats/disagreement"] != d["stats/disagreement"]              # NaN: not actively chosen
-    assert sorted(d["stats/pool_index"][initial].tolist()) == sorted(first.tolist())
+    assert sorted(d["sample_id"][initial].tolist()) == sorted(first.tolist())
     act = ~initial
     assert act.sum() == 48 - ACTIVE_FROM and (d["stats/wave"][act] >= 10).all()
     assert (d["stats/disagreement"][act] > 0).all()
     assert d["selection"]["select"] == "active" and d["selection"]["pool"] == 192
     # the active poses are not the order mode's next ones: most come from the extra draws
     order = np.concatenate(plan(pool[:48]))
-    assert len(set(d["stats/pool_index"][act]) & set(order[ACTIVE_FROM:])) < 8
+    assert len(set(d["sample_id"][act]) & set(order[ACTIVE_FROM:])) < 8
 
 
 def _first_active_share(d: dict) -> float:
