@@ -5,6 +5,11 @@ pose set alone; each wave's starts are predicted from exactly the samples of the
 waves before it, and each sample's key names that history. A run therefore sends
 only the missing samples, a wave at a time, and a resumed run, or a run on any
 number of workers, writes the same numbers as one uninterrupted run.
+
+With ``[poses] select = "active"`` (``Schedule``, ``pipelines.active``) the waves after the
+first inside-out ones are chosen from a larger candidate pool by an ensemble trained on the
+samples of the waves before; each choice is kept under its selection key, which the chosen
+samples' keys name, so the same holds.
 """
 from __future__ import annotations
 
@@ -80,7 +85,6 @@ class Schedule:
         self.keys: list = [None] * len(self.pool)
         self.groups: list = []
         self.selections: dict = {}
-        self.store = None
         first = [base[g] for g in plan(self.pool[base])]
         if self.active:            # inside out until the ensemble has samples to train on
             n = np.cumsum([len(g) for g in first])
