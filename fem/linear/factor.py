@@ -27,7 +27,8 @@ class SuperLUFactor:
         return self._lu.solve(b)
 
 
-def factorisation(A: sp.csr_matrix, reuse=None, spd: bool = False, single: bool = False):
+def factorisation(A: sp.csr_matrix, reuse=None, spd: bool = False, single: bool = False,
+                  superset: bool = False):
     """Factors of the symmetric (k, k) matrix A with ``.solve(b)`` and ``.name``: PARDISO when MKL
     is installed and every diagonal entry is nonzero (PARDISO needs stored diagonals; a zero one
     means a dof with no stiffness, which SuperLU reports as singular), else SuperLU.
@@ -36,15 +37,17 @@ def factorisation(A: sp.csr_matrix, reuse=None, spd: bool = False, single: bool 
     is not); else LDL^T. ``single`` (with ``spd``): mixed-precision Cholesky (``PardisoFactor``;
     ignored by SuperLU). ``reuse``: earlier factors (of any matrix) to overwrite; a
     ``PardisoFactor`` of the same kind is refactored in place, keeping its symbolic analysis when
-    A has the same sparsity pattern (else an idle pooled handle with A's pattern is used)."""
+    A has the same sparsity pattern (else an idle pooled handle with A's pattern is used).
+    ``superset``: also keep an analysis whose pattern contains A's, and grow it to the union
+    otherwise (``PardisoFactor.refactor``)."""
     if mkl_pardiso() is not None and A.shape[0] > 0 and np.all(A.diagonal() != 0):
         A = canonical_csr(A)
         single = bool(single and spd)
         if isinstance(reuse, PardisoFactor) and reuse.spd == spd and reuse.single == single:
-            return reuse.refactor(A)
-        pooled = PARDISO_POOL.take(A, spd, single)
+            return reuse.refactor(A, superset)
+        pooled = PARDISO_POOL.take(A, spd, single, superset)
         PARDISO_POOL.give(reuse)              # the other kind's handle waits for its next use
-        return pooled.refactor(A) if pooled is not None else PardisoFactor(A, spd=spd, single=single)
+        return pooled.refactor(A, superset) if pooled is not None else PardisoFactor(A, spd=spd, single=single)
     return SuperLUFactor(A)
 
 

@@ -32,6 +32,7 @@ class PardisoFactor:
     name = "pardiso"
     REFINE_RTOL = 1e-10      # single precision: refine to this relative residual ...
     REFINE_MAX = 6           # ... in at most this many steps (PrecisionError past it)
+    GROWTH = 1.25            # superset refactors: union patterns up to this x the matrix's entries
 
     def __init__(self, A: sp.spmatrix, spd: bool = False, single: bool = False):
         self._f = mkl_pardiso()
@@ -46,7 +47,8 @@ class PardisoFactor:
         self._err = 0            # PARDISO's error code of the last failed call
         self._pt = np.zeros(64, dtype=np.int64)
         self._iparm = np.zeros(64, dtype=np.int32)
-        self._pattern = None     # (indptr, indices) of the A whose pattern PARDISO analysed
+        self._pattern = None     # (indptr, indices) of the last A placed in the analysed pattern
+        self._keys = np.zeros(0, dtype=np.int64)   # analysed upper-triangle entries, row * k + col
         self._valid = False
         self.analyses = 0        # symbolic analyses (phase 11) done by this handle
         self.refinements = 0     # refinement steps of the last single-precision solve
@@ -57,7 +59,7 @@ class PardisoFactor:
         """True when the handle holds usable numeric factors (False after a singular refactor)."""
         return self._valid
 
-    def refactor(self, A: sp.spmatrix) -> "PardisoFactor":
+    def refactor(self, A: sp.spmatrix, superset: bool = False) -> "PardisoFactor":
         """Factor the new matrix A (k, k) in place; returns self.
 
         When A has the stored sparsity pattern of the matrix analysed last (same indptr and
@@ -65,32 +67,33 @@ class PardisoFactor:
         METIS ordering and the symbolic factorisation, phase 11: a large share of a
         factorisation) is kept and only the numeric factorisation (phase 22) runs; any other
         pattern gets a fresh analysis. Raises LinearSolveError when A is singular (the
-        analysis is kept for the next refactor; ``solve`` raises until then)."""
+        analysis is kept for the next refactor; ``solve`` raises until then).
+
+        ``superset``: a pattern inside the analysed one also keeps the analysis (A's entries
+        are placed in it, the rest stored as zeros), and a pattern outside it is analysed as
+        the union of both (while that stays within ``GROWTH`` x A's entries), so Hessians whose
+        contact couplings come and go settle on one analysis."""
         A = canonical_csr(A)
         n = A.shape[0]
         self._A = A if self.single else None     # the float64 matrix of the refinement residuals
-        if self.has_pattern(A):
-            self._data = np.ascontiguousarray(A.data[self._upper], dtype=self._dtype)
-            phase = 22
-        else:
-            self.free()
-            self._n = n
+        phase = 22
+        if not self.has_pattern(A):
             rows = np.repeat(np.arange(n, dtype=np.int64), np.diff(A.indptr))
-            # upper triangle (PARDISO's symmetric input) in A's canonical (row, column) order
-            self._upper = np.flatnonzero(A.indices >= rows)
-            self._data = np.ascontiguousarray(A.data[self._upper], dtype=self._dtype)
-            self._ia = np.concatenate([[0], np.cumsum(np.bincount(rows[self._upper], minlength=n))]).astype(np.int32)
-            self._ja = A.indices[self._upper].astype(np.int32)
+            src = np.flatnonzero(A.indices >= rows)        # upper triangle: PARDISO's symmetric input
+            keys = rows[src] * n + A.indices[src]          # row-major entry keys, sorted (canonical A)
+            slots = self._slots_of(keys) if superset and self._same_size(n) else None
+            if slots is None:
+                keys_all = np.union1d(self._keys, keys) if superset and self._same_size(n) else keys
+                if len(keys_all) > self.GROWTH * len(keys):      # too much stale fill: start over
+                    keys_all = keys
+                self._analyse(n, keys_all)
+                slots = np.searchsorted(keys_all, keys)
+                phase = 12
+            self._src, self._slots = src, slots
             self._pattern = (A.indptr.copy(), A.indices.copy())
-            ip = self._iparm
-            ip[:] = 0
-            ip[0] = 1        # explicit parameters below, the rest 0
-            ip[1] = 2        # METIS nested-dissection ordering
-            ip[9] = 8        # pivot perturbation 1e-8 (symmetric default)
-            ip[27] = int(self.single)   # single-precision factors and solves
-            ip[34] = 1       # zero-based indices (scipy's)
-            phase = 12
-            self.analyses += 1
+        data = np.zeros(len(self._keys), dtype=self._dtype)
+        data[self._slots] = A.data[self._src]
+        self._data = data
         self._valid = False
         try:
             self._call(phase, np.zeros(n))
@@ -103,6 +106,45 @@ class PardisoFactor:
             raise LinearSolveError(f"direct factorisation found {self._iparm[13]} zero pivots: {SINGULAR}")
         self._valid = True
         return self
+
+    def _same_size(self, n: int) -> bool:
+        return self.holds_analysis and self._n == n
+
+    def _slots_of(self, keys: np.ndarray):
+        """Slots of the entry keys (sorted int64) in the analysed pattern, None if one is outside it."""
+        slots = np.searchsorted(self._keys, keys)
+        inside = slots < len(self._keys)
+        inside[inside] = self._keys[slots[inside]] == keys[inside]
+        return slots if inside.all() else None
+
+    def covers(self, A: sp.csr_matrix) -> bool:
+        """True when the analysed pattern holds every entry of A (canonical CSR): a
+        ``refactor(A, superset=True)`` keeps the analysis."""
+        if self.has_pattern(A):
+            return True
+        if not self._same_size(A.shape[0]):
+            return False
+        n = A.shape[0]
+        rows = np.repeat(np.arange(n, dtype=np.int64), np.diff(A.indptr))
+        up = A.indices >= rows
+        return self._slots_of(rows[up] * n + A.indices[up]) is not None
+
+    def _analyse(self, n: int, keys: np.ndarray) -> None:
+        """Set up the upper-triangle pattern of entry keys (sorted) for a fresh phase 12."""
+        self.free()
+        self._n = n
+        self._keys = keys
+        r = keys // n
+        self._ia = np.concatenate([[0], np.cumsum(np.bincount(r, minlength=n))]).astype(np.int32)
+        self._ja = (keys - r * n).astype(np.int32)
+        ip = self._iparm
+        ip[:] = 0
+        ip[0] = 1        # explicit parameters below, the rest 0
+        ip[1] = 2        # METIS nested-dissection ordering
+        ip[9] = 8        # pivot perturbation 1e-8 (symmetric default)
+        ip[27] = int(self.single)   # single-precision factors and solves
+        ip[34] = 1       # zero-based indices (scipy's)
+        self.analyses += 1
 
     @property
     def holds_analysis(self) -> bool:

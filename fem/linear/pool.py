@@ -20,13 +20,17 @@ class PardisoPool:
         self._idle: list[PardisoFactor] = []
         self._lock = threading.Lock()
 
-    def take(self, A: sp.csr_matrix, spd: bool, single: bool = False):
-        """An idle handle of kind (``spd``, ``single``) whose analysed pattern is A's, removed from
-        the pool, or None."""
+    def take(self, A: sp.csr_matrix, spd: bool, single: bool = False, superset: bool = False):
+        """An idle handle of kind (``spd``, ``single``) whose analysed pattern is A's (``superset``:
+        or contains it, else any of that kind and size, to grow), removed from the pool, or None."""
         with self._lock:
             for k in range(len(self._idle) - 1, -1, -1):
                 f = self._idle[k]
-                if f.spd == spd and f.single == single and f.has_pattern(A):
+                if f.spd == spd and f.single == single and (f.covers(A) if superset else f.has_pattern(A)):
+                    return self._idle.pop(k)
+            for k in range(len(self._idle) - 1, -1, -1) if superset else ():
+                f = self._idle[k]
+                if f.spd == spd and f.single == single and f._same_size(A.shape[0]):
                     return self._idle.pop(k)
         return None
 

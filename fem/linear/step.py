@@ -39,18 +39,21 @@ class StepSolver:
     precision : 'mixed' (Cholesky factors in single precision, refined in double: see
         ``PardisoFactor``; the solve falls back to double-precision factors for good once a
         single-precision factorisation or refinement fails) | 'double'.
+    superset : keep PARDISO's symbolic analysis for Hessians whose pattern lies inside the
+        analysed one, growing it to the union otherwise (contact pairs that come and go).
     """
     # lagged-CG budget by backend: a PARDISO numeric refactorisation costs a few of its solves,
     # SuperLU's many more, so SuperLU iterates longer before refactoring
     LAGGED_ITERATIONS = {"pardiso": 5, "superlu": 12}
     RETRY_ITERATIONS = 3     # a caller-requested lagged retry after an overrun
     def __init__(self, method: str, rebuild_factor: float = 2.0, lagged_iterations: int | None = None,
-                 maxiter: int = 500, precision: str = "mixed"):
+                 maxiter: int = 500, precision: str = "mixed", superset: bool = False):
         if method not in ("direct", "amg"):
             raise ValueError(f"method must be 'direct' or 'amg', got {method!r}")
         if precision not in ("mixed", "double"):
             raise ValueError(f"precision must be 'mixed' or 'double', got {precision!r}")
         self.precision = precision
+        self.superset = bool(superset)
         self._single_failed = False
         self.method, self.rebuild_factor, self.maxiter = method, rebuild_factor, maxiter
         self.lagged_iterations = lagged_iterations
@@ -142,13 +145,13 @@ class StepSolver:
         kinds = ([(True, True)] if single else []) + ([(True, False)] if spd and (definite or not single) else [])
         for chol, one in kinds:
             try:
-                self._lu = factorisation(A, reuse=self._lu, spd=chol, single=one)
+                self._lu = factorisation(A, reuse=self._lu, spd=chol, single=one, superset=self.superset)
                 return
             except NotPositiveDefiniteError:
                 if one and definite:
                     self._single_failed = True
         self._exact_indefinite = self._exact_indefinite or not definite
-        self._lu = factorisation(A, reuse=self._lu, spd=False)
+        self._lu = factorisation(A, reuse=self._lu, spd=False, superset=self.superset)
 
     def _pcg(self, A, b, rtol, M=None, method="amg", maxiter=None):
         count = [0]

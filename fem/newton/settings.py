@@ -40,6 +40,10 @@ class NewtonSettings:
     energy_noise : relative rounding noise of the energy below which the Armijo test cannot
         decide: a step whose predicted gain and energy change are both below
         ``energy_noise * |E|`` is accepted when it lowers the gradient norm instead.
+    keep_analysis : direct solves keep PARDISO's symbolic analysis across Hessians whose sparsity
+        pattern lies inside the analysed one (contact pairs leaving), and analyse the union of
+        the patterns when a pair arrives, so a contact solve mostly refactors numerically only
+        (``fem.linear.PardisoFactor.refactor(superset=True)``).
     precision : 'mixed' | 'double': direct solves with single-precision Cholesky factors refined
         in double precision (``fem.linear.PardisoFactor``; double-precision factors where
         single precision fails) or double-precision factors throughout.
@@ -60,6 +64,7 @@ class NewtonSettings:
     exact_growth: float = 10.0
     precision: str = "mixed"
     energy_noise: float = 1e-10
+    keep_analysis: bool = False
 
     def __post_init__(self):
         if not self.tol > 0:

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from fem.linear import LinearSolveError, amg_solve, direct_solve, method_for, rigid_modes
+from fem.linear import LinearSolveError, amg_solve, direct_solve, method_for, mkl_pardiso, rigid_modes
 from fem.newton import NewtonSettings, newton
 from fem.potentials import Elastic
 from fem.problem import box_mesh, default_material, twisted_bar
@@ -155,6 +155,60 @@ def test_pardiso_refactor_reuses_the_analysis_for_the_same_pattern():
     assert f.analyses == 4 and np.allclose(A @ f.solve(np.ones(3)), 1.0, atol=1e-12)
 
 
+@pytest.mark.parametrize("spd,single", [(True, True), (True, False), (False, False)])
+def test_pardiso_superset_refactor_keeps_one_analysis_for_couplings_that_come_and_go(spd, single):
+    """Contact couplings entering and leaving: the union pattern is analysed once, a matrix inside
+    it refactors numerically only, and every solve is the exact one of its own matrix."""
+    from fem.linear import PardisoFactor
+    if mkl_pardiso() is None:
+        pytest.skip("MKL PARDISO is not installed")
+    p = twisted_bar((8, 3, 3), angle=0.8)
+    free = ~p.fixed
+    H = p.potential.hessian(p.x0)[free][:, free].tocsr()
+    H.eliminate_zeros()
+    n = H.shape[0]
+
+    def coupled(i, j, w=1e-2):
+        E = sp.csr_matrix(([w, w, w, w], ([i, j, i, j], [j, i, i, j])), shape=(n, n))   # PSD
+        return (H + E).tocsr()
+
+    A, B, C = coupled(0, n - 1), coupled(1, n - 2), coupled(0, n - 1) + coupled(1, n - 2) - H
+    assert H.nnz < A.nnz < C.nnz and H.nnz < B.nnz < C.nnz      # C: both couplings
+    b = np.random.default_rng(1).standard_normal(n)
+    f = PardisoFactor(A, spd=spd, single=single)
+    for M, analyses in ((H, 1), (B, 2), (A, 2), (C, 2), (H, 2), (B, 2)):
+        f.refactor(M, superset=True)
+        assert f.analyses == analyses
+        assert np.linalg.norm(M @ f.solve(b) - b) <= 1e-10 * np.linalg.norm(b)
+    assert f.covers(C) and f.covers(H)
+    # without superset, another pattern is analysed afresh, as before
+    f.refactor(A)
+    assert f.analyses == 3 and not f.covers(B)
+    assert np.linalg.norm(A @ f.solve(b) - b) <= 1e-10 * np.linalg.norm(b)
+
+
+def test_pardiso_superset_starts_over_when_the_union_grows_too_large():
+    from fem.linear import PardisoFactor
+    if mkl_pardiso() is None:
+        pytest.skip("MKL PARDISO is not installed")
+    D = sp.identity(40, format="csr") * 4.0
+    far = sp.csr_matrix(np.ones((40, 40))) + 40 * sp.identity(40)       # dense: far past GROWTH
+    f = PardisoFactor(D, spd=True)
+    f.refactor(far.tocsr(), superset=True)
+    assert f.analyses == 2 and len(f._keys) == 40 * 41 // 2
+    f.refactor(D, superset=True)                                         # inside: kept
+    assert f.analyses == 2 and np.allclose(f.solve(np.ones(40)), 0.25)
+
+
+def test_newton_keep_analysis_reaches_the_same_solution():
+    """keep_analysis changes the linear algebra's pattern only: the same iterates to round-off."""
+    p = twisted_bar((10, 3, 3), angle=0.8)
+    a = newton(p.potential, p.x0, p.fixed, NewtonSettings(tol=1e-9))
+    b = newton(p.potential, p.x0, p.fixed, NewtonSettings(tol=1e-9, keep_analysis=True))
+    assert b.stats.converged and b.stats.iterations == a.stats.iterations >= 3
+    assert np.abs(b.x - a.x).max() <= 1e-9 * np.abs(a.x).max()
+
+
 def test_restriction_reuses_the_pattern_and_matches_fancy_indexing():
     from fem.newton import Restriction
     p = twisted_bar((6, 2, 2), angle=0.5)
@@ -275,7 +329,7 @@ def test_step_solver_cholesky_policy():
     calls = []
     orig = PardisoFactor.refactor
 
-    def spy(self, A):
+    def spy(self, A, superset=False):
         calls.append(self.spd)
         return orig(self, A)
     PardisoFactor.refactor = spy
