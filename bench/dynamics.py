@@ -1,27 +1,38 @@
-"""Backward-Euler dynamics with self-contact on a scene, plus the stability chart.
+"""Backward-Euler dynamics with self-contact on a scene's motion: cost and accuracy of the
+solver's settings, plus the stability chart.
 
-    python3 bench/dynamics.py [--scene arm] [--seconds 1] [--json]
+    python3 bench/dynamics.py [--scene arm] [--motion NAME] [--start K] [--frames N]
+                              [--model-out DIR] [--out DIR] [--settings] [--quick] [--json]
 
-Motion: the scene model (``tetmesh.build.scene_model``) driven by a procedural
-keyframed swing of ``upperarm_l`` (rotation about z down to -0.6 rad and back
-within the run: at -0.6 rad the skinned armpit interpenetrates) — labelled ``motion`` in the output. When the scene model cannot
-be built (no ``tetmesh.build``) the bench falls back to a procedural bar swung
-at its free end, labelled ``"fallback": "procedural bar"``.
+Motion: the scene's dynamics motion (default its train motion: the CMU jumping jacks on
+``arm``) as the dynamics stage builds it (``pipelines.poses.motion`` +
+``pipelines.motion_check.checked_motion``), simulated by the stage's own segment simulator
+(``pipelines.samples.simulate_segment``). Frames 0..K-1 are a lead-in simulated once with the
+'fast' preset; from that state both presets run frames K..K+N-1, interleaved frame by frame
+in this one process (so machine load hits both alike), and a reference runs the same frames
+at 4x the sub-steps and Newton tolerance 1e-8. Without the scene model (``--quick``, or no
+built model in ``--model-out``) a procedural bar swung at its free end stands in, labelled
+``"fallback": "procedural bar"`` in the JSON.
 
-Also writes ``out/fem/stability_dynamics.png``: energy of symplectic Euler
-below / above its step limit (w h = 1.9 / 2.1) and of backward Euler at
-w h = 2.1 and 20 on a small elastic bar (w = highest linearised eigenfrequency).
+``--settings`` also sweeps the exposed settings (Newton tolerance; the sub-step rule) over the
+same frames and draws cost against error (``OUT/fem/dynamics_settings.png``).
+``--stability`` draws ``OUT/fem/stability_dynamics.png``: energy of symplectic Euler below / above
+its step limit (w h = 1.9 / 2.1) and of backward Euler at w h = 2.1 and 20 on a small bar.
 
-JSON keys: tets, frames, frame_s (median s per frame), newton_iters_mean,
-max_penetration (deepest vertex inside the other part over the run / mean edge
-length), contact_s (share of the time spent in contact), plus details.
+JSON keys: frame_s (median s per frame, 'fast'), frame_s_before (the same for 'main', the
+solver before issue 17), speedup, max_penetration (deepest vertex inside the other part over
+the window / mean edge), ref_err_mm (mean surface-vertex distance to the reference over the
+window's frames), newton_iters_median, plus details (``_before`` twins, per-frame lists,
+fast_vs_main_mm, the reference's cost, load averages).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -30,90 +41,210 @@ import numpy as np
 
 from fem.contact import ContactSettings, ContactSurface, SelfContact, barrier_stiffness
 from fem.dynamics import DynamicsSettings, backward_euler, highest_frequency, lumped_mass, simulate, symplectic_euler
+from fem.dynamics.simulate import PRESETS
 from fem.materials import InvertibleNeoHookean
 from fem.newton import NewtonSettings
 from fem.potentials import Elastic
 from fem.problem import box_mesh, grid_bar
 
 ROOT = Path(__file__).resolve().parent.parent
+REF_SUBSTEPS, REF_TOL = 4, 1e-8
 
 
-def contact_for(F, pairs, E, h):
-    """The contact rule the pipelines use: d_hat = 1 % edge, element force E h^2 at d_hat / 2."""
-    dhat = 0.01 * h
-    return SelfContact(ContactSurface(F, pairs),
-                       ContactSettings(dhat, barrier_stiffness(E * h * h, dhat), E * h, 3.0 * h))
+class ArmCase:
+    """The scene model driven by its dynamics motion, one frame at a time by the stage's code."""
+
+    def __init__(self, scene: str, model_out: Path, motion: str | None):
+        from pipelines import poses
+        from pipelines.model_physics import model_physics
+        from pipelines.motion_check import checked_motion
+        from pipelines.stages.dynamics import dynamics_motions
+        from tetmesh.build import scene_model
+        from tetmesh.scene import load
+        sc = load(scene)
+        self.model = scene_model(sc, Path(model_out), verbose=False)
+        dyn = sc.dynamics
+        self.name = motion or dynamics_motions(sc)[0]
+        m = poses.motion(self.name, self.model.skeleton, fps=dyn.fps, seconds=dyn.seconds, joints=sc.poses.joints)
+        m, corr = checked_motion(self.model, sc, m)
+        self.theta, self.root = m.theta, np.asarray(m.root_translation, np.float64)
+        self.fps, self.substeps = float(dyn.fps), int(dyn.substeps)
+        self.mean_edge = model_physics(self.model).mean_edge
+        self.n_surface = self.model.mesh.n_surface
+        self.tets, self.nodes = int(len(self.model.mesh.T)), int(self.model.mesh.n_nodes)
+        self.motion = (f"{self.name} (retargeted, motion-checked"
+                       + (f"; skin contact separated on frames {corr.frames[0]}-{corr.frames[-1]}" if corr else "") + ")")
+        self.fallback = None
+        self.frames = len(self.theta)
+
+    def lead_in(self, start: int) -> dict:
+        """State after frames 0..start-1 (frame 0 quasistatic at rest), by the 'fast' preset."""
+        from pipelines.samples import simulate_segment
+        _, st, state = simulate_segment(self.model, self.theta[:start], self.fps, None, self.root[:start], "fast")
+        if not all(st["converged"]):
+            raise RuntimeError(f"lead-in did not converge: {st.get('message')}")
+        return state
+
+    def step(self, state: dict, f: int, preset: str, substeps: int | None = None, **overrides):
+        """Frame f from ``state`` (the frame before): (state after, FrameRecord dict)."""
+        from pipelines.samples import simulate_segment
+        lead = dict(state, lead_theta=self.theta[max(f - 2, 0):f], lead_root=self.root[max(f - 2, 0):f])
+        X, st, new = simulate_segment(self.model, self.theta[f:f + 1], self.fps, lead, self.root[f:f + 1],
+                                      preset, substeps or None, **overrides)
+        if not st["converged"][0]:
+            raise RuntimeError(f"{preset} frame {f} did not converge: {st.get('message')}")
+        return new, dict(seconds=st["seconds"][0], iterations=st["iterations"][0], substeps=st["substeps"][0],
+                         penetration=st["max_penetration"][0], x=X[0, :self.n_surface])
 
 
-def arm_problem(scene: str, frames: int, fps: float):
-    from tetmesh.build import scene_model
-    m = scene_model(scene, ROOT / "out", verbose=False)
-    names = m.skeleton.names
-    t = np.arange(frames) / fps
-    period = (frames - 1) / fps
-    theta = np.zeros((frames, len(names), 3))
-    # the armpit swing on body scenes; any other scene swings its last (distal) bone
-    bone = "upperarm_l" if "upperarm_l" in names else names[-1]
-    theta[:, names.index(bone), 2] = -0.3 * (1 - np.cos(2 * np.pi * t / period))
-    XS = m.skin(theta)
-    mat = m.scene.material
-    return dict(X=m.mesh.X, T=m.mesh.T, F=m.mesh.F, pairs=m.contact_faces, kinematic=np.flatnonzero(m.kinematic),
-                XS=XS, youngs=mat.youngs, poisson=mat.poisson, density=mat.density,
-                motion=f"{bone} z-rotation 0 -> -0.6 rad -> 0 (keyframed cosine)", fallback=None)
+class BarCase:
+    """Procedural fallback: a 0.4 m bar of 8 x 2 x 2 boxes, left end fixed, right end swung
+    +-0.4 rad about y, its far half able to touch its near half."""
+
+    def __init__(self, frames: int = 13, fps: float = 30.0):
+        bar = box_mesh((8, 2, 2), (0.4, 0.05, 0.05), x_fastest=True)
+        X, T, F = bar.X, bar.T, bar.F
+        left, right = np.flatnonzero(X[:, 0] < 1e-9), np.flatnonzero(X[:, 0] > 0.4 - 1e-9)
+        self.kin = np.r_[left, right]
+        ang = 0.4 * np.sin(2 * np.pi * np.arange(frames) / (frames - 1))
+        XS = np.repeat(X[None], frames, axis=0)
+        for f, a in enumerate(ang):
+            c, s = np.cos(a), np.sin(a)
+            XS[f, right] = (X[right] - [0.4, 0.025, 0.025]) @ np.array([[c, 0, -s], [0, 1, 0], [s, 0, c]]).T + [0.4, 0.025, 0.025]
+        self.XS = XS
+        from tetmesh.mesh import TetMesh
+        self.mean_edge = TetMesh(X, T, F, 0).mean_edge_length()
+        E = 3e4
+        self.psi = Elastic(X, T, InvertibleNeoHookean.from_youngs(E, 0.45))
+        self.mass = lumped_mass(X, T, 1000.0)
+        cen = X[F].mean(1)[:, 0]
+        dhat = 0.01 * self.mean_edge
+        self.contact = SelfContact(ContactSurface(F, ((np.flatnonzero(cen < 0.15), np.flatnonzero(cen > 0.25)),)),
+                                   ContactSettings(dhat, barrier_stiffness(E * self.mean_edge ** 2, dhat),
+                                                   E * self.mean_edge, 3.0 * self.mean_edge))
+        self.fps, self.substeps, self.frames = fps, 1, frames
+        self.n_surface, self.tets, self.nodes = len(X), int(len(T)), int(len(X))
+        self.name, self.motion, self.fallback = "bar swing", "procedural bar: right end swung +-0.4 rad", "procedural bar"
+
+    def lead_in(self, start: int) -> dict:
+        state = {"x": self.XS[0].copy(), "v": np.zeros_like(self.XS[0])}
+        for f in range(1, start):
+            state, _ = self.step(state, f, "fast")
+        return state
+
+    def step(self, state: dict, f: int, preset: str, substeps: int | None = None, **overrides):
+        sub = int(substeps or self.substeps)
+        settings = DynamicsSettings.preset(preset, 1.0 / (self.fps * sub), **overrides)
+        x, v = state["x"], state["v"]
+        a = np.linspace(0.0, 1.0, sub + 1)[:, None, None]
+        frames = (1 - a) * x[self.kin][None] + a * self.XS[f, self.kin][None]
+        guided = settings.predictor == "guided"
+        guide = (1 - a) * self.XS[f - 1][None] + a * self.XS[f][None] if guided else None
+        v0 = (self.XS[f - 1] - self.XS[f - 2]) * self.fps if guided and f >= 2 else None
+        t0 = time.perf_counter()
+        tr = simulate(self.psi, self.mass, x, self.kin, frames, settings, self.contact, v0=v,
+                      mean_edge=self.mean_edge, guess_frames=guide, guess_v0=v0)
+        st = tr.stats[1:]
+        return ({"x": tr.positions[-1], "v": tr.velocities[-1]},
+                dict(seconds=time.perf_counter() - t0, iterations=sum(s.newton_iterations for s in st),
+                     substeps=sum(s.substeps for s in st), penetration=st[-1].max_penetration, x=tr.positions[-1]))
 
 
-def bar_problem(frames: int, fps: float):
-    """Procedural fallback: a 0.4 m square bar of 8 boxes, left end fixed, right end swung."""
-    n = 8
-    bar = box_mesh((n, 2, 2), (0.4, 0.05, 0.05), x_fastest=True)
-    X, T, F = bar.X, bar.T, bar.F
-    left, right = np.flatnonzero(X[:, 0] < 1e-9), np.flatnonzero(X[:, 0] > 0.4 - 1e-9)
-    kin = np.r_[left, right]
-    t = np.arange(frames) / fps
-    ang = 0.4 * np.sin(2 * np.pi * t / ((frames - 1) / fps))
-    XS = np.repeat(X[None], frames, axis=0)
-    for f, a in enumerate(ang):
-        c, s = np.cos(a), np.sin(a)
-        p = X[right] - [0.4, 0.025, 0.025]
-        XS[f, right] = p @ np.array([[c, 0, -s], [0, 1, 0], [s, 0, c]]).T + [0.4, 0.025, 0.025]
-    cen_f = X[F].mean(1)[:, 0]
-    pairs = ((np.flatnonzero(cen_f < 0.15), np.flatnonzero(cen_f > 0.25)),)
-    return dict(X=X, T=T, F=F, pairs=pairs, kinematic=kin, XS=XS, youngs=3e4, poisson=0.45, density=1000.0,
-                motion="procedural bar: right end swung +-0.4 rad", fallback="procedural bar")
+def run_window(case, state0: dict, frames, runs: dict) -> dict:
+    """Each named run (preset, substeps, overrides) over ``frames`` from ``state0``, interleaved
+    frame by frame (the order alternating) so that machine load falls on all of them alike.
+    Returns name -> per-frame lists (seconds, iterations, substeps, penetration, x)."""
+    states = {k: state0 for k in runs}
+    out = {k: {"seconds": [], "iterations": [], "substeps": [], "penetration": [], "x": []} for k in runs}
+    names = list(runs)
+    for i, f in enumerate(frames):
+        for k in (names if i % 2 == 0 else names[::-1]):
+            preset, sub, ov = runs[k]
+            states[k], rec = case.step(states[k], f, preset, sub, **ov)
+            for key, val in rec.items():
+                out[k][key].append(val)
+        print(f"  frame {f}: " + ", ".join(f"{k} {out[k]['seconds'][-1]:.2f} s / {out[k]['iterations'][-1]} it"
+                                          for k in names), file=sys.stderr, flush=True)
+    return out
 
 
-def run(problem, fps: float) -> dict:
-    X, T = problem["X"], problem["T"]
-    from tetmesh.mesh import TetMesh
-    mesh = TetMesh(X, T, problem["F"], 0)
-    h = mesh.mean_edge_length()
-    E = problem["youngs"]
-    psi = Elastic(X, T, InvertibleNeoHookean.from_youngs(E, problem["poisson"]))
-    mass = lumped_mass(X, T, problem["density"])
-    contact = contact_for(problem["F"], problem["pairs"], E, h) if len(problem["pairs"]) else None
-    kin = problem["kinematic"]
-    XS = problem["XS"]
-    skin_pen = max(contact.stats(x.ravel()).max_penetration for x in XS) if contact else 0.0
-    settings = DynamicsSettings(dt=1.0 / fps)          # Newton tol 1e-5 (force-scaled residual)
-    t0 = time.perf_counter()
-    tr = simulate(psi, mass, XS[0], kin, XS[:, kin], settings, contact, mean_edge=h,
-                  on_frame=lambda s: print(f"  frame {s.frame}: {s.seconds:.2f} s, {s.newton_iterations} Newton, "
-                                           f"{s.substeps} sub-steps, {s.contact_pairs} pairs, "
-                                           f"penetration {s.max_penetration / h:.4f} edge", file=sys.stderr, flush=True),
-                  guess_frames=XS)
-    wall = time.perf_counter() - t0
-    st = tr.stats[1:]
-    secs = np.array([s.seconds for s in st])
-    return dict(tets=int(len(T)), nodes=int(len(X)), frames=len(st), fps=fps,
-                frame_s=float(np.median(secs)), frame_s_max=float(secs.max()),
-                newton_iters_mean=float(np.mean([s.newton_iterations for s in st])),
-                substeps_total=int(sum(s.substeps for s in st)),
-                max_penetration=float(max(s.max_penetration for s in tr.stats) / h),
-                skinning_max_penetration=float(skin_pen / h),
-                contact_pairs_max=int(max(s.contact_pairs for s in st)),
-                contact_s=float(sum(s.contact_seconds for s in st) / secs.sum()),
-                wall_s=wall, mean_edge_m=h, motion=problem["motion"], fallback=problem["fallback"])
+def mean_error_mm(run: dict, ref: dict) -> float:
+    """Mean over frames and surface vertices of |x - x_ref|, millimetres."""
+    return float(1e3 * np.mean([np.linalg.norm(a - b, axis=1).mean() for a, b in zip(run["x"], ref["x"])]))
 
+
+def reference_run(fps_substeps: int, tol: float = REF_TOL) -> tuple:
+    newton = replace(PRESETS["fast"][0], tol=tol, max_iters=80)
+    return ("fast", REF_SUBSTEPS * fps_substeps, {"newton": newton})
+
+
+def summary(case, res: dict, ref: dict, ref_seconds: float, start: int, frames: int) -> dict:
+    fast, main = res["fast"], res["main"]
+
+    def stats(r):
+        return dict(frame_s=float(np.median(r["seconds"])), newton_iters_median=float(np.median(r["iterations"])),
+                    max_penetration=float(max(r["penetration"]) / case.mean_edge),
+                    ref_err_mm=mean_error_mm(r, ref))
+    a, b = stats(fast), stats(main)
+    return dict(frame_s=a["frame_s"], frame_s_before=b["frame_s"], speedup=b["frame_s"] / a["frame_s"],
+                max_penetration=a["max_penetration"], ref_err_mm=a["ref_err_mm"],
+                newton_iters_median=a["newton_iters_median"],
+                newton_iters_median_before=b["newton_iters_median"], max_penetration_before=b["max_penetration"],
+                ref_err_mm_before=b["ref_err_mm"], fast_vs_main_mm=mean_error_mm(fast, main),
+                window={"start": start, "frames": frames}, scene_motion=case.motion, tets=case.tets,
+                nodes=case.nodes, mean_edge_m=case.mean_edge, fallback=case.fallback,
+                reference={"substeps_per_frame": REF_SUBSTEPS * case.substeps, "newton_tol": REF_TOL,
+                           "frame_s": ref_seconds},
+                per_frame={k: {q: [float(v) for v in r[q]] for q in ("seconds", "iterations", "substeps")}
+                           for k, r in res.items()})
+
+
+# --- settings sweep (issue 17 item 4) ----------------------------------------
+
+def settings_runs(substeps: int) -> dict:
+    """The exposed settings: Newton tolerance (with the default sub-step rule) and the sub-step
+    rule (fixed counts, or split when the kinematic motion passes 2 mean edges a step)."""
+    base = PRESETS["fast"][0]
+    runs = {f"tol {t:g}": ("fast", None, {"newton": replace(base, tol=t)}) for t in (1e-3, 1e-4, 1e-5, 1e-7)}
+    runs["1 step, no split"] = ("fast", substeps, {"motion_fraction": 1e9})
+    runs["2 steps"] = ("fast", 2 * substeps, {})
+    runs["4 steps, tol 1e-5"] = ("fast", 4 * substeps, {})
+    return runs
+
+
+def settings_sweep(case, state0, frames, ref, path: Path) -> list:
+    res = run_window(case, state0, frames, settings_runs(case.substeps))
+    rows = [dict(setting=k, frame_s=float(np.median(r["seconds"])), ref_err_mm=mean_error_mm(r, ref),
+                 newton_iters_median=float(np.median(r["iterations"])),
+                 max_penetration=float(max(r["penetration"]) / case.mean_edge)) for k, r in res.items()]
+    settings_chart(rows, path, case)
+    return rows
+
+
+def settings_chart(rows, path: Path, case):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for r in rows:
+        tol = r["setting"].startswith("tol")
+        ax.loglog(max(r["ref_err_mm"], 1e-6), r["frame_s"], "o" if tol else "s", color="C0" if tol else "C3")
+        ax.annotate(r["setting"], (max(r["ref_err_mm"], 1e-6), r["frame_s"]), fontsize=8,
+                    xytext=(4, 3), textcoords="offset points")
+    ax.plot([], [], "o", color="C0", label="Newton tolerance (default sub-step rule)")
+    ax.plot([], [], "s", color="C3", label="sub-step rule (tolerance 1e-5)")
+    ax.set_xlabel(f"mean surface-vertex error vs reference ({REF_SUBSTEPS}x sub-steps, tol {REF_TOL:g}) [mm]")
+    ax.set_ylabel("cost [s / frame, median, one thread]")
+    ax.set_title(f"{case.name}, {case.tets} tets: what each dynamics setting buys", fontsize=10)
+    ax.legend(fontsize=8)
+    ax.grid(True, which="both", alpha=0.3)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# --- stability chart ------------------------------------------------------------
 
 def stability_chart(path: Path) -> dict:
     """Energy histories of symplectic vs backward Euler around the step limit w h = 2."""
@@ -164,40 +295,72 @@ def stability_chart(path: Path) -> dict:
     return out
 
 
+def load_case(a):
+    if a.quick:
+        return BarCase()
+    try:
+        return ArmCase(a.scene, Path(a.model_out), a.motion)
+    except (ImportError, FileNotFoundError) as e:
+        print(f"scene model unavailable ({e}); falling back to the procedural bar", file=sys.stderr)
+        return BarCase()
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scene", default="arm")
-    ap.add_argument("--seconds", type=float, default=1.0)
-    ap.add_argument("--fps", type=float, default=30.0)
+    ap.add_argument("--motion", default=None, help="a dynamics motion of the scene (default: its train motion)")
+    ap.add_argument("--start", type=int, default=12, help="first benchmarked frame (after a lead-in)")
+    ap.add_argument("--frames", type=int, default=12, help="benchmarked frames")
+    ap.add_argument("--model-out", default=str(ROOT / "out"), help="where the built scene model is (read only)")
+    ap.add_argument("--out", default=str(ROOT / "out"), help="where the charts go (OUT/fem/...)")
+    ap.add_argument("--settings", action="store_true", help="also sweep the settings and draw the chart")
+    ap.add_argument("--stability", action="store_true", help="also draw the explicit/implicit stability chart")
+    ap.add_argument("--quick", action="store_true", help="the procedural bar, a few frames (tests)")
     ap.add_argument("--json", action="store_true")
-    ap.add_argument("--no-chart", action="store_true")
     a = ap.parse_args(argv)
-    frames = int(round(a.seconds * a.fps)) + 1
-    try:
-        problem = arm_problem(a.scene, frames, a.fps)
-    except ImportError as e:
-        print(f"scene model unavailable ({e}); falling back to the procedural bar")
-        problem = bar_problem(frames, a.fps)
-    res = run(problem, a.fps)
-    if not a.no_chart:
-        res["stability"] = stability_chart(ROOT / "out" / "fem" / "stability_dynamics.png")
-    rows = [("scene", a.scene if not res["fallback"] else res["fallback"]), ("motion", res["motion"]),
-            ("tets", res["tets"]), ("frames", res["frames"]),
-            ("frame_s (median)", f"{res['frame_s']:.2f}  (goal <= 5)"),
-            ("frame_s max", f"{res['frame_s_max']:.2f}"),
-            ("newton_iters_mean", f"{res['newton_iters_mean']:.2f}"),
-            ("substeps total", res["substeps_total"]),
-            ("max_penetration / edge", f"{res['max_penetration']:.4f}  (goal <= 0.01)"),
-            ("skinning max penetration / edge", f"{res['skinning_max_penetration']:.4f}"),
-            ("contact pairs max", res["contact_pairs_max"]),
-            ("contact_s (share)", f"{res['contact_s']:.3f}")]
+    case = load_case(a)
+    start = min(max(a.start, 2), case.frames - 1) if not a.quick else 3
+    n = min(a.frames, case.frames - start) if not a.quick else 3
+    frames = range(start, start + n)
+    load0 = os.getloadavg()[0]
+    t0 = time.perf_counter()
+    state0 = case.lead_in(start)
+    lead_s = time.perf_counter() - t0
+    res = run_window(case, state0, frames, {"main": ("main", None, {}), "fast": ("fast", None, {})})
+    t1 = time.perf_counter()
+    ref = run_window(case, state0, frames, {"ref": reference_run(case.substeps)})["ref"]
+    out = summary(case, res, ref, float(np.median(ref["seconds"])), start, n)
+    out.update(lead_in_s=lead_s, reference_wall_s=time.perf_counter() - t1)
+    if a.settings:
+        chart = Path(a.out) / "fem" / "dynamics_settings.png"
+        out["settings"] = settings_sweep(case, state0, frames, ref, chart)
+        out["settings_chart"] = str(chart)
+    if a.stability:
+        out["stability"] = stability_chart(Path(a.out) / "fem" / "stability_dynamics.png")
+    out["loadavg_1min"] = [load0, os.getloadavg()[0]]
+    rows = [("scene / motion", case.motion if not case.fallback else case.fallback),
+            ("window", f"frames {start}-{start + n - 1} ({n}), lead-in {lead_s:.1f} s"),
+            ("tets", case.tets),
+            ("frame_s (fast, median)", f"{out['frame_s']:.3f}"),
+            ("frame_s_before (main, median)", f"{out['frame_s_before']:.3f}"),
+            ("speedup", f"{out['speedup']:.2f}  (goal >= 4)"),
+            ("newton iters median fast / main", f"{out['newton_iters_median']:.1f} / {out['newton_iters_median_before']:.1f}"),
+            ("max_penetration / edge fast / main", f"{out['max_penetration']:.4f} / {out['max_penetration_before']:.4f}"),
+            ("ref_err_mm fast / main", f"{out['ref_err_mm']:.3f} / {out['ref_err_mm_before']:.3f}"),
+            ("fast vs main (mm)", f"{out['fast_vs_main_mm']:.4f}"),
+            ("reference s/frame", f"{out['reference']['frame_s']:.2f}"),
+            ("load average (1 min) start / end", f"{load0:.2f} / {out['loadavg_1min'][1]:.2f}")]
     for k, v in rows:
-        print(f"{k:34s} {v}")
-    if "stability" in res:
-        print(f"{'stability chart':34s} {res['stability']['chart']}")
+        print(f"{k:36s} {v}")
+    if a.settings:
+        print(f"\n{'setting':22s} {'s/frame':>8s} {'err mm':>8s} {'iters':>6s} {'pen/edge':>9s}")
+        for r in out["settings"]:
+            print(f"{r['setting']:22s} {r['frame_s']:8.3f} {r['ref_err_mm']:8.4f} {r['newton_iters_median']:6.1f} "
+                  f"{r['max_penetration']:9.4f}")
+        print(f"settings chart: {out['settings_chart']}")
     if a.json:
-        print(json.dumps(res))
-    return res
+        print(json.dumps(out))
+    return out
 
 
 if __name__ == "__main__":

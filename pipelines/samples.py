@@ -204,7 +204,8 @@ def _skin_differences(model, theta: np.ndarray, cols: np.ndarray, eps: float):
 
 
 def simulate_segment(model, thetas: np.ndarray, fps: float, state: dict | None = None,
-                     root_translation: np.ndarray | None = None):
+                     root_translation: np.ndarray | None = None, preset: str = "fast",
+                     substeps: int | None = None, **overrides):
     """Backward-Euler frames of one motion segment.
 
     Parameters
@@ -213,8 +214,14 @@ def simulate_segment(model, thetas: np.ndarray, fps: float, state: dict | None =
     thetas : (F, b, 3) float64 poses of the segment's frames.
     fps : frame rate; ``scene.dynamics.substeps`` steps per frame.
     state : {"x": (N, 3), "v": (N, 3)} at the frame before the segment, or None
-        to start at the quasistatic equilibrium of frame 0, at rest.
+        to start at the quasistatic equilibrium of frame 0, at rest; optional "lead_theta"
+        (L, b, 3) and "lead_root" (L, 3): the L <= 2 frames before the segment, whose skin
+        guides the first frames' warm starts (``DynamicsSettings.predictor``).
     root_translation : (F, 3) float64 world translation per frame, or None.
+    preset : ``fem.dynamics.DynamicsSettings.preset`` name: 'fast', or 'main' (the solver
+        before issue 17, for benchmarks).
+    substeps : steps per frame, default ``[dynamics] substeps``; ``overrides``: DynamicsSettings
+        fields (``newton``, ``motion_fraction``; benchmarks and references).
 
     Returns
     -------
@@ -230,10 +237,16 @@ def simulate_segment(model, thetas: np.ndarray, fps: float, state: dict | None =
     thetas = np.asarray(thetas, np.float64)
     F, N = len(thetas), model.mesh.n_nodes
     tr = np.zeros((F, 3)) if root_translation is None else np.asarray(root_translation, np.float64)
-    XS = model.skin(thetas) + tr[:, None]
+    lead = state or {}
+    lead_th = np.asarray(lead.get("lead_theta", np.zeros((0,) + thetas.shape[1:])), np.float64)
+    lead_tr = np.asarray(lead.get("lead_root", np.zeros((len(lead_th), 3))), np.float64)
+    L = len(lead_th)
+    XS_all = model.skin(np.concatenate([lead_th, thetas])) + np.concatenate([lead_tr, tr])[:, None]
+    XS = XS_all[L:]
     kin = np.flatnonzero(model.kinematic)
-    sub = int(dyn.substeps)
-    settings = DynamicsSettings(dt=1.0 / (fps * sub), gravity=(0.0, 0.0, -float(dyn.gravity)))
+    sub = int(substeps or dyn.substeps)
+    settings = DynamicsSettings.preset(preset, 1.0 / (fps * sub), **{"gravity": (0.0, 0.0, -float(dyn.gravity)),
+                                                                    **overrides})
     X = np.full((F, N, 3), np.nan)
     st = {k: [] for k in ("iterations", "residual", "seconds", "converged", "substeps", "contact_pairs",
                           "max_penetration")}
@@ -260,9 +273,14 @@ def simulate_segment(model, thetas: np.ndarray, fps: float, state: dict | None =
         t0 = time.perf_counter()
         a = np.linspace(0.0, 1.0, sub + 1)[:, None, None]
         frames = (1 - a) * x[kin][None] + a * XS[f, kin][None]
+        i = L + f                       # frame f in XS_all: the skin before it guides the warm start
+        guided = settings.predictor == "guided" and i >= 1
+        guide = (1 - a) * XS_all[i - 1][None] + a * XS_all[i][None] if guided else None
+        guide_v0 = None if i < 2 else (XS_all[i - 1] - XS_all[i - 2]) * fps
         try:
             traj = simulate(internal_potential(ph, XS[f], model.spring_nodes), ph.mass, x, kin, frames, settings,
-                            contact=ph.contact, v0=v, mean_edge=ph.mean_edge)
+                            contact=ph.contact, v0=v, mean_edge=ph.mean_edge, guess_frames=guide,
+                            guess_v0=guide_v0)
         except (MotionError, NewtonError) as e:
             record(0, time.perf_counter() - t0, False)
             st.setdefault("message", []).append(f"frame {f}: {e}")

@@ -217,6 +217,8 @@ class Segment:
     thetas: np.ndarray            # (f, b, 3) this segment's frames
     root_translation: np.ndarray  # (f, 3)
     fps: float
+    lead_theta: np.ndarray | None = None   # (L <= 2, b, 3) the frames before: the warm start's guide
+    lead_root: np.ndarray | None = None    # (L, 3)
 
 
 def simulate(task: Segment, previous: dict | None) -> dict:
@@ -240,6 +242,8 @@ def simulate(task: Segment, previous: dict | None) -> dict:
     model = model_of(task.physics, task.scene, task.out)
     sim = resolve(task.physics.simulate)
     state = None if previous is None else previous["state"]
+    if state is not None and task.lead_theta is not None:
+        state = dict(state, lead_theta=task.lead_theta, lead_root=task.lead_root)
     t0 = time.perf_counter()
     X, stats, new_state = sim(model, task.thetas, task.fps, state, task.root_translation)
     n = model.mesh.n_surface

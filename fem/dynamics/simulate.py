@@ -31,12 +31,29 @@ class DynamicsSettings:
     motion_fraction : sub-step when a step's kinematic motion exceeds this x mean edge length.
     max_substeps : finest split of one frame before it is reported as failing.
     newton : NewtonSettings of each step.
+    predictor : warm start besides the inertial predictor x_n + h v_n + h^2 g, from the guide
+        motion (``simulate``'s ``guess_frames``, e.g. the skinned positions) where one is given:
+        'inertial' tries x_n + (guide step); 'guided' tries x_n + (guide step) + h (v_n - v_guide),
+        the dynamic displacement carried on with its own velocity (v_guide: the guide's velocity
+        over the step before), so a step starts where the skin goes plus where the flesh was
+        heading relative to it. Either competes with the inertial predictor by energy.
     """
     dt: float
     gravity: tuple = (0.0, 0.0, 0.0)
     motion_fraction: float = 2.0
     max_substeps: int = 64
     newton: NewtonSettings = field(default_factory=lambda: NewtonSettings(tol=1e-5, max_iters=40))
+    predictor: str = "inertial"
+
+    @classmethod
+    def preset(cls, name: str, dt: float, **overrides) -> "DynamicsSettings":
+        """Named settings: 'main' (inertial predictor, a fresh PARDISO analysis per Hessian
+        pattern: the solver before issue 17) or 'fast' (guided predictor, analyses kept across
+        contact patterns); the same Newton tolerance. ``overrides`` replace fields."""
+        if name not in PRESETS:
+            raise ValueError(f"unknown dynamics preset {name!r}; choose one of {', '.join(PRESETS)}")
+        newton, predictor = PRESETS[name]
+        return cls(dt=dt, **{"newton": newton, "predictor": predictor, **overrides})
 
     def __post_init__(self):
         check_dt(self.dt, "dt")
@@ -46,6 +63,15 @@ class DynamicsSettings:
             raise ValueError(f"motion_fraction must be > 0, got {self.motion_fraction}")
         if self.max_substeps < 1:
             raise ValueError(f"max_substeps must be >= 1, got {self.max_substeps}")
+        if self.predictor not in ("inertial", "guided"):
+            raise ValueError(f"predictor must be 'inertial' or 'guided', got {self.predictor!r}")
+
+
+# name -> (NewtonSettings, predictor); see DynamicsSettings.preset
+PRESETS = {
+    "main": (NewtonSettings(tol=1e-5, max_iters=40), "inertial"),
+    "fast": (NewtonSettings(tol=1e-5, max_iters=40, keep_analysis=True), "guided"),
+}
 
 
 @dataclass(frozen=True)
@@ -79,7 +105,7 @@ def simulate(internal, mass: np.ndarray, x0: np.ndarray, kinematic_nodes: np.nda
              kinematic_frames: np.ndarray, settings: DynamicsSettings,
              contact: SelfContact | None = None, v0: np.ndarray | None = None,
              mean_edge: float | None = None, on_frame=None,
-             guess_frames: np.ndarray | None = None) -> Trajectory:
+             guess_frames: np.ndarray | None = None, guess_v0: np.ndarray | None = None) -> Trajectory:
     """Backward-Euler sequence driven by kinematic frames.
 
     Parameters
@@ -98,6 +124,8 @@ def simulate(internal, mass: np.ndarray, x0: np.ndarray, kinematic_nodes: np.nda
     on_frame : optional callable(FrameStats) after each frame (progress, logging).
     guess_frames : (F, n, 3) float64, optional whole-mesh motion (e.g. skinned positions); its
         per-step displacement is tried as a warm start besides the predictor.
+    guess_v0 : (n, 3) float64, optional: the guide's velocity before frame 0 (the 'guided'
+        predictor's first step; without it that step uses the guide's displacement alone).
 
     Returns
     -------
@@ -127,6 +155,8 @@ def simulate(internal, mass: np.ndarray, x0: np.ndarray, kinematic_nodes: np.nda
         guess_frames = np.asarray(guess_frames, dtype=np.float64)
         if guess_frames.shape != (len(frames), n, 3):
             raise ValueError(f"guess_frames must be (F, n, 3) = {(len(frames), n, 3)}, got {guess_frames.shape}")
+    if guess_v0 is not None:
+        guess_v0 = np.asarray(guess_v0, dtype=np.float64).reshape(n, 3)
     kin_dofs = (3 * kin[:, None] + np.arange(3)).ravel()
     g = np.asarray(settings.gravity, dtype=np.float64)
     x = x0.ravel().copy()
@@ -146,7 +176,7 @@ def simulate(internal, mass: np.ndarray, x0: np.ndarray, kinematic_nodes: np.nda
                 h = settings.dt / sub
                 for k in range(1, sub + 1):
                     target = (frames[f - 1] + (k / sub) * (frames[f] - frames[f - 1])).ravel()
-                    shift = None if guess_frames is None else ((guess_frames[f] - guess_frames[f - 1]) / sub).ravel()
+                    shift = _guess_shift(settings, guess_frames, guess_v0, f, k, sub, vs)
                     xs, vs, it, cs = backward_euler_step(internal, mass, xs, vs, kin_dofs, target, h, g,
                                                          contact, settings.newton, shift)
                     iters, csec = iters + it, csec + cs
@@ -167,6 +197,26 @@ def simulate(internal, mass: np.ndarray, x0: np.ndarray, kinematic_nodes: np.nda
         if on_frame is not None:
             on_frame(stats[-1])
     return Trajectory(np.array(X_out), np.array(V_out), tuple(stats))
+
+
+def _guess_shift(settings, guide, guide_v0, f, k, sub, v):
+    """(3n,) warm-start displacement of sub-step k of frame f from the guide motion (F, n, 3),
+    or None without one (``DynamicsSettings.predictor``)."""
+    if guide is None:
+        return None
+    step = (guide[f] - guide[f - 1]) / sub
+    if settings.predictor == "inertial":
+        return step.ravel()
+    if k > 1:
+        v_guide = step * sub / settings.dt          # the guide moves linearly within a frame
+    elif f > 1:
+        v_guide = (guide[f - 1] - guide[f - 2]) / settings.dt
+    elif guide_v0 is not None:
+        v_guide = guide_v0
+    else:
+        return step.ravel()
+    h = settings.dt / sub
+    return (step + h * (v.reshape(-1, 3) - v_guide)).ravel()
 
 
 def frame_stats(f, iters, sub, contact, x, seconds, csec):

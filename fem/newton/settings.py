@@ -44,6 +44,8 @@ class NewtonSettings:
         pattern lies inside the analysed one (contact pairs leaving), and analyse the union of
         the patterns when a pair arrives, so a contact solve mostly refactors numerically only
         (``fem.linear.PardisoFactor.refactor(superset=True)``).
+    lagged_iterations : CG iterations the last factors get as a preconditioner before a direct
+        solve refactors (``fem.linear.StepSolver``); None: the backend's default.
     precision : 'mixed' | 'double': direct solves with single-precision Cholesky factors refined
         in double precision (``fem.linear.PardisoFactor``; double-precision factors where
         single precision fails) or double-precision factors throughout.
@@ -65,6 +67,7 @@ class NewtonSettings:
     precision: str = "mixed"
     energy_noise: float = 1e-10
     keep_analysis: bool = False
+    lagged_iterations: int | None = None
 
     def __post_init__(self):
         if not self.tol > 0:

@@ -84,7 +84,8 @@ def newton(potential, x0, fixed=None, settings: NewtonSettings = NewtonSettings(
     if settings.check_rigid_modes:
         check_rigid_modes(potential, x.reshape(-1, 3), free)
     solver = StepSolver(method_for(int(free.sum()), settings.linear, settings.direct_max_dofs),
-                        precision=settings.precision, superset=settings.keep_analysis)
+                        precision=settings.precision, superset=settings.keep_analysis,
+                        lagged_iterations=settings.lagged_iterations)
     restricted = Restriction(free)
     exact_allowed = settings.exact_below > 0 and bool(getattr(potential, "has_exact_hessian", False))
     last_exact = False

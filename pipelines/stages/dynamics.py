@@ -85,7 +85,9 @@ def _dynamics(scene, out, workers, scheduler, progress, physics, segment_frames)
     results, failures = {}, []
     if reused < len(keys):
         tasks = {name: [Segment(physics, scene, str(out), str(store.root), k, name, s.start,
-                                m.theta[s], m.root_translation[s], dyn.fps) for s, k in segs]
+                                m.theta[s], m.root_translation[s], dyn.fps,
+                                m.theta[max(s.start - 2, 0):s.start], m.root_translation[max(s.start - 2, 0):s.start])
+                        for s, k in segs]
                  for name, (m, segs) in motions.items()}
         if workers == 0 and not scheduler:
             with cluster.one_thread():           # as a worker runs it: the same bits

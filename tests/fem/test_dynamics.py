@@ -240,3 +240,62 @@ def test_round_off_does_not_split_frames_or_change_the_small_strain_trajectory()
 def test_a_tolerance_below_round_off_is_named_not_sub_stepped():
     with pytest.raises(MotionError, match="below this problem's precision"):
         _cantilever_swing(1e-15, frames=3)
+
+
+def _pushed_blocks(frames=16):
+    """Two blocks 4 mm apart, the left one pushed 2 cm into the right one (the kinematic left face
+    and the whole left block's guide motion move alike)."""
+    X, T, S = _two_blocks(-0.004)
+    dhat = 5e-4
+    contact = SelfContact(S, ContactSettings(dhat, barrier_stiffness(5.0, dhat), 1e5, 0.02))
+    psi = Elastic(X, T, InvertibleNeoHookean.from_youngs(5e4, 0.3))
+    m = lumped_mass(X, T, 1000.0)
+    left = np.flatnonzero(X[:8, 0] < -0.05)
+    right = 8 + np.flatnonzero(X[8:, 0] > 0.09)
+    kin = np.r_[left, right]
+    push = 0.02 * (np.linspace(0, 1, frames) ** 2)       # accelerating: the predictors differ
+    guide = np.repeat(X[None], frames, axis=0)
+    guide[:, :8, 0] += push[:, None]
+    return psi, m, X, kin, guide[:, kin], contact, guide
+
+
+def test_fast_preset_reaches_the_main_solution_with_contact_in_fewer_iterations():
+    """The 'fast' preset changes the warm start and the linear algebra, not the step's solution:
+    the same trajectory to the Newton tolerance, no penetration, and fewer Newton iterations."""
+    psi, m, X, kin, frames, contact, guide = _pushed_blocks()
+    main = simulate(psi, m, X, kin, frames, DynamicsSettings.preset("main", 1 / 30), contact, mean_edge=0.06)
+    fast = simulate(psi, m, X, kin, frames, DynamicsSettings.preset("fast", 1 / 30), contact, mean_edge=0.06,
+                    guess_frames=guide)
+    assert fast.stat("contact_pairs")[-1] >= 4 and fast.stat("max_penetration").max() <= 1e-6
+    # 1e-4 of the 2 cm push; it does not shrink below ~0.5 um with the tolerance: where contact
+    # starts, the two starts reach minima of the (non-convex) contact step that far apart
+    assert np.abs(fast.positions - main.positions).max() <= 2e-6
+    assert np.abs(fast.positions - X).max() > 0.01                     # and the motion is not trivial
+    assert fast.stat("newton_iterations").sum() < main.stat("newton_iterations").sum()
+    for x in fast.positions:
+        assert np.sqrt(contact.surface.candidates(x, contact.settings.dhat).s.min(initial=np.inf)) > 0
+
+
+def test_guided_predictor_carries_the_velocity_relative_to_the_guide():
+    from fem.dynamics.simulate import _guess_shift
+    rng = np.random.default_rng(0)
+    guide = rng.standard_normal((4, 5, 3))
+    v = rng.standard_normal(15)
+    s = DynamicsSettings(dt=0.1, predictor="guided")
+    step = (guide[2] - guide[1]) / 2
+    # first sub-step of frame 2: the guide's velocity over frame 1
+    want = step + 0.05 * (v.reshape(5, 3) - (guide[1] - guide[0]) / 0.1)
+    assert np.allclose(_guess_shift(s, guide, None, 2, 1, 2, v), want.ravel())
+    # a later sub-step: the guide's velocity within the frame
+    want = step + 0.05 * (v.reshape(5, 3) - (guide[2] - guide[1]) / 0.1)
+    assert np.allclose(_guess_shift(s, guide, None, 2, 2, 2, v), want.ravel())
+    # frame 1: the given velocity before the motion, or the guide's step alone
+    v0 = rng.standard_normal((5, 3))
+    assert np.allclose(_guess_shift(s, guide, v0, 1, 1, 1, v), (guide[1] - guide[0] + 0.1 * (v.reshape(5, 3) - v0)).ravel())
+    assert np.allclose(_guess_shift(s, guide, None, 1, 1, 1, v), (guide[1] - guide[0]).ravel())
+    assert np.allclose(_guess_shift(DynamicsSettings(dt=0.1), guide, None, 2, 1, 1, v), (guide[2] - guide[1]).ravel())
+    assert _guess_shift(s, None, None, 2, 1, 1, v) is None
+    with pytest.raises(ValueError, match="predictor"):
+        DynamicsSettings(dt=0.1, predictor="skin")
+    with pytest.raises(ValueError, match="preset"):
+        DynamicsSettings.preset("fastest", 0.1)
