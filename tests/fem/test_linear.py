@@ -428,3 +428,13 @@ def test_newton_iterates_do_not_depend_on_threads_or_the_clock(monkeypatch):
         assert r.stats.iterations == base.iterations
         assert r.stats.linear_iterations == base.linear_iterations
         assert np.array_equal(r.x, runs[0].x)
+
+
+def test_newton_lagged_iterations_setting_reaches_the_step_solver():
+    """lagged_iterations=0: every step is a fresh direct solve (no CG), the same equilibrium."""
+    p = twisted_bar((10, 3, 3), angle=0.8)
+    a = newton(p.potential, p.x0, p.fixed, NewtonSettings(tol=1e-9, lagged_iterations=50))
+    b = newton(p.potential, p.x0, p.fixed, NewtonSettings(tol=1e-9, lagged_iterations=0))
+    assert b.stats.converged and b.stats.iterations >= 3 and not any(b.stats.linear_iterations)
+    assert any(a.stats.linear_iterations)                  # the budget is really used when given
+    assert np.abs(b.x - a.x).max() <= 1e-8 * np.abs(a.x).max()
