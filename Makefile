@@ -61,7 +61,7 @@ out/springs/error_vs_cost.png: bench/springs.py springs/plots.py
 	$(PY) bench/springs.py --quick
 
 out/fem/stability_dynamics.png: bench/dynamics.py
-	$(PY) bench/dynamics.py --scene bar --seconds 0.5
+	$(PY) bench/dynamics.py --quick --stability
 
 out/qnn/error_vs_time.png: bench/qnn.py
 	$(PY) bench/qnn.py --quick

@@ -13,6 +13,9 @@ A frame is split into sub-steps when its kinematic motion exceeds
 ``motion_fraction`` of the mean edge length, and split further (doubling)
 when Newton fails (never for a round-off stall, which a smaller step does not cure);
 past ``max_substeps`` the frame is reported by number.
+``DynamicsSettings.preset``: 'main' (the inertial predictor) or 'fast' (also a start guided by
+the skinned motion, PARDISO analyses kept across contact patterns): the same steps solved to
+the same tolerance from better starts.
 On the linear oscillator backward Euler scales the energy by exactly
 1 / (1 + w^2 h^2) per step and is stable for every h; symplectic Euler needs
 w h < 2 (NOTES section 2).
