@@ -150,21 +150,33 @@ class BarCase:
                      substeps=sum(s.substeps for s in st), penetration=st[-1].max_penetration, x=tr.positions[-1]))
 
 
-def run_window(case, state0: dict, frames, runs: dict) -> dict:
+def run_window(case, state0: dict, frames, runs: dict, strict: bool = True) -> dict:
     """Each named run (preset, substeps, overrides) over ``frames`` from ``state0``, interleaved
     frame by frame (the order alternating) so that machine load falls on all of them alike.
-    Returns name -> per-frame lists (seconds, iterations, substeps, penetration, x)."""
+    Returns name -> per-frame lists (seconds, iterations, substeps, penetration, x) and
+    "failed" (the message of the frame that did not converge, which ends that run; raised
+    when ``strict``)."""
     states = {k: state0 for k in runs}
-    out = {k: {"seconds": [], "iterations": [], "substeps": [], "penetration": [], "x": []} for k in runs}
+    out = {k: {"seconds": [], "iterations": [], "substeps": [], "penetration": [], "x": [], "failed": ""}
+           for k in runs}
     names = list(runs)
     for i, f in enumerate(frames):
         for k in (names if i % 2 == 0 else names[::-1]):
+            if out[k]["failed"]:
+                continue
             preset, sub, ov = runs[k]
-            states[k], rec = case.step(states[k], f, preset, sub, **ov)
+            try:
+                states[k], rec = case.step(states[k], f, preset, sub, **ov)
+            except RuntimeError as e:
+                if strict:
+                    raise
+                out[k]["failed"] = str(e)[:300]
+                continue
             for key, val in rec.items():
                 out[k][key].append(val)
         print(f"  frame {f}: " + ", ".join(f"{k} {out[k]['seconds'][-1]:.2f} s / {out[k]['iterations'][-1]} it"
-                                          for k in names), file=sys.stderr, flush=True)
+                                          if not out[k]["failed"] else f"{k} failed" for k in names),
+              file=sys.stderr, flush=True)
     return out
 
 
@@ -213,10 +225,11 @@ def settings_runs(substeps: int) -> dict:
 
 
 def settings_sweep(case, state0, frames, ref, path: Path) -> list:
-    res = run_window(case, state0, frames, settings_runs(case.substeps))
+    res = run_window(case, state0, frames, settings_runs(case.substeps), strict=False)
     rows = [dict(setting=k, frame_s=float(np.median(r["seconds"])), ref_err_mm=mean_error_mm(r, ref),
-                 newton_iters_median=float(np.median(r["iterations"])),
-                 max_penetration=float(max(r["penetration"]) / case.mean_edge)) for k, r in res.items()]
+                 newton_iters_median=float(np.median(r["iterations"])), frames=len(r["seconds"]),
+                 max_penetration=float(max(r["penetration"]) / case.mean_edge), failed=r["failed"])
+            for k, r in res.items() if r["seconds"]]
     settings_chart(rows, path, case)
     return rows
 
@@ -229,7 +242,8 @@ def settings_chart(rows, path: Path, case):
     for r in rows:
         tol = r["setting"].startswith("tol")
         ax.loglog(max(r["ref_err_mm"], 1e-6), r["frame_s"], "o" if tol else "s", color="C0" if tol else "C3")
-        ax.annotate(r["setting"], (max(r["ref_err_mm"], 1e-6), r["frame_s"]), fontsize=8,
+        label = r["setting"] + (f" (stopped after {r['frames']} frames)" if r["failed"] else "")
+        ax.annotate(label, (max(r["ref_err_mm"], 1e-6), r["frame_s"]), fontsize=8,
                     xytext=(4, 3), textcoords="offset points")
     ax.plot([], [], "o", color="C0", label="Newton tolerance (default sub-step rule)")
     ax.plot([], [], "s", color="C3", label="sub-step rule (tolerance 1e-5)")
@@ -356,7 +370,8 @@ def main(argv=None):
         print(f"\n{'setting':22s} {'s/frame':>8s} {'err mm':>8s} {'iters':>6s} {'pen/edge':>9s}")
         for r in out["settings"]:
             print(f"{r['setting']:22s} {r['frame_s']:8.3f} {r['ref_err_mm']:8.4f} {r['newton_iters_median']:6.1f} "
-                  f"{r['max_penetration']:9.4f}")
+                  f"{r['max_penetration']:9.4f}" + (f"  stopped after {r['frames']} frames: {r['failed'][:120]}"
+                                                    if r["failed"] else ""))
         print(f"settings chart: {out['settings_chart']}")
     if a.json:
         print(json.dumps(out))
