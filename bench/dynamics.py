@@ -238,16 +238,25 @@ def settings_chart(rows, path: Path, case):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    floor = 1e-4          # errors below this (the reference's own discretisation) are drawn on it
+    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    n_tol = 0
     for r in rows:
         tol = r["setting"].startswith("tol")
-        ax.loglog(max(r["ref_err_mm"], 1e-6), r["frame_s"], "o" if tol else "s", color="C0" if tol else "C3")
-        label = r["setting"] + (f" (stopped after {r['frames']} frames)" if r["failed"] else "")
-        ax.annotate(label, (max(r["ref_err_mm"], 1e-6), r["frame_s"]), fontsize=8,
-                    xytext=(4, 3), textcoords="offset points")
+        e = max(r["ref_err_mm"], floor)
+        ax.plot(e, r["frame_s"], "o" if tol else "s", color="C0" if tol else "C3")
+        label = (r["setting"] + (f" (< {floor:g} mm)" if r["ref_err_mm"] < floor else "")
+                 + (f" (stopped after {r['frames']} frames)" if r["failed"] else ""))
+        # the tolerances land on one error: their labels go left, stacked, with leader lines
+        off, ha = ((-40, 36 - 14 * n_tol), "right") if tol else ((4, 3), "left")
+        n_tol += tol
+        ax.annotate(label, (e, r["frame_s"]), fontsize=8, xytext=off, textcoords="offset points", ha=ha,
+                    arrowprops=dict(arrowstyle="-", lw=0.5, color="0.5") if tol else None)
+    ax.set_xscale("log")          # errors span decades; the costs do not
     ax.plot([], [], "o", color="C0", label="Newton tolerance (default sub-step rule)")
     ax.plot([], [], "s", color="C3", label="sub-step rule (tolerance 1e-5)")
     ax.set_xlabel(f"mean surface-vertex error vs reference ({REF_SUBSTEPS}x sub-steps, tol {REF_TOL:g}) [mm]")
+    ax.set_ylim(0, 1.15 * max(r["frame_s"] for r in rows))
     ax.set_ylabel("cost [s / frame, median, one thread]")
     ax.set_title(f"{case.name}, {case.tets} tets: what each dynamics setting buys", fontsize=10)
     ax.legend(fontsize=8)
