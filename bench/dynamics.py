@@ -19,6 +19,7 @@ same frames and draws cost against error (``OUT/fem/dynamics_settings.png``).
 ``--stability`` draws ``OUT/fem/stability_dynamics.png``: energy of symplectic Euler below / above
 its step limit (w h = 1.9 / 2.1) and of backward Euler at w h = 2.1 and 20 on a small bar.
 
+Everything runs on one thread, as a Dask worker runs a segment.
 JSON keys: frame_s (median s per frame, 'fast'), frame_s_before (the same for 'main', the
 solver before issue 17), speedup, max_penetration (deepest vertex inside the other part over
 the window / mean edge), ref_err_mm (mean surface-vertex distance to the reference over the
@@ -329,6 +330,13 @@ def load_case(a):
 
 
 def main(argv=None):
+    from pipelines.cluster import one_thread, pin_threads
+    pin_threads()               # MKL picks its sequential layer at its first solve (fem.linear.mkl)
+    with one_thread():          # as a Dask worker runs a segment: one thread for BLAS, MKL, numba
+        return _main(argv)
+
+
+def _main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scene", default="arm")
     ap.add_argument("--motion", default=None, help="a dynamics motion of the scene (default: its train motion)")

@@ -8,7 +8,10 @@ dyn = _load_bench("dynamics")
 KEYS = ("frame_s", "frame_s_before", "speedup", "max_penetration", "ref_err_mm", "newton_iters_median")
 
 
-def test_quick_bar_run_prints_one_json_object_last_with_the_keys(tmp_path, capsys):
+def test_quick_bar_run_prints_one_json_object_last_with_the_keys(tmp_path, capsys, monkeypatch):
+    from pipelines.cluster import THREAD_ENV
+    for k, v in THREAD_ENV.items():          # the bench pins them: restored after the test
+        monkeypatch.setenv(k, v)
     res = dyn.main(["--quick", "--json", "--settings", "--out", str(tmp_path)])
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert all(k in out for k in KEYS) and out["fallback"] == "procedural bar"
