@@ -81,9 +81,9 @@ class PardisoFactor:
             rows = np.repeat(np.arange(n, dtype=np.int64), np.diff(A.indptr))
             src = np.flatnonzero(A.indices >= rows)        # upper triangle: PARDISO's symmetric input
             keys = rows[src] * n + A.indices[src]          # row-major entry keys, sorted (canonical A)
-            slots = self._slots_of(keys) if superset and self._same_size(n) else None
+            slots = self._slots_of(keys) if superset and self.analysed_size_is(n) else None
             if slots is None:
-                keys_all = np.union1d(self._keys, keys) if superset and self._same_size(n) else keys
+                keys_all = np.union1d(self._keys, keys) if superset and self.analysed_size_is(n) else keys
                 if len(keys_all) > self.GROWTH * len(keys):      # too much stale fill: start over
                     keys_all = keys
                 self._analyse(n, keys_all)
@@ -107,7 +107,8 @@ class PardisoFactor:
         self._valid = True
         return self
 
-    def _same_size(self, n: int) -> bool:
+    def analysed_size_is(self, n: int) -> bool:
+        """True while the handle holds an analysis of an (n, n) matrix (a union can grow from it)."""
         return self.holds_analysis and self._n == n
 
     def _slots_of(self, keys: np.ndarray):
@@ -122,7 +123,7 @@ class PardisoFactor:
         ``refactor(A, superset=True)`` keeps the analysis."""
         if self.has_pattern(A):
             return True
-        if not self._same_size(A.shape[0]):
+        if not self.analysed_size_is(A.shape[0]):
             return False
         n = A.shape[0]
         rows = np.repeat(np.arange(n, dtype=np.int64), np.diff(A.indptr))

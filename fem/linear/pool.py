@@ -30,7 +30,7 @@ class PardisoPool:
                     return self._idle.pop(k)
             for k in range(len(self._idle) - 1, -1, -1) if superset else ():
                 f = self._idle[k]
-                if f.spd == spd and f.single == single and f._same_size(A.shape[0]):
+                if f.spd == spd and f.single == single and f.analysed_size_is(A.shape[0]):
                     return self._idle.pop(k)
         return None
 
