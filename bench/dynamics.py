@@ -249,10 +249,13 @@ def settings_chart(rows, path: Path, case):
         label = (r["setting"] + (f" (< {floor:g} mm)" if r["ref_err_mm"] < floor else "")
                  + (f" (stopped after {r['frames']} frames)" if r["failed"] else ""))
         # the tolerances land on one error: their labels go left, stacked, with leader lines
-        off, ha = ((-40, 36 - 14 * n_tol), "right") if tol else ((4, 3), "left")
-        n_tol += tol
-        ax.annotate(label, (e, r["frame_s"]), fontsize=8, xytext=off, textcoords="offset points", ha=ha,
-                    arrowprops=dict(arrowstyle="-", lw=0.5, color="0.5") if tol else None)
+        if tol:
+            ax.annotate(label, (e, r["frame_s"]), fontsize=8, xytext=(0.62, 0.62 - 0.07 * n_tol),
+                        textcoords="axes fraction", ha="right",
+                        arrowprops=dict(arrowstyle="-", lw=0.5, color="0.5"))
+            n_tol += 1
+        else:
+            ax.annotate(label, (e, r["frame_s"]), fontsize=8, xytext=(4, 3), textcoords="offset points")
     ax.set_xscale("log")          # errors span decades; the costs do not
     ax.plot([], [], "o", color="C0", label="Newton tolerance (default sub-step rule)")
     ax.plot([], [], "s", color="C3", label="sub-step rule (tolerance 1e-5)")
