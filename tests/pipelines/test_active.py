@@ -114,12 +114,11 @@ def _first_active_share(d: dict) -> float:
 
 
 def test_the_first_active_wave_goes_to_the_rough_pose_range(reference):
-    """Under 60 % of the pool lies in the rough range; most of the first active wave is there
-    (the share moves with the ensemble's seeds, which follow the sample keys; the next waves,
-    with that range sampled, turn to the corners the inside-out waves left out)."""
+    """About half the pool lies in the rough range; the first active wave is all there (the
+    next ones, with that range sampled, turn to the corners the inside-out waves left out)."""
     pool = stages.poses.training_poses(parse(SCENE), fakes.skeleton(), random=4 * 48)
     share = float(np.mean(pool[:, 1, 0] > ROUGH[0]))
-    assert _first_active_share(_read(reference)) > 0.75 and share < 0.6
+    assert _first_active_share(_read(reference)) > 0.9 and share < 0.6
 
 
 def test_a_smooth_fake_does_not_choose_that_range(tmp_path):
