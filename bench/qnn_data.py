@@ -1,6 +1,6 @@
 """QNN held-out error against the CPU-seconds of ground truth it was trained on.
 
-    python3 bench/qnn_data.py [--scene arm] [--out out] [--seeds 2] [--active OUT2] [--json]
+    python3 bench/qnn_data.py [--scene arm] [--out out] [--seeds 2] [--json]
 
 Reads ``OUT/<scene>/quasistatic.h5`` (real FEM samples with their sensitivity ``dd_local``;
 run ``make demo SCENE=<scene>`` or ``fleshforge dataset`` first) and its per-sample store (the
@@ -24,14 +24,8 @@ poses (R the dataset's frames), the median over ``--seeds`` training seeds. The 
 error random sampling reaches with the whole pool; ``poses_to_target_*`` is the first m of the
 ladder (log-interpolated) where a strategy gets there, ``cpu_s_to_target_*`` its cost, and
 ``cost_ratio = cpu_s_to_target_best / cpu_s_to_target_random``. The active strategies select
-offline from the solved pool (the JSON's ``strategies`` says which is which).
-
-``--active OUT2``: also ``stage_active``, the dataset stage's own selection (a run of the same
-scene with ``[poses] select = "active"`` into ``OUT2``): its poses in the order the stage chose
-them (wave, then most disputed first), with the Sobolev term where the dataset has ``dd_local``;
-its cost adds the ensembles' seconds (``selection_s``) of the waves it uses. The test and
-validation poses are then drawn from the poses of ``OUT`` that the active run did not solve.
-Draws ``OUT/<scene>/qnn_data_efficiency.png``.
+offline from the solved pool (the dataset stage still orders its waves by distance from rest:
+the JSON says so). Draws ``OUT/<scene>/qnn_data_efficiency.png``.
 """
 from __future__ import annotations
 
@@ -44,11 +38,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import h5py  # noqa: E402
 import numpy as np  # noqa: E402
 
 from pipelines.learn import QNNSettings  # noqa: E402
-from pipelines.active import ENSEMBLE_MEMBERS as ENSEMBLE, most_disputed  # noqa: E402
 from pipelines.store import SampleStore  # noqa: E402
 from qnn.config import PCAMLPConfig, TrainConfig  # noqa: E402
 from qnn.data import load_quasistatic  # noqa: E402
@@ -56,6 +48,7 @@ from qnn.skin import rotation_features  # noqa: E402
 from qnn.train import Split, evaluate, predict, train  # noqa: E402
 
 LADDER = (20, 30, 45, 70, 100)
+ENSEMBLE = 3
 
 
 def sample_costs(d: Path, sample_id: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -74,34 +67,11 @@ def sample_costs(d: Path, sample_id: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return c[:, 0], c[:, 1]
 
 
-def stage_selection(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """An active dataset's poses in the order the stage chose them ((P,) row indices: by wave,
-    then most disputed first, then pool index) and the ensemble seconds of each row's wave
-    ((P,), 0 for inside-out waves and for all but a wave's first row)."""
-    with h5py.File(path, "r") as f:
-        wave, dis, pool = f["stats/wave"][()], f["stats/disagreement"][()], f["sample_id"][()]
-        secs = json.loads(f.attrs["selection_s"]) if "selection_s" in f.attrs else []
-    order = np.lexsort((pool, -np.nan_to_num(dis, nan=0.0), wave))
-    active_waves = np.unique(wave[np.isfinite(dis)])
-    cost = np.zeros(len(order))
-    w = wave[order]
-    for s_, aw in zip(secs, active_waves):          # charged where the wave's poses start
-        cost[int(np.argmax(w == aw))] = s_
-    return order, cost
-
-
-def joined(a, b):
-    """Two datasets of one scene as one (``b``'s rows after ``a``'s), for a common test split."""
-    from dataclasses import replace
-
-    def cat(x, y):
-        return None if x is None or y is None else np.concatenate([x, y])
-    if a.sens_columns is not None and b.sens_columns is not None and not np.array_equal(a.sens_columns, b.sens_columns):
-        raise SystemExit("the two datasets' sensitivities are of different angles: rerun both stages")
-    return replace(a, theta=cat(a.theta, b.theta), x_skin=cat(a.x_skin, b.x_skin), x_qs=cat(a.x_qs, b.x_qs),
-                   d_local=cat(a.d_local, b.d_local), sample_id=cat(a.sample_id, b.sample_id),
-                   A_rot=cat(a.A_rot, b.A_rot), dd_local=cat(a.dd_local, b.dd_local),
-                   has_sens=cat(a.has_sens, b.has_sens))
+def most_disputed(predictions: np.ndarray, k: int) -> np.ndarray:
+    """Indices of the k candidates whose ensemble predictions (E, C, n, 3) disagree most: the
+    mean over vertices of the norm of the per-vertex standard deviation; ties by index."""
+    spread = np.linalg.norm(np.asarray(predictions, np.float64).std(axis=0), axis=-1).mean(axis=-1)
+    return np.argsort(-spread, kind="stable")[:k]
 
 
 def first_reaching(ms, errs, target) -> float:
@@ -133,10 +103,6 @@ def main(argv=None) -> dict:
     ap.add_argument("--val", type=int, default=20)
     ap.add_argument("--ladder", default=",".join(map(str, LADDER)),
                     help="training-pool sizes below the whole pool, comma-separated")
-    ap.add_argument("--active", type=Path, default=None,
-                    help="output root of a [poses] select = 'active' run of the same scene (stage_active)")
-    ap.add_argument("--strategies", default="",
-                    help="comma-separated subset of the strategies to run (default: all; random always runs)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     d = a.out / a.scene
@@ -145,17 +111,7 @@ def main(argv=None) -> dict:
         raise SystemExit(f"{d / 'quasistatic.h5'} has no dd_local: rerun `fleshforge dataset --scene {a.scene}`")
     solve_s, sens_s = sample_costs(d, data.sample_id)
     P = data.n_poses
-    free = np.arange(P)
-    if a.active is not None:                          # the stage's own choice, after the order run's rows
-        da = a.active / a.scene
-        act = load_quasistatic(da / "quasistatic.h5")
-        a_solve, a_sens = sample_costs(da, act.sample_id)
-        a_order, a_ens = stage_selection(da / "quasistatic.h5")
-        seen = {t.tobytes() for t in act.theta}
-        free = np.array([i for i in range(P) if data.theta[i].tobytes() not in seen])   # never held out
-        data = joined(data, act)
-        solve_s, sens_s = np.r_[solve_s, a_solve], np.r_[sens_s, a_sens]
-    perm = free[np.random.default_rng(12345).permutation(len(free))]
+    perm = np.random.default_rng(12345).permutation(P)
     test, val, pool = np.sort(perm[:a.test]), np.sort(perm[a.test:a.test + a.val]), perm[a.test + a.val:]
     ladder = [m for m in sorted(int(x) for x in a.ladder.split(",") if x) if m < len(pool)] + [len(pool)]
     stage = QNNSettings()
@@ -163,11 +119,6 @@ def main(argv=None) -> dict:
     w_sob = float(stage.train["sobolev_weight"])
     strategies = {"random": (0.0, False), "random_sobolev": (w_sob, False), "active": (0.0, True),
                   "active_sobolev": (w_sob, True)}
-    if a.active is not None:
-        strategies["stage_active"] = (w_sob, "stage")
-    if a.strategies:
-        keep = {"random"} | set(a.strategies.split(","))
-        strategies = {k: v for k, v in strategies.items() if k in keep}
 
     def fit(idx, w, seed):
         cfg = PCAMLPConfig.from_dict(dict(stage.pca, components=int(max(1, min(32, len(idx) // 3)))))
@@ -175,24 +126,20 @@ def main(argv=None) -> dict:
                      Split(np.sort(idx), val, test))
 
     fixed = {False: float(solve_s[val].sum()), True: float(solve_s[val].sum() + sens_s[val].sum())}
-    rows, curves, cum, steps = [], {}, {}, {}
+    rows, curves, cum = [], {}, {}
     for name, (w, active) in strategies.items():
         per_pose = solve_s + (sens_s if w > 0 else 0.0)
         order = list(pool[:ladder[0]])                     # every strategy starts from the same random poses
-        extra = np.zeros(len(per_pose))
-        if active == "stage":                              # the active run's rows, as the stage chose them
-            order = list(P + a_order)
-            extra[P + a_order] = a_ens
         errs = []
-        for m in (ladder if active != "stage" else [x for x in ladder if x < len(order)] + [len(order)]):
-            if active is True and m > len(order):
+        for m in ladder:
+            if active and m > len(order):
                 chosen = set(order)
                 rest = np.array([i for i in pool if i not in chosen])
                 nets = [fit(np.array(order), w, 100 + seed) for seed in range(ENSEMBLE)]
                 feats = rotation_features(data.theta[rest], nets[0].joint_index)    # one joint set for all
                 preds = np.stack([predict(r.model, feats) for r in nets])
                 order += list(rest[most_disputed(preds, m - len(order))])
-            elif active is False:
+            elif not active:
                 order = list(pool[:m])
             e, secs = [], []
             for seed in range(a.seeds):
@@ -201,17 +148,14 @@ def main(argv=None) -> dict:
                 secs.append(time.perf_counter() - t0)
                 e.append(evaluate(r.model, data, r.joint_index, test).qnn.mean_mm)
             errs.append(float(np.median(e)))
-            rows.append({"strategy": name, "poses": m,
-                         "cpu_s": fixed[w > 0] + float(per_pose[order[:m]].sum() + extra[order[:m]].sum()),
-                         "ensemble_s": float(extra[order[:m]].sum()),
+            rows.append({"strategy": name, "poses": m, "cpu_s": fixed[w > 0] + float(per_pose[order[:m]].sum()),
                          "test_mm": errs[-1], "test_mm_seeds": e, "train_s": float(np.median(secs))})
             print(f"{name:15s} {m:4d} poses  {rows[-1]['cpu_s']:8.0f} cpu-s  {errs[-1]:.3f} mm", flush=True)
         curves[name] = errs
         cum[name] = [r["cpu_s"] for r in rows if r["strategy"] == name]
-        steps[name] = [r["poses"] for r in rows if r["strategy"] == name]
     target = curves["random"][-1]
-    reach = {k: first_reaching(steps[k], v, target) for k, v in curves.items()}
-    spent = {k: cost_on_ladder(reach[k], steps[k], cum[k]) for k in reach}
+    reach = {k: first_reaching(ladder, v, target) for k, v in curves.items()}
+    spent = {k: cost_on_ladder(reach[k], ladder, cum[k]) for k in reach}
     best = min(spent, key=spent.get)
     res = {"scene": a.scene, "dataset": str(d / "quasistatic.h5"), "fallback": None, "poses": int(P),
            "test_poses": int(a.test), "val_poses": int(a.val), "pool": int(len(pool)), "seeds": a.seeds,
@@ -221,15 +165,11 @@ def main(argv=None) -> dict:
            "strategies": {"random": "values", "random_sobolev": f"values + derivatives, weight {w_sob}",
                           "active": f"values; poses by the disagreement of {ENSEMBLE} networks, selected "
                                     f"offline from the solved pool",
-                          "active_sobolev": "values + derivatives; poses as active"}
-           | ({"stage_active": f"values + derivatives; the dataset stage's own [poses] select = 'active' run "
-                               f"({a.active / a.scene}), its poses in the order the stage chose them; cost "
-                               f"includes its ensembles' seconds"} if a.active is not None else {}),
+                          "active_sobolev": "values + derivatives; poses as active"},
            "poses_to_target": reach, "cpu_s_to_target": spent,
            "solve_s_median": float(np.median(solve_s)), "sensitivity_s_median": float(np.nanmedian(sens_s)),
            "poses_to_target_random": reach["random"], "poses_to_target_best": reach[best], "best": best,
            "cpu_s_to_target_random": spent["random"], "cpu_s_to_target_best": spent[best], "rows": rows}
-    res["strategies"] = {k: v for k, v in res["strategies"].items() if k in strategies}
     res["cost_ratio"] = res["cpu_s_to_target_best"] / res["cpu_s_to_target_random"]
     png = chart(rows, target, d / "qnn_data_efficiency.png", a.scene)
     res["chart"] = str(png)
@@ -247,11 +187,8 @@ def chart(rows, target, path: Path, scene: str) -> Path:
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     for name, label in (("random", "random poses"), ("random_sobolev", "random + Sobolev"),
-                        ("active", "active (offline)"), ("active_sobolev", "active + Sobolev (offline)"),
-                        ("stage_active", "the stage's active run + Sobolev")):
+                        ("active", "active"), ("active_sobolev", "active + Sobolev")):
         r = [x for x in rows if x["strategy"] == name]
-        if not r:
-            continue
         ax.plot([x["cpu_s"] for x in r], [x["test_mm"] for x in r], "o-", label=label)
         for x in r:
             ax.annotate(str(x["poses"]), (x["cpu_s"], x["test_mm"]), textcoords="offset points", xytext=(4, 4),

@@ -36,22 +36,19 @@ def random_poses(skel, n: int, joints=(), amplitude: float = 1.0, seed: int = 0)
     return rp(skel, n, joints=joints, amplitude=amplitude, seed=seed)
 
 
-def training_poses(scene, skel, accept=None, random: int | None = None) -> np.ndarray:
+def training_poses(scene, skel, accept=None) -> np.ndarray:
     """(P, b, 3) quasistatic training poses: ``random`` seeded poses, then every frame of
     the scene's ``poses.motions`` (clamped into the limits, root translation dropped).
 
-    random : draws instead of ``[poses] random`` (the active selection's candidate pool; the
-        draws are prefix-stable, so the first ``[poses] random`` are the same poses).
     accept : optional ``(m, b, 3) -> (m,) bool``; random draws it rejects are replaced by
         the next draws of the same seed (the draw sequence is prefix-stable, so the kept
         poses do not depend on how many were drawn). Raises ValueError when fewer than
         one draw in 50 is accepted.
     """
     p = scene.poses
-    n = p.random if random is None else int(random)
-    parts = [random_poses(skel, n, p.joints, p.amplitude, p.seed)]
-    if accept is not None and n:
-        parts[0] = _accepted(lambda m: random_poses(skel, m, p.joints, p.amplitude, p.seed), n, accept)
+    parts = [random_poses(skel, p.random, p.joints, p.amplitude, p.seed)]
+    if accept is not None and p.random:
+        parts[0] = _accepted(lambda m: random_poses(skel, m, p.joints, p.amplitude, p.seed), p.random, accept)
     for name in p.motions:
         parts.append(motion(name, skel, fps=scene.dynamics.fps, seconds=None, joints=p.joints).theta)
     return np.concatenate(parts, axis=0) if parts else np.zeros((0, skel.n_bones, 3))

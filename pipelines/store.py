@@ -34,7 +34,7 @@ HDF5 schema
     A_rot       (P, n, 3, 3) float32  that R (d_world = A_rot @ d_local)
     x_qs_volume (P, N, 3) float32   equilibrium of all N mesh nodes
     converged   (P,) bool           all True (failed solves are in /failed)
-    sample_id   (P,) int64          index of the pose in the stage's pose list (active: its candidate pool)
+    sample_id   (P,) int64          index of the pose in the stage's pose list
     optional, where the physics has a sensitivity (``pipelines.samples``):
     dd_local    (P, k, n, 3) float32  d d_local / d theta.ravel()[sens_columns] (zeros
                                     where has_sens is False)

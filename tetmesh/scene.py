@@ -165,12 +165,7 @@ class PoseSpec:
 
     ``compare_every`` (0 = never): about one pose in this many (chosen by its content key) is
     also solved from the skin, and ``stats/multi_equilibrium`` says whether that reached a
-    different equilibrium than the kept one (the cost: one cold solve per compared pose).
-
-    ``select``: "order" solves the ``random`` poses and motion frames inside out
-    (``pipelines.warmstart.plan``); "active" solves as many, chosen from ``candidates`` times
-    ``random`` draws plus the motion frames: inside out until an ensemble can be trained, then
-    each wave the candidates an ensemble of QNNs disputes most (``pipelines.active``)."""
+    different equilibrium than the kept one (the cost: one cold solve per compared pose)."""
     random: int = 64
     seed: int = 0
     joints: tuple[str, ...] = ()
@@ -178,13 +173,9 @@ class PoseSpec:
     motions: tuple[str, ...] = ()
     max_skin_penetration: float = 0.0
     compare_every: int = 0
-    select: str = "order"
-    candidates: int = 4
 
     def _validate(self):
         yield self.random >= 0, "random must be >= 0"
-        yield self.select in ("order", "active"), "select must be 'order' or 'active'"
-        yield self.candidates >= 1, "candidates must be >= 1 (draws per solved random pose)"
         yield self.compare_every >= 0, "compare_every must be >= 0 (0 = never)"
         yield 0.0 < self.amplitude <= 1.0, "amplitude must be in (0, 1] (fraction of the joint range)"
         yield (math.isfinite(self.max_skin_penetration) and self.max_skin_penetration >= 0,

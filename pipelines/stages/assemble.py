@@ -37,18 +37,10 @@ def sensitivity_arrays(good, n: int) -> dict:
     return {"dd_local": (dd, np.float32), "sens_columns": (cols, np.int64), "has_sens": (has, bool)}
 
 
-def quasistatic(scene, model, store: SampleStore, keys, thetas, content, code, path, *, unchosen: int = 0,
-                pool_index=None, wave=None, disagreement=None, selection: dict | None = None) -> dict:
+def quasistatic(scene, model, store: SampleStore, keys, thetas, content, code, path) -> dict:
     """Gather the per-sample files into ``quasistatic.h5`` (atomically); returns the counts of
-    failed, missing and multi-equilibrium samples.
-
-    unchosen : poses of the budget not chosen yet (active waves that could not run: missing);
-    pool_index : (len(keys),) each key's ``sample_id`` (its index in the stage's pose pool, as
-    the per-sample store records it; default 0..len(keys)-1); wave, disagreement : (len(keys),)
-    how each was chosen (``pipelines.stages.quasistatic.Schedule``), as ``stats/``;
-    selection : extra attributes (what chose the poses)."""
-    good, bad, missing = [], [], int(unchosen)
-    ids = np.arange(len(keys)) if pool_index is None else np.asarray(pool_index, np.int64)
+    failed, missing and multi-equilibrium samples."""
+    good, bad, missing = [], [], 0
     for i, k in enumerate(keys):
         s = store.load(k)
         if s is not None:
@@ -74,7 +66,7 @@ def quasistatic(scene, model, store: SampleStore, keys, thetas, content, code, p
                          content if not missing else "incomplete:" + content)
     attrs.update(d_local_frame="R^T (x_qs - x_skin), R = polar rotation of the blended LBS 3x3",
                  qs_solve_s=float(np.median(secs)) if len(secs) else 0.0,
-                 poses_total=len(keys) + int(unchosen), poses_missing=missing, **(selection or {}))
+                 poses_total=len(keys), poses_missing=missing)
     root = {"theta": (stack(good, "theta", (b, 3), np.float64), np.float64),
             "x_skin": (stack(good, "x_skin", (n, 3), np.float32), np.float32),
             "x_qs": (np.stack([s["x"][:n] for _, s in good]) if good else np.zeros((0, n, 3)), np.float32),
@@ -82,7 +74,7 @@ def quasistatic(scene, model, store: SampleStore, keys, thetas, content, code, p
             "A_rot": (stack(good, "A_rot", (n, 3, 3), np.float32), np.float32),
             "x_qs_volume": (stack(good, "x", (N, 3), np.float32), np.float32),
             "converged": (np.ones(len(good), bool), bool),
-            "sample_id": (ids[[i for i, _ in good]], np.int64)}
+            "sample_id": (np.array([i for i, _ in good], np.int64), np.int64)}
     root.update(sensitivity_arrays(good, n))
     stats = {"iterations": (stat(good, "iterations", np.int64), np.int64),
              "residual": (stat(good, "residual", np.float64, np.nan), np.float64),
@@ -93,12 +85,8 @@ def quasistatic(scene, model, store: SampleStore, keys, thetas, content, code, p
              "compared": (np.array(["other_converged" in s["stats"] for _, s in good], bool), bool),
              "other_energy": (stat(good, "other_energy", np.float64, np.nan), np.float64),
              "multi_equilibrium": (multi, bool)}
-    gi = np.array([i for i, _ in good], np.int64)
-    per_key = {"wave": (np.full(len(keys), -1) if wave is None else wave, np.int64),
-               "disagreement": (np.full(len(keys), np.nan) if disagreement is None else disagreement, np.float64)}
-    stats.update({k: (np.asarray(v, t)[gi], t) for k, (v, t) in per_key.items()})
     failed = {"theta": (np.stack([thetas[i] for i, _ in bad]) if bad else np.zeros((0, b, 3)), np.float64),
-              "sample_id": (ids[[i for i, _ in bad]], np.int64)}
+              "sample_id": (np.array([i for i, _ in bad], np.int64), np.int64)}
     failed_stats = {"iterations": (stat(bad, "iterations", np.int64), np.int64),
                     "residual": (stat(bad, "residual", np.float64, np.nan), np.float64),
                     "seconds": (stat(bad, "seconds", np.float64), np.float64),

@@ -19,21 +19,19 @@ def pose_filter(scene, model):
     return lambda th: skin_penetration(model, th) <= limit
 
 
-def training_thetas(scene, model, d: Path, random: int | None = None) -> np.ndarray:
-    """(P, b, 3) the scene's training poses (``poses.training_poses`` with ``pose_filter``;
-    ``random`` draws instead of ``[poses] random``, the active selection's candidate pool).
+def training_thetas(scene, model, d: Path) -> np.ndarray:
+    """(P, b, 3) the scene's training poses (``poses.training_poses`` with ``pose_filter``).
 
     With a pose filter the accepted draws are kept in ``d/poses.npz`` under a key of what
     decides them (the poses and contact tables, the mesh, the filter's and the pose sources' code), so a re-run
     does not skin and test the draws again."""
     accept = pose_filter(scene, model)
     if accept is None:
-        return poses.training_poses(scene, model.skeleton, random=random)
-    count = "" if random is None else f"random={random}|"          # the active pool: more draws
+        return poses.training_poses(scene, model.skeleton)
     key = manifest.sample_key(manifest.inputs_digest({"poses": scene.digest("poses", "contact")}), model.key,
                               np.zeros(0), manifest.code_version("quasistatic"),
-                              "training_thetas|" + count + "|".join(manifest.source_digest(Path(m.__file__))
-                                                                    for m in (poses, keyframes, walkcycle, motion)))
+                              "training_thetas|" + "|".join(manifest.source_digest(Path(m.__file__))
+                                                       for m in (poses, keyframes, walkcycle, motion)))
     path = Path(d) / "poses.npz"
     if path.exists():
         try:
@@ -42,7 +40,7 @@ def training_thetas(scene, model, d: Path, random: int | None = None) -> np.ndar
                     return z["theta"]
         except (OSError, ValueError, KeyError, EOFError):
             pass                                  # unreadable: recompute and overwrite
-    thetas = poses.training_poses(scene, model.skeleton, accept=accept, random=random)
+    thetas = poses.training_poses(scene, model.skeleton, accept=accept)
     Path(d).mkdir(parents=True, exist_ok=True)
     atomic_savez(path, theta=thetas, key=np.array(key))
     return thetas

@@ -28,17 +28,3 @@ def test_most_disputed_takes_the_candidates_the_ensemble_disagrees_on():
     assert list(qd.most_disputed(preds, 3)) == [1, 3, 5]
     same = np.ones((3, 6, 5, 3))                           # no disagreement anywhere: lowest indices
     assert list(qd.most_disputed(same, 2)) == [0, 1]
-
-
-def test_stage_selection_orders_by_wave_then_dispute_and_charges_each_ensemble_once(tmp_path):
-    import json
-
-    import h5py
-    with h5py.File(tmp_path / "q.h5", "w") as f:
-        f["stats/wave"] = np.array([1, 0, 2, 2, 1, 2])
-        f["stats/disagreement"] = np.array([np.nan, np.nan, 0.1, 0.3, np.nan, 0.2])
-        f["sample_id"] = np.array([5, 9, 7, 3, 2, 8])
-        f.attrs["selection_s"] = json.dumps([4.0])                    # one active wave: 2
-    order, cost = qd.stage_selection(tmp_path / "q.h5")
-    assert order.tolist() == [1, 4, 0, 3, 5, 2]                       # wave 0; wave 1 by pool index; wave 2 by dispute
-    assert cost.tolist() == [0, 0, 0, 4.0, 0, 0]

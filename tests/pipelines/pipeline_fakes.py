@@ -11,9 +11,7 @@ Behaviour switches live in ``OUT/fake.json`` (read by every worker):
 converge), ``crash_dir`` (kill the worker process the first time each sample is
 solved), ``raise_dir`` (raise the first time), ``dyn_fail_above`` (dynamics frames with
 θ[1, 2] above it do not converge), ``bistable`` (a solve from the skin lands in a second
-equilibrium, this far below the first, on poses with θ[1, 2] > 0), ``rough`` ([from, amplitude,
-frequency]: where θ[1, 0] > from the sag gains amplitude · sin(frequency · θ[1, 0]), a pose range
-with a sharp feature that few samples cannot pin down).
+equilibrium, this far below the first, on poses with θ[1, 2] > 0).
 """
 from __future__ import annotations
 
@@ -115,11 +113,7 @@ ALPHA = 1e9       # cubic stiffness: far from the root Newton crawls, near it it
 def _target(m: FakeModel, theta) -> np.ndarray:
     T = m.skin_transforms(np.asarray(theta)[None])[0]
     xs = np.einsum("nij,nj->ni", T[:, :, :3], m.mesh.X) + T[:, :, 3]
-    shape = 1.5 + np.sin(3 * theta[1, 2])
-    if m.config.get("rough"):
-        lo, amp, freq = m.config["rough"]
-        shape = shape + (theta[1, 0] > lo) * amp * np.sin(freq * theta[1, 0])
-    sag = (3e2 / m.scene.material.youngs) * m.mesh.X[:, 0] ** 2 * shape
+    sag = (3e2 / m.scene.material.youngs) * m.mesh.X[:, 0] ** 2 * (1.5 + np.sin(3 * theta[1, 2]))
     return xs, xs + np.c_[0 * sag, 0 * sag, -sag]
 
 

@@ -47,7 +47,7 @@ def _arrays(path: Path) -> dict:
     out = {}
     with h5py.File(path, "r") as f:
         f.visititems(lambda n, o: out.__setitem__(n, o[()]) if isinstance(o, h5py.Dataset) else None)
-        out["attrs"] = {k: str(v) for k, v in f.attrs.items() if k not in ("digest", "qs_solve_s", "selection_s")}
+        out["attrs"] = {k: str(v) for k, v in f.attrs.items() if k not in ("digest", "qs_solve_s")}
     return {k: v for k, v in out.items() if k not in TIMING}
 
 
