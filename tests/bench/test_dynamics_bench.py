@@ -1,19 +1,20 @@
 """bench/dynamics.py on the procedural bar (--quick): the JSON's keys and what they mean."""
 import json
+import subprocess
+import sys
+from pathlib import Path
 
-from test_stability import _load_bench
-
-dyn = _load_bench("dynamics")
+ROOT = Path(__file__).resolve().parents[2]
 
 KEYS = ("frame_s", "frame_s_before", "speedup", "max_penetration", "ref_err_mm", "newton_iters_median")
 
 
-def test_quick_bar_run_prints_one_json_object_last_with_the_keys(tmp_path, capsys, monkeypatch):
-    from pipelines.cluster import THREAD_ENV
-    for k, v in THREAD_ENV.items():          # the bench pins them: restored after the test
-        monkeypatch.setenv(k, v)
-    res = dyn.main(["--quick", "--json", "--settings", "--out", str(tmp_path)])
-    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+def test_quick_bar_run_prints_one_json_object_last_with_the_keys(tmp_path):
+    # in its own process: the bench pins numba's and BLAS's threads, which a process sets once
+    run = subprocess.run([sys.executable, str(ROOT / "bench" / "dynamics.py"), "--quick", "--json", "--settings",
+                          "--out", str(tmp_path)], capture_output=True, text=True, cwd=ROOT, timeout=900)
+    assert run.returncode == 0, run.stderr[-2000:]
+    out = json.loads(run.stdout.strip().splitlines()[-1])
     assert all(k in out for k in KEYS) and out["fallback"] == "procedural bar"
     assert out["speedup"] == out["frame_s_before"] / out["frame_s"]
     assert out["window"] == {"start": 3, "frames": 3} and len(out["per_frame"]["fast"]["seconds"]) == 3
@@ -22,4 +23,3 @@ def test_quick_bar_run_prints_one_json_object_last_with_the_keys(tmp_path, capsy
     errs = {r["setting"]: r["ref_err_mm"] for r in out["settings"]}
     assert errs["4 steps, tol 1e-5"] < errs["2 steps"] < errs["tol 1e-05"] and out["ref_err_mm"] > 0
     assert (tmp_path / "fem" / "dynamics_settings.png").stat().st_size > 0
-    assert res["frame_s"] == out["frame_s"]
