@@ -364,11 +364,14 @@ def _html(r: dict) -> str:
     def cell(v):
         return "—" if v is None else f"{v:.3g}" if isinstance(v, float) else h.escape(str(v))
     rows = "".join("<tr>" + "".join(f"<td>{cell(x[c])}</td>" for c in cols) + "</tr>" for x in r["regions"])
-    pics = "".join(f'<figure><img src="report/{f}" width="720"><figcaption>{h.escape(k)}</figcaption></figure>'
-                   for k, f in r["files"].items())
+    captions = {"error_qnn": "skinning + QNN: error on the test motion", "heat_kd": "spring damping kd",
+                "error_springs": "skinning + QNN + springs: error on the test motion", "heat_ks": "spring stiffness ks"}
+    pics = "".join(f'<figure><img src="report/{f}" width="720"><figcaption>{h.escape(captions.get(k, k))}'
+                   '</figcaption></figure>' for k, f in r["files"].items())
     return f"""<!doctype html><html><head><meta charset="utf-8"><title>{h.escape(r['scene'])}</title>
 <style>body{{font-family:sans-serif;max-width:1100px;margin:2em auto}}td,th{{padding:3px 10px;text-align:right}}
-table{{border-collapse:collapse}}tr:nth-child(even){{background:#f3f3f3}}</style></head><body>
+table{{border-collapse:collapse;font-size:13px}}th{{max-width:7em;white-space:normal}}
+tr:nth-child(even){{background:#f3f3f3}}</style></head><body>
 <h1>{h.escape(r['scene'])}: the whole character</h1>
 <p>{r['simulated_vertices']} of {r['surface_vertices']} surface vertices are simulated; the rest follow skinning.
 Test motion <b>{h.escape(r['test_motion'])}</b> ({r['test_frames']} frames, never used in fitting), errors against
