@@ -38,7 +38,13 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-import numpy as np
+from pipelines.cluster import pin_threads  # noqa: E402
+
+# one thread for BLAS, MKL and numba as on a Dask worker, set before numba is first imported:
+# numba reads NUMBA_NUM_THREADS again at each compile and refuses a change once its pool runs
+pin_threads()
+
+import numpy as np  # noqa: E402
 
 from fem.contact import ContactSettings, ContactSurface, SelfContact, barrier_stiffness
 from fem.dynamics import DynamicsSettings, backward_euler, highest_frequency, lumped_mass, simulate, symplectic_euler
@@ -333,8 +339,7 @@ def load_case(a):
 
 
 def main(argv=None):
-    from pipelines.cluster import one_thread, pin_threads
-    pin_threads()               # MKL picks its sequential layer at its first solve (fem.linear.mkl)
+    from pipelines.cluster import one_thread
     with one_thread():          # as a Dask worker runs a segment: one thread for BLAS, MKL, numba
         return _main(argv)
 
