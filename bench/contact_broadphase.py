@@ -40,16 +40,9 @@ from fem.contact import ContactSurface
 from fem.distance import point_triangle_distance
 from fem.edge_distance import edge_edge_distance
 
+from contact_compare import median_time  # noqa: E402 - bench/ is this script's sys.path[0]
+
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def median_time(f, runs):
-    ts, out = [], None
-    for _ in range(runs):
-        t = time.perf_counter()
-        out = f()
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts)), out
 
 
 def exact(S, x, vf, ee, r):

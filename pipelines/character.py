@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 import tetmesh.compose
-from tetmesh.scene import Scene, SceneError, load
+from tetmesh.scene import Scene, SceneError
 
 
 def region_models(scene: Scene, out: Path, physics=None) -> dict:
@@ -57,14 +57,13 @@ def region_models(scene: Scene, out: Path, physics=None) -> dict:
 
 def composition(scene: Scene, models: dict):
     """``tetmesh.compose.Composition`` of the regions' surfaces onto the character's vertices."""
-    from tetmesh.compose import Composition
     parts = []
     for r in scene.regions:
         m = models[r.name]
         n = m.mesh.n_surface
         parts.append((r.region_name, m.mesh.X[:n], m.mesh.F, m.surface_source, m.cap[:n]))
     n_char = len(next(iter(models.values())).character.V)
-    return Composition.of(n_char, parts, scene.compose.width)
+    return tetmesh.compose.Composition.of(n_char, parts, scene.compose.width)
 
 
 def character_report(scene: Scene, out: Path, models: dict) -> tuple[Path, bool]:
@@ -121,7 +120,7 @@ def character_report(scene: Scene, out: Path, models: dict) -> tuple[Path, bool]
     err = {k: 1000.0 * np.linalg.norm(comp.compose(zero, disp[k]) - truth, axis=-1) for k in ("skinning", "qnn", "springs")}
     mean = {k: float(v[:, sim].mean()) for k, v in err.items()}
     overlap, pair = comp.overlap(disp["truth"])
-    runtime = whole_body_cost(scene, models, comp, per_region)
+    runtime = whole_body_cost(models, comp, per_region)
     result = {
         "key": key, "scene": scene.name, "surface_vertices": int(comp.n), "simulated_vertices": int(sim.sum()),
         "test_motion": test[0], "test_frames": test[2], "regions": rows,
@@ -276,23 +275,17 @@ def qs_motion_error(region: Scene, out: Path, model, frames: int = 10, physics=N
     return res
 
 
-def whole_body_cost(scene: Scene, models: dict, comp, per_region: dict, repeats: int = 7) -> dict:
+def whole_body_cost(models: dict, comp, per_region: dict, repeats: int = 7) -> dict:
     """Measured ms per frame, one core, of the whole character: skinning of every vertex, each
     region's QNN and springs update on its rows, and the composition."""
     import scipy.sparse as sp
-    import torch
-    from pipelines.report.costs import median_ms
-    from springs.runtime import FrameStepper
+    from pipelines.report.costs import median_ms, one_torch_thread, spring_step
     from tetmesh.rig import forward_kinematics
     from tetmesh.skinning import lbs_transforms, polar_rotations
     ch = next(iter(models.values())).character
     W, V = sp.csr_matrix(np.asarray(ch.W)), np.asarray(ch.V, np.float64)
     th = np.zeros((1, ch.skeleton.n_bones, 3))
-    steppers = {}
-    for name, (m, qnn, params) in per_region.items():
-        n = len(params.ks)
-        w = [np.ascontiguousarray(np.random.default_rng(i).normal(size=(n, 3)) * 1e-3) for i in range(4)]
-        steppers[name] = (FrameStepper(params.ks, params.kd, 1.0 / 30.0), np.zeros((n, 3)), np.zeros((n, 3)), w)
+    steps = [spring_step(params) for _, _, params in per_region.values()]
 
     def skin():
         A = lbs_transforms(W, forward_kinematics(ch.skeleton, th))[0]
@@ -301,22 +294,17 @@ def whole_body_cost(scene: Scene, models: dict, comp, per_region: dict, repeats:
     def frame():
         A, x = skin()
         u = []
-        for name, (m, qnn, params), rows, target in zip(per_region, per_region.values(), comp.rows, comp.target):
-            R = polar_rotations(A[target, :, :3], method="newton")
+        for (m, qnn, _), rows, target, step in zip(per_region.values(), comp.rows, comp.target, steps):
             d = np.zeros((m.mesh.n_surface, 3))
-            d[rows] = np.einsum("nij,nj->ni", R, qnn.d_local(th)[0][rows])
-            st, xs, vs, w = steppers[name]
-            st.advance(xs, vs, *w)
+            d[rows] = np.einsum("nij,nj->ni", polar_rotations(A[target, :, :3], method="newton"),
+                                qnn.d_local(th)[0][rows])
+            step()
             u.append(d)
         return comp.compose(x, u)
 
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with one_torch_thread():
         t_skin = median_ms(skin, repeats=repeats)
         t_all = median_ms(frame, repeats=repeats)
-    finally:
-        torch.set_num_threads(threads)
     return {"skinning_ms": t_skin, "total_ms": t_all, "vertices": int(comp.n)}
 
 

@@ -88,7 +88,6 @@ def _cmd_demo(a):
 def _per_region(fn):
     """A stage on a multi-region scene runs on each of its regions in turn (worst exit code)."""
     def run(a):
-        import argparse as ap
         from tetmesh.scene import load
         sc = load(a.scene)
         if not sc.regions:
@@ -96,7 +95,7 @@ def _per_region(fn):
         codes = []
         for r in sc.regions:
             print(f"[{a.command}] region '{r.region_name}' -> {Path(a.out) / r.name}")
-            codes.append(fn(ap.Namespace(**(vars(a) | {"scene": r}))) or 0)
+            codes.append(fn(argparse.Namespace(**(vars(a) | {"scene": r}))) or 0)
         return max(codes)
     return run
 

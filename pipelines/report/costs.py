@@ -1,6 +1,7 @@
 """Measured cost per frame of the runtime paths (skinning, + QNN, + springs)."""
 from __future__ import annotations
 
+import contextlib
 import time
 
 import numpy as np
@@ -18,10 +19,32 @@ def median_ms(fn, repeats: int = 7, inner: int = 10) -> float:
     return 1000.0 * float(np.median(ts))
 
 
+@contextlib.contextmanager
+def one_torch_thread():
+    """Torch on one thread inside (one core per character at runtime), the caller's count after."""
+    import torch
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+def spring_step(params, fps: float = 30.0):
+    """A timed springs update: () -> advances a ``FrameStepper`` of ``params`` one frame from fixed
+    random targets (the cost does not depend on their values)."""
+    from springs.runtime import FrameStepper
+    n = len(params.ks)
+    st = FrameStepper(params.ks, params.kd, 1.0 / fps)
+    x, v = np.zeros((n, 3)), np.zeros((n, 3))
+    w = [np.ascontiguousarray(np.random.default_rng(i).normal(size=(n, 3)) * 1e-3) for i in range(4)]
+    return lambda: st.advance(x, v, *w)
+
+
 def frame_costs(model, qnn, params, theta: np.ndarray) -> dict:
     """Measured ms per frame: skinning, skinning + QNN, + springs update, on one pose."""
     from qnn.skin import local_frames, world_displacements
-    from springs.runtime import FrameStepper
     from tetmesh.rig import forward_kinematics
     from tetmesh.skinning import lbs, lbs_transforms, polar_rotations
     n = model.mesh.n_surface
@@ -43,19 +66,8 @@ def frame_costs(model, qnn, params, theta: np.ndarray) -> dict:
     if dev > 1e-9:
         raise RuntimeError(f"runtime QNN path deviates {dev:.3g} m from the evaluated one")
 
-    st = FrameStepper(params.ks, params.kd, 1.0 / 30.0)
-    x, v = np.zeros((n, 3)), np.zeros((n, 3))
-    w = [np.ascontiguousarray(np.random.default_rng(i).normal(size=(n, 3)) * 1e-3) for i in range(4)]
-    def step():
-        st.advance(x, v, *w)
-
-    import torch
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)          # one core per character at runtime
-    try:
+    with one_torch_thread():
         t_skin = median_ms(skin)
         t_qnn = median_ms(with_qnn)
-        t_spr = median_ms(step, inner=200)
-    finally:
-        torch.set_num_threads(threads)
+        t_spr = median_ms(spring_step(params), inner=200)
     return {"skinning_ms": t_skin, "qnn_ms": t_qnn, "springs_step_ms": t_spr, "qnn_springs_ms": t_qnn + t_spr}

@@ -50,8 +50,12 @@ def test_barrier_derivatives_match_finite_differences(region, frac):
     g = B.gradient(x)
     H = B.hessian(x).toarray()
     assert B.stats(x).pairs >= 1
+    assert_fd_derivatives(B, x, g, H, 1e-5 * frac * DHAT)
+
+
+def assert_fd_derivatives(B, x, g, H, eps):
+    """A potential's gradient g and Hessian H at x match central differences of its energy and gradient."""
     assert np.linalg.norm(g) > 1e-8 and np.linalg.norm(H) > 1e-8
-    eps = 1e-5 * frac * DHAT
     fd_g = np.array([(B.energy(x + eps * e) - B.energy(x - eps * e)) / (2 * eps) for e in np.eye(len(x))])
     fd_H = np.array([(B.gradient(x + eps * e) - B.gradient(x - eps * e)) / (2 * eps) for e in np.eye(len(x))])
     np.testing.assert_allclose(g, fd_g, rtol=1e-5, atol=1e-6 * np.abs(g).max())

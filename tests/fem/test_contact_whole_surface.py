@@ -11,6 +11,7 @@ from fem.newton import NewtonSettings, newton
 from fem.potentials import Elastic, PinSprings, Sum
 from fem.problem import grid_tets
 from tetmesh.mesh import boundary_faces
+from test_contact import assert_fd_derivatives
 
 DHAT = 0.05
 
@@ -49,13 +50,7 @@ def test_edge_edge_barrier_derivatives_match_finite_differences(frac, angle, sli
         assert kind in e.kind                           # the region this case is for
     if angle > 0.3 and not slide[0]:
         assert st.ee_pairs == 1 and st.pairs == 1                      # the edge pair only
-    g, H = B.gradient(x), B.hessian(x).toarray()
-    assert np.linalg.norm(g) > 1e-8 and np.linalg.norm(H) > 1e-8
-    eps = 1e-5 * frac * DHAT
-    fd_g = np.array([(B.energy(x + eps * e) - B.energy(x - eps * e)) / (2 * eps) for e in np.eye(len(x))])
-    fd_H = np.array([(B.gradient(x + eps * e) - B.gradient(x - eps * e)) / (2 * eps) for e in np.eye(len(x))])
-    np.testing.assert_allclose(g, fd_g, rtol=1e-5, atol=1e-6 * np.abs(g).max())
-    np.testing.assert_allclose(H, fd_H, rtol=1e-4, atol=1e-5 * np.abs(H).max())
+    assert_fd_derivatives(B, x, B.gradient(x), B.hessian(x).toarray(), 1e-5 * frac * DHAT)
     Hp = BarrierContact(S, DHAT, 1e4).hessian(x).toarray()
     np.testing.assert_allclose(Hp, Hp.T, atol=1e-9 * np.abs(Hp).max())
     assert np.linalg.eigvalsh(Hp).min() > -1e-9 * np.abs(Hp).max()

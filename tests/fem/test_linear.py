@@ -161,7 +161,7 @@ def test_pardiso_superset_refactor_keeps_one_analysis_for_couplings_that_come_an
     it refactors numerically only, and every solve is the exact one of its own matrix."""
     from fem.linear import PardisoFactor
     if mkl_pardiso() is None:
-        pytest.skip("MKL PARDISO is not installed")
+        pytest.fail("MKL PARDISO cannot be loaded (the declared dependency mkl): run make install")
     p = twisted_bar((8, 3, 3), angle=0.8)
     free = ~p.fixed
     H = p.potential.hessian(p.x0)[free][:, free].tocsr()
@@ -190,7 +190,7 @@ def test_pardiso_superset_refactor_keeps_one_analysis_for_couplings_that_come_an
 def test_pardiso_superset_starts_over_when_the_union_grows_too_large():
     from fem.linear import PardisoFactor
     if mkl_pardiso() is None:
-        pytest.skip("MKL PARDISO is not installed")
+        pytest.fail("MKL PARDISO cannot be loaded (the declared dependency mkl): run make install")
     D = sp.identity(40, format="csr") * 4.0
     far = sp.csr_matrix(np.ones((40, 40))) + 40 * sp.identity(40)       # dense: far past GROWTH
     f = PardisoFactor(D, spd=True)
