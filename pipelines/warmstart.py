@@ -57,7 +57,8 @@ def history_digest(keys) -> str:
     return h.hexdigest()[:24]
 
 
-def wave_starts(thetas: np.ndarray, hist_thetas: np.ndarray, hist_D: np.ndarray, hist_gradients: list):
+def wave_starts(thetas: np.ndarray, hist_thetas: np.ndarray, hist_D: np.ndarray, hist_gradients: list,
+                columns: np.ndarray | None = None):
     """Starts of one wave's poses from the solved samples of the waves before it.
 
     Parameters
@@ -65,6 +66,9 @@ def wave_starts(thetas: np.ndarray, hist_thetas: np.ndarray, hist_D: np.ndarray,
     thetas : (q, b, 3) the wave's poses.
     hist_thetas : (h, b, 3), hist_D : (h, N, 3) local displacements, hist_gradients : h items
         (None or (J, columns)), of the history in the order of their keys.
+    columns : optional (k,) the angles (indices into θ.ravel()) a start depends on: the
+        prediction's inputs and the nearest-neighbour distance. Default the angles the history's
+        sensitivities cover (the sampled ones), or every angle when it has none.
 
     Returns
     -------
@@ -75,11 +79,15 @@ def wave_starts(thetas: np.ndarray, hist_thetas: np.ndarray, hist_D: np.ndarray,
     q, h = len(thetas), len(hist_thetas)
     if h == 0:
         return [None] * q, ["skin"] * q
-    pred = DisplacementPredictor(hist_thetas, hist_D, gradients=list(hist_gradients)).predict(thetas)
+    if columns is None and any(g is not None for g in hist_gradients):
+        columns = np.unique(np.concatenate([np.asarray(g[1], np.int64) for g in hist_gradients if g is not None]))
+    pred = DisplacementPredictor(hist_thetas, hist_D, gradients=list(hist_gradients), columns=columns).predict(thetas)
     if pred is not None:
         return [p.astype(np.float32) for p in pred], ["predicted"] * q
     a = np.asarray(thetas, np.float64).reshape(q, -1)
     b = np.asarray(hist_thetas, np.float64).reshape(h, -1)
+    if columns is not None:
+        a, b = a[:, columns], b[:, columns]
     near = np.argmin(np.linalg.norm(a[:, None] - b[None], axis=2), axis=1)   # ties: first in key order
     return [np.asarray(hist_D[j], np.float32) for j in near], ["neighbour"] * q
 
@@ -138,16 +146,22 @@ class DisplacementPredictor:
         the gradients while that is at most ``GRADIENT_BASIS`` vectors), with a linear tail:
         the gradients give early waves a prediction at all and later ones a closer start.
     step : pseudo-point offset (rad).
+    columns : optional (k,) indices into θ.ravel(): the angles the fit runs over (those that
+        vary in the history among them; default every angle that varies). The stage passes the
+        scene's sampled angles: frames of a motion also move joints the random poses hold
+        fixed, and a fit over angles only a few history poses vary extrapolates by metres.
     """
     GRADIENT_BASIS = 256
 
     def __init__(self, thetas: np.ndarray, D: np.ndarray, min_per_dim: int = 2, gradients=None,
-                 step: float = 0.15):
+                 step: float = 0.15, columns: np.ndarray | None = None):
         th = np.asarray(thetas, np.float64)
         self.n = len(th)
         flat = th.reshape(self.n, -1) if self.n else np.zeros((0, 0))
         # only the angles that vary: constant columns make the polynomial tail singular
         self.columns = np.flatnonzero(np.ptp(flat, axis=0) > 1e-9) if self.n else np.zeros(0, np.int64)
+        if columns is not None:
+            self.columns = np.intersect1d(self.columns, np.asarray(columns, np.int64))
         self.interp = None
         self._basis = None
         self.gradient_enhanced = bool(self.n and gradients is not None and len(gradients) == self.n

@@ -145,3 +145,29 @@ def test_wave_starts_skin_then_neighbour_then_prediction(fake):
     D = np.stack([local_displacement(fake, t, fakes.solve(fake, t)[0]) for t in hist])
     starts, src = wave_starts(wave, hist, D, [None] * 20)
     assert src == ["predicted"] * 3 and all(s.dtype == np.float32 and s.shape == (45, 3) for s in starts)
+
+
+def test_starts_use_the_sampled_angles_when_motion_frames_move_others():
+    # 40 random poses over the 4 sampled angles, then 6 frames of a motion that also moves 8
+    # angles the random poses hold at zero (and the field does not depend on): a fit over every
+    # varying angle has 6 poses to place 12 new directions and extrapolates far outside the data
+    rng = np.random.default_rng(7)
+    th = np.zeros((60, 4, 3))
+    th.reshape(60, -1)[:, :4] = rng.uniform(-1, 1, (60, 4))
+    clip = th[40:].reshape(20, -1)
+    clip[:, 4:12] = np.linspace(0, 1, 20)[:, None] * rng.uniform(-1, 1, 8)[None] + 0.05 * rng.standard_normal((20, 8))
+    D, J = _field(th)
+    cols = np.arange(4)
+    hist = np.r_[0:40, 40:60:3]
+    test = np.setdiff1d(np.arange(40, 60), hist)
+    grads = [(J[i], cols) for i in hist]
+    starts, src = wave_starts(th[test], th[hist], D[hist], grads)
+    err = np.abs(np.stack(starts) - D[test]).max(axis=(1, 2))
+    skin = np.abs(D[test]).max(axis=(1, 2))
+    assert src == ["predicted"] * len(test) and np.all(err < 0.3 * skin), (err, skin)
+    # over every varying angle (what the stage did before) the same history extrapolates badly
+    every = DisplacementPredictor(th[hist], D[hist], gradients=grads).predict(th[test])
+    assert np.abs(every - D[test]).max(axis=(1, 2)).max() > skin.max()        # worse than no start
+    # the explicit columns give the same fit
+    same = DisplacementPredictor(th[hist], D[hist], gradients=grads, columns=cols).predict(th[test])
+    assert np.allclose(same, np.stack(starts), atol=1e-6)
