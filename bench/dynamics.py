@@ -2,7 +2,8 @@
 solver's settings, plus the stability chart.
 
     python3 bench/dynamics.py [--scene arm] [--motion NAME] [--start K] [--frames N]
-                              [--model-out DIR] [--out DIR] [--settings] [--quick] [--json]
+                              [--model-out DIR] [--out DIR] [--settings] [--quick]
+                              [--whole-surface] [--json]
 
 Motion: the scene's dynamics motion (default its train motion: the CMU jumping jacks on
 ``arm``) as the dynamics stage builds it (``pipelines.poses.motion`` +
@@ -23,7 +24,8 @@ Everything runs on one thread, as a Dask worker runs a segment.
 JSON keys: frame_s (median s per frame, 'fast'), frame_s_before (the same for 'main', the
 solver before issue 17), speedup, max_penetration (deepest vertex inside the other part over
 the window / mean edge), ref_err_mm (mean surface-vertex distance to the reference over the
-window's frames), newton_iters_median, plus details (``_before`` twins, per-frame lists,
+window's frames), newton_iters_median, ee_pairs (most edge-edge pairs in contact at a frame),
+contact ("named pairs", or "whole surface" with ``--whole-surface``), plus details (``_before`` twins, per-frame lists,
 fast_vs_main_mm, the reference's cost, load averages).
 """
 from __future__ import annotations
@@ -61,7 +63,7 @@ REF_SUBSTEPS, REF_TOL = 4, 1e-8
 class ArmCase:
     """The scene model driven by its dynamics motion, one frame at a time by the stage's code."""
 
-    def __init__(self, scene: str, model_out: Path, motion: str | None):
+    def __init__(self, scene: str, model_out: Path, motion: str | None, whole_surface: bool = False):
         from pipelines import poses
         from pipelines.model_physics import model_physics
         from pipelines.motion_check import checked_motion
@@ -70,6 +72,10 @@ class ArmCase:
         from tetmesh.scene import load
         sc = load(scene)
         self.model = scene_model(sc, Path(model_out), verbose=False)
+        if whole_surface:       # the same mesh; its physics with every surface pair in contact
+            sc = replace(sc, contact=replace(sc.contact, whole_surface=True))
+            self.model = replace(self.model, scene=sc)
+        self.contact_mode = "whole surface" if whole_surface else "named pairs"
         dyn = sc.dynamics
         self.name = motion or dynamics_motions(sc)[0]
         m = poses.motion(self.name, self.model.skeleton, fps=dyn.fps, seconds=dyn.seconds, joints=sc.poses.joints)
@@ -101,14 +107,15 @@ class ArmCase:
         if not st["converged"][0]:
             raise RuntimeError(f"{preset} frame {f} did not converge: {st.get('message')}")
         return new, dict(seconds=st["seconds"][0], iterations=st["iterations"][0], substeps=st["substeps"][0],
-                         penetration=st["max_penetration"][0], x=X[0, :self.n_surface])
+                         penetration=st["max_penetration"][0], ee_pairs=st["contact_ee_pairs"][0],
+                         x=X[0, :self.n_surface])
 
 
 class BarCase:
     """Procedural fallback: a 0.4 m bar of 8 x 2 x 2 boxes, left end fixed, right end swung
     +-0.4 rad about y, its far half able to touch its near half."""
 
-    def __init__(self, frames: int = 13, fps: float = 30.0):
+    def __init__(self, frames: int = 13, fps: float = 30.0, whole_surface: bool = False):
         bar = box_mesh((8, 2, 2), (0.4, 0.05, 0.05), x_fastest=True)
         X, T, F = bar.X, bar.T, bar.F
         left, right = np.flatnonzero(X[:, 0] < 1e-9), np.flatnonzero(X[:, 0] > 0.4 - 1e-9)
@@ -126,7 +133,10 @@ class BarCase:
         self.mass = lumped_mass(X, T, 1000.0)
         cen = X[F].mean(1)[:, 0]
         dhat = 0.01 * self.mean_edge
-        self.contact = SelfContact(ContactSurface(F, ((np.flatnonzero(cen < 0.15), np.flatnonzero(cen > 0.25)),)),
+        surf = (ContactSurface(F, None, rest=X, rest_gap=5 * dhat) if whole_surface
+                else ContactSurface(F, ((np.flatnonzero(cen < 0.15), np.flatnonzero(cen > 0.25)),)))
+        self.contact_mode = "whole surface" if whole_surface else "named pairs"
+        self.contact = SelfContact(surf,
                                    ContactSettings(dhat, barrier_stiffness(E * self.mean_edge ** 2, dhat),
                                                    E * self.mean_edge, 3.0 * self.mean_edge))
         self.fps, self.substeps, self.frames = fps, 1, frames
@@ -154,7 +164,8 @@ class BarCase:
         st = tr.stats[1:]
         return ({"x": tr.positions[-1], "v": tr.velocities[-1]},
                 dict(seconds=time.perf_counter() - t0, iterations=sum(s.newton_iterations for s in st),
-                     substeps=sum(s.substeps for s in st), penetration=st[-1].max_penetration, x=tr.positions[-1]))
+                     substeps=sum(s.substeps for s in st), penetration=st[-1].max_penetration,
+                     ee_pairs=st[-1].contact_ee_pairs, x=tr.positions[-1]))
 
 
 def run_window(case, state0: dict, frames, runs: dict, strict: bool = True) -> dict:
@@ -164,8 +175,8 @@ def run_window(case, state0: dict, frames, runs: dict, strict: bool = True) -> d
     "failed" (the message of the frame that did not converge, which ends that run; raised
     when ``strict``)."""
     states = {k: state0 for k in runs}
-    out = {k: {"seconds": [], "iterations": [], "substeps": [], "penetration": [], "x": [], "failed": ""}
-           for k in runs}
+    out = {k: {"seconds": [], "iterations": [], "substeps": [], "penetration": [], "ee_pairs": [], "x": [],
+               "failed": ""} for k in runs}
     names = list(runs)
     for i, f in enumerate(frames):
         for k in (names if i % 2 == 0 else names[::-1]):
@@ -207,6 +218,8 @@ def summary(case, res: dict, ref: dict, ref_seconds: float, start: int, frames: 
     a, b = stats(fast), stats(main)
     return dict(frame_s=a["frame_s"], frame_s_before=b["frame_s"], speedup=b["frame_s"] / a["frame_s"],
                 max_penetration=a["max_penetration"], ref_err_mm=a["ref_err_mm"],
+                ee_pairs=int(max(fast["ee_pairs"], default=0)), ee_pairs_before=int(max(main["ee_pairs"], default=0)),
+                contact=case.contact_mode,
                 newton_iters_median=a["newton_iters_median"],
                 newton_iters_median_before=b["newton_iters_median"], max_penetration_before=b["max_penetration"],
                 ref_err_mm_before=b["ref_err_mm"], fast_vs_main_mm=mean_error_mm(fast, main),
@@ -330,12 +343,12 @@ def stability_chart(path: Path) -> dict:
 
 def load_case(a):
     if a.quick:
-        return BarCase()
+        return BarCase(whole_surface=a.whole_surface)
     try:
-        return ArmCase(a.scene, Path(a.model_out), a.motion)
+        return ArmCase(a.scene, Path(a.model_out), a.motion, a.whole_surface)
     except (ImportError, FileNotFoundError) as e:
         print(f"scene model unavailable ({e}); falling back to the procedural bar", file=sys.stderr)
-        return BarCase()
+        return BarCase(whole_surface=a.whole_surface)
 
 
 def main(argv=None):
@@ -355,6 +368,9 @@ def _main(argv=None):
     ap.add_argument("--settings", action="store_true", help="also sweep the settings and draw the chart")
     ap.add_argument("--stability", action="store_true", help="also draw the explicit/implicit stability chart")
     ap.add_argument("--quick", action="store_true", help="the procedural bar, a few frames (tests)")
+    ap.add_argument("--whole-surface", action="store_true",
+                    help="self-contact of the whole region surface (every vertex-triangle and edge-edge "
+                         "pair) instead of the scene's named pairs, on the same mesh")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     case = load_case(a)
@@ -379,12 +395,13 @@ def _main(argv=None):
     out["loadavg_1min"] = [load0, os.getloadavg()[0]]
     rows = [("scene / motion", case.motion if not case.fallback else case.fallback),
             ("window", f"frames {start}-{start + n - 1} ({n}), lead-in {lead_s:.1f} s"),
-            ("tets", case.tets),
+            ("tets / contact", f"{case.tets} / {case.contact_mode}"),
             ("frame_s (fast, median)", f"{out['frame_s']:.3f}"),
             ("frame_s_before (main, median)", f"{out['frame_s_before']:.3f}"),
             ("speedup", f"{out['speedup']:.2f}  (goal >= 4)"),
             ("newton iters median fast / main", f"{out['newton_iters_median']:.1f} / {out['newton_iters_median_before']:.1f}"),
             ("max_penetration / edge fast / main", f"{out['max_penetration']:.4f} / {out['max_penetration_before']:.4f}"),
+            ("edge-edge pairs (most at a frame) fast / main", f"{out['ee_pairs']} / {out['ee_pairs_before']}"),
             ("ref_err_mm fast / main", f"{out['ref_err_mm']:.3f} / {out['ref_err_mm_before']:.3f}"),
             ("fast vs main (mm)", f"{out['fast_vs_main_mm']:.4f}"),
             ("reference s/frame", f"{out['reference']['frame_s']:.2f}"),

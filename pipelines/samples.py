@@ -227,7 +227,7 @@ def simulate_segment(model, thetas: np.ndarray, fps: float, state: dict | None =
     -------
     X : (F, N, 3) float64 positions (NaN after a frame that failed).
     stats : dict of (F,) lists: iterations, residual, seconds, converged, substeps,
-        contact_pairs, max_penetration.
+        contact_pairs, max_penetration, contact_ee_pairs (the edge-edge pairs among them).
     state : {"x", "v"} after the last frame.
     """
     from fem.dynamics import DynamicsSettings, MotionError, simulate
@@ -249,10 +249,10 @@ def simulate_segment(model, thetas: np.ndarray, fps: float, state: dict | None =
                                                                     **overrides})
     X = np.full((F, N, 3), np.nan)
     st = {k: [] for k in ("iterations", "residual", "seconds", "converged", "substeps", "contact_pairs",
-                          "max_penetration")}
+                          "max_penetration", "contact_ee_pairs")}
 
-    def record(it, secs, ok, subs=0, pairs=0, pen=0.0):
-        for k, v in zip(st, (it, float("nan"), secs, ok, subs, pairs, pen)):
+    def record(it, secs, ok, subs=0, pairs=0, pen=0.0, ee=0):
+        for k, v in zip(st, (it, float("nan"), secs, ok, subs, pairs, pen, ee)):
             st[k].append(v)
 
     start = 0
@@ -289,12 +289,13 @@ def simulate_segment(model, thetas: np.ndarray, fps: float, state: dict | None =
         X[f] = x
         fs = traj.stats[1:]
         record(int(sum(s.newton_iterations for s in fs)), time.perf_counter() - t0, True,
-               int(sum(s.substeps for s in fs)), int(fs[-1].contact_pairs), float(fs[-1].max_penetration))
+               int(sum(s.substeps for s in fs)), int(fs[-1].contact_pairs), float(fs[-1].max_penetration),
+               int(fs[-1].contact_ee_pairs))
     return X, _pad(st, F), {"x": x, "v": v}
 
 
 def _pad(st: dict, F: int) -> dict:
     """Stats lists padded to F frames (frames never reached: not converged)."""
     fill = {"iterations": 0, "residual": float("nan"), "seconds": 0.0, "converged": False, "substeps": 0,
-            "contact_pairs": 0, "max_penetration": float("nan")}
+            "contact_pairs": 0, "max_penetration": float("nan"), "contact_ee_pairs": 0}
     return {k: (v + [fill[k]] * (F - len(v)) if k in fill else v) for k, v in st.items()}

@@ -23,3 +23,13 @@ def test_quick_bar_run_prints_one_json_object_last_with_the_keys(tmp_path):
     errs = {r["setting"]: r["ref_err_mm"] for r in out["settings"]}
     assert errs["4 steps, tol 1e-5"] < errs["2 steps"] < errs["tol 1e-05"] and out["ref_err_mm"] > 0
     assert (tmp_path / "fem" / "dynamics_settings.png").stat().st_size > 0
+    assert out["contact"] == "named pairs" and out["ee_pairs"] == 0      # two bar halves that never meet
+
+
+def test_whole_surface_run_models_every_surface_pair(tmp_path):
+    run = subprocess.run([sys.executable, str(ROOT / "bench" / "dynamics.py"), "--quick", "--json", "--whole-surface",
+                          "--out", str(tmp_path)], capture_output=True, text=True, cwd=ROOT, timeout=900)
+    assert run.returncode == 0, run.stderr[-2000:]
+    out = json.loads(run.stdout.strip().splitlines()[-1])
+    assert out["contact"] == "whole surface" and out["fallback"] == "procedural bar"
+    assert out["max_penetration"] == 0.0 and isinstance(out["ee_pairs"], int)
