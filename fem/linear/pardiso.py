@@ -81,9 +81,10 @@ class PardisoFactor:
             rows = np.repeat(np.arange(n, dtype=np.int64), np.diff(A.indptr))
             src = np.flatnonzero(A.indices >= rows)        # upper triangle: PARDISO's symmetric input
             keys = rows[src] * n + A.indices[src]          # row-major entry keys, sorted (canonical A)
-            slots = self._slots_of(keys) if superset and self.analysed_size_is(n) else None
+            grow = superset and self.analysed_size_is(n)
+            slots, missing = self._slots_of(keys, return_missing=True) if grow else (None, keys)
             if slots is None:
-                keys_all = np.union1d(self._keys, keys) if superset and self.analysed_size_is(n) else keys
+                keys_all = _merge_sorted(self._keys, missing) if grow else keys
                 if len(keys_all) > self.GROWTH * len(keys):      # too much stale fill: start over
                     keys_all = keys
                 self._analyse(n, keys_all)
@@ -111,12 +112,14 @@ class PardisoFactor:
         """True while the handle holds an analysis of an (n, n) matrix (a union can grow from it)."""
         return self.holds_analysis and self._n == n
 
-    def _slots_of(self, keys: np.ndarray):
-        """Slots of the entry keys (sorted int64) in the analysed pattern, None if one is outside it."""
+    def _slots_of(self, keys: np.ndarray, return_missing: bool = False):
+        """Slots of the entry keys (sorted int64) in the analysed pattern, None if one is outside
+        it; with ``return_missing`` also the keys outside it (sorted)."""
         slots = np.searchsorted(self._keys, keys)
         inside = slots < len(self._keys)
         inside[inside] = self._keys[slots[inside]] == keys[inside]
-        return slots if inside.all() else None
+        out = slots if inside.all() else None
+        return (out, keys[~inside]) if return_missing else out
 
     def covers(self, A: sp.csr_matrix) -> bool:
         """True when the analysed pattern holds every entry of A (canonical CSR): a
@@ -235,3 +238,9 @@ class PardisoFactor:
             self.free()
         except Exception:   # interpreter shutdown: MKL may already be unloaded
             pass
+
+
+def _merge_sorted(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The sorted union of the sorted int64 keys ``a`` and the sorted keys ``b`` none of which
+    is in ``a``: one linear insertion (``np.union1d`` sorts both again)."""
+    return np.insert(a, np.searchsorted(a, b), b)

@@ -181,6 +181,8 @@ def test_pardiso_superset_refactor_keeps_one_analysis_for_couplings_that_come_an
         assert f.analyses == analyses
         assert np.linalg.norm(M @ f.solve(b) - b) <= 1e-10 * np.linalg.norm(b)
     assert f.covers(C) and f.covers(H)
+    up = sp.triu(C).tocoo()
+    assert np.array_equal(f._keys, np.sort(up.row.astype(np.int64) * n + up.col))   # the union, sorted, once each
     # without superset, another pattern is analysed afresh, as before
     f.refactor(A)
     assert f.analyses == 3 and not f.covers(B)
