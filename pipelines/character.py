@@ -27,11 +27,13 @@ import tetmesh.compose
 from tetmesh.scene import Scene, SceneError
 
 
-def region_models(scene: Scene, out: Path, physics=None) -> dict:
-    """Every region's model (cut, cap, TetGen, weights), built or reused, before any solve.
+def region_models(scene: Scene, out: Path, physics=None, motions: bool = False) -> dict:
+    """Every region's model (cut, cap, TetGen, weights), built or reused, before any solve;
+    with ``motions`` also every region's dynamics motions checked on it
+    (``pipelines.stages.dynamics.checked_motions``).
 
-    Returns {region scene name: model}. A region whose cut fails is a ``SceneError``
-    naming ``regions[i]`` and what to change."""
+    Returns {region scene name: model}. A region whose cut fails, or whose motion the region
+    cannot perform, is a ``SceneError`` naming ``regions[i]`` and what to change."""
     from pipelines.tasks import default_physics, model_of
     from tetmesh.build import check_bones
     from tetmesh.procedural import from_scene
@@ -52,6 +54,15 @@ def region_models(scene: Scene, out: Path, physics=None) -> dict:
             raise SceneError(f"scene '{scene.name}': regions[{i}] ('{r.region_name}') cannot be meshed: {e}. "
                              f"Change regions[{i}].bones or .threshold (where the region is cut) or its "
                              "mesh table") from e
+    if motions:
+        from pipelines.motion_check import MotionCheckError
+        from pipelines.stages.dynamics import checked_motions
+        for i, r in enumerate(scene.regions):
+            try:
+                checked_motions(r, models[r.name])
+            except MotionCheckError as e:
+                raise SceneError(f"scene '{scene.name}': regions[{i}] ('{r.region_name}'): {e} (the scene's "
+                                 "[dynamics] table)") from None
     return models
 
 

@@ -97,7 +97,7 @@ def character_demo(scene: str | Scene, out: Path = Path("out"), workers: int = 2
     d.mkdir(parents=True, exist_ok=True)
     claim_output(d, scene)
     token = start_run(d)
-    models = region_models(scene, out, physics)
+    models = region_models(scene, out, physics, motions=True)
     print(f"[character] {scene.name}: {len(models)} regions, "
           + ", ".join(f"{r.region_name} {models[r.name].mesh.n_tets} tets" for r in scene.regions))
     per = {}

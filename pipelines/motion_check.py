@@ -113,16 +113,17 @@ def separated(model, scene, motion: Motion) -> tuple[Motion, Correction | None]:
         f = np.flatnonzero(after > limit * (1 + 1e-6))
         raise MotionCheckError(f"motion {motion.name!r}: the ramped correction leaves frames {f[:8].tolist()} "
                                f"{1000 * after.max():.3g} mm inside; raise [poses] max_skin_penetration")
-    fixed = replace(motion, theta=out)
-    check_steps(model, scene, fixed)
-    return fixed, Correction(tuple(int(f) for f in on), float(ramp.max()), float(pen.max()), float(after.max()))
+    return replace(motion, theta=out), Correction(tuple(int(f) for f in on), float(ramp.max()), float(pen.max()), float(after.max()))
 
 
 def checked_motion(model, scene, motion: Motion) -> tuple[Motion, Correction | None]:
     """The motion the dynamics may simulate: steps checked, skinned contact separated, steps
     checked again (the module docstring's rules); MotionCheckError otherwise."""
     check_steps(model, scene, motion)
-    return separated(model, scene, motion)
+    fixed, corr = separated(model, scene, motion)
+    if corr is not None:
+        check_steps(model, scene, fixed)
+    return fixed, corr
 
 
 def _moving_bones(skel, pairs) -> tuple[np.ndarray, np.ndarray]:

@@ -36,7 +36,7 @@ def random_poses(skel, n: int, joints=(), amplitude: float = 1.0, seed: int = 0)
     return rp(skel, n, joints=joints, amplitude=amplitude, seed=seed)
 
 
-def training_poses(scene, skel, accept=None) -> np.ndarray:
+def training_poses(scene, skel, accept=None, adjust=None) -> np.ndarray:
     """(P, b, 3) quasistatic training poses: ``random`` seeded poses, then every frame of
     the scene's ``poses.motions`` (clamped into the limits, root translation dropped).
 
@@ -44,13 +44,17 @@ def training_poses(scene, skel, accept=None) -> np.ndarray:
         the next draws of the same seed (the draw sequence is prefix-stable, so the kept
         poses do not depend on how many were drawn). Raises ValueError when fewer than
         one draw in 50 is accepted.
+    adjust : optional ``Motion -> Motion`` applied to each motion before its frames are taken
+        (the stage separates skinned contact as the dynamics stage does, so the training
+        frames are the poses the dynamics simulate).
     """
     p = scene.poses
     parts = [random_poses(skel, p.random, p.joints, p.amplitude, p.seed)]
     if accept is not None and p.random:
         parts[0] = _accepted(lambda m: random_poses(skel, m, p.joints, p.amplitude, p.seed), p.random, accept)
     for name in p.motions:
-        parts.append(motion(name, skel, fps=scene.dynamics.fps, seconds=None, joints=p.joints).theta)
+        m = motion(name, skel, fps=scene.dynamics.fps, seconds=None, joints=p.joints)
+        parts.append((adjust(m) if adjust is not None else m).theta)
     return np.concatenate(parts, axis=0) if parts else np.zeros((0, skel.n_bones, 3))
 
 

@@ -31,6 +31,18 @@ def dynamics_motions(scene) -> tuple[str, ...]:
     return names or ("sweep",)
 
 
+def checked_motions(scene, model) -> dict:
+    """{name: (motion, correction or None)}: the scene's dynamics motions as the stage simulates
+    them, each checked and separated (``motion_check.checked_motion``: a MotionCheckError names
+    the frames and the fix) before any solve."""
+    dyn = scene.dynamics
+    out = {}
+    for name in dynamics_motions(scene):
+        m = poses.motion(name, model.skeleton, fps=dyn.fps, seconds=dyn.seconds, joints=scene.poses.joints)
+        out[name] = checked_motion(model, scene, m)
+    return out
+
+
 def dynamics(scene, out: Path, workers: int = 2, scheduler: str | None = None, progress: bool = True,
              *, physics: Physics | None = None, segment_frames: int = SEGMENT_FRAMES) -> StageReport:
     """Backward-Euler sequences of the scene's motions → ``OUT/<scene>/dynamics.h5``.
@@ -57,9 +69,7 @@ def _dynamics(scene, out, workers, scheduler, progress, physics, segment_frames)
     inputs = manifest.physics_inputs(scene, "dynamics")
     ih, code = manifest.inputs_digest(inputs), manifest.code_version("dynamics")
     motions, corrections = {}, {}
-    for name in dynamics_motions(scene):
-        m = poses.motion(name, model.skeleton, fps=dyn.fps, seconds=dyn.seconds, joints=scene.poses.joints)
-        m, corr = checked_motion(model, scene, m)     # before any solve: refused or separated
+    for name, (m, corr) in checked_motions(scene, model).items():     # before any solve
         if corr is not None:
             corrections[name] = corr.to_dict()
         segs = []

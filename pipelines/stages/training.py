@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipelines import keyframes, manifest, motion, poses, walkcycle
+from pipelines import keyframes, manifest, motion, motion_check, poses, walkcycle
 from pipelines.store import atomic_savez
 
 
@@ -20,7 +20,9 @@ def pose_filter(scene, model):
 
 
 def training_thetas(scene, model, d: Path) -> np.ndarray:
-    """(P, b, 3) the scene's training poses (``poses.training_poses`` with ``pose_filter``).
+    """(P, b, 3) the scene's training poses (``poses.training_poses`` with ``pose_filter``;
+    with it, the frames of ``[poses] motions`` get the skinned-contact separation of the
+    dynamics' motions, ``motion_check.separated``).
 
     With a pose filter the accepted draws are kept in ``d/poses.npz`` under a key of what
     decides them (the poses and contact tables, the mesh, the filter's and the pose sources' code), so a re-run
@@ -31,7 +33,8 @@ def training_thetas(scene, model, d: Path) -> np.ndarray:
     key = manifest.sample_key(manifest.inputs_digest({"poses": scene.digest("poses", "contact")}), model.key,
                               np.zeros(0), manifest.code_version("quasistatic"),
                               "training_thetas|" + "|".join(manifest.source_digest(Path(m.__file__))
-                                                       for m in (poses, keyframes, walkcycle, motion)))
+                                                       for m in (poses, keyframes, walkcycle, motion,
+                                                                 motion_check)))
     path = Path(d) / "poses.npz"
     if path.exists():
         try:
@@ -40,7 +43,8 @@ def training_thetas(scene, model, d: Path) -> np.ndarray:
                     return z["theta"]
         except (OSError, ValueError, KeyError, EOFError):
             pass                                  # unreadable: recompute and overwrite
-    thetas = poses.training_poses(scene, model.skeleton, accept=accept)
+    thetas = poses.training_poses(scene, model.skeleton, accept=accept,
+                                  adjust=lambda m: motion_check.separated(model, scene, m)[0])
     Path(d).mkdir(parents=True, exist_ok=True)
     atomic_savez(path, theta=thetas, key=np.array(key))
     return thetas

@@ -62,6 +62,19 @@ def test_jumping_jacks_are_separated_to_the_limit_by_a_small_ramped_rotation(arm
     assert frame_steps(model, fixed).max() <= frame_steps(model, m).max() + 0.01
 
 
+def test_training_frames_of_a_motion_are_the_separated_frames_the_dynamics_simulate(arm, tmp_path):
+    import dataclasses
+    from pipelines.stages.training import training_thetas
+    scene, model, _ = arm
+    sc = dataclasses.replace(scene, poses=dataclasses.replace(scene.poses, random=2, motions=(JACKS,)))
+    th = training_thetas(sc, model, tmp_path)
+    raw = poses.motion(JACKS, model.skeleton, fps=sc.dynamics.fps, seconds=None, joints=sc.poses.joints)
+    frames = th[2:]
+    assert len(frames) == len(raw.theta) and skin_penetration(model, raw.theta).max() > 1.5 * sc.poses.max_skin_penetration
+    assert skin_penetration(model, frames).max() <= sc.poses.max_skin_penetration * (1 + 1e-6)
+    np.testing.assert_array_equal(frames, motion_check.separated(model, sc, raw)[0].theta)
+
+
 def test_a_frame_no_rotation_separates_is_refused_by_number(arm, monkeypatch):
     scene, model, _ = arm
     monkeypatch.setattr(motion_check, "MAX_ANGLE", 1e-3)

@@ -80,6 +80,15 @@ def test_a_region_that_cannot_be_meshed_is_named_before_any_solve(tmp_path):
     assert not list(tmp_path.rglob("*.h5"))
 
 
+def test_a_motion_a_region_cannot_perform_is_named_before_any_solve(tmp_path):
+    # a motion the dynamics refuse (here one frame long) is found when the regions are built,
+    # not when that region's dynamics start after the datasets of the regions before it
+    bad = dict(SCENE, dynamics=dict(SCENE["dynamics"], seconds=1 / 30))
+    with pytest.raises(SceneError, match=r"regions\[0\] \('up'\): motion 'sweep' has 1 frame.*\[dynamics\]"):
+        character_demo(parse(bad), tmp_path, workers=0, progress=False, physics=fakes.PHYSICS)
+    assert not list(tmp_path.rglob("*.h5")) and not list(tmp_path.rglob("samples/*.npz"))
+
+
 def test_the_grown_region_adds_the_bones_around_each_cut():
     sc = parse(SCENE)
     g = grown(sc.regions[0])
