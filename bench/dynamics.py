@@ -58,6 +58,7 @@ from fem.problem import box_mesh, grid_bar
 
 ROOT = Path(__file__).resolve().parent.parent
 REF_SUBSTEPS, REF_TOL = 4, 1e-8
+DHAT_EDGES = (0.03, 0.1)          # the barrier activation distances swept, in mean edges
 
 
 class ArmCase:
@@ -89,6 +90,7 @@ class ArmCase:
                        + (f"; skin contact separated on frames {corr.frames[0]}-{corr.frames[-1]}" if corr else "") + ")")
         self.fallback = None
         self.frames = len(self.theta)
+        self._dhat_models = {}
 
     def lead_in(self, start: int) -> dict:
         """State after frames 0..start-1 (frame 0 quasistatic at rest), by the 'fast' preset."""
@@ -98,12 +100,23 @@ class ArmCase:
             raise RuntimeError(f"lead-in did not converge: {st.get('message')}")
         return state
 
-    def step(self, state: dict, f: int, preset: str, substeps: int | None = None, **overrides):
-        """Frame f from ``state`` (the frame before): (state after, FrameRecord dict)."""
+    def _with_dhat(self, dhat_edges: float | None):
+        """The model, or the same mesh with ``[contact] dhat`` = dhat_edges mean edges."""
+        if dhat_edges is None:
+            return self.model
+        if dhat_edges not in self._dhat_models:
+            sc = self.model.scene
+            sc = replace(sc, contact=replace(sc.contact, dhat=dhat_edges * self.mean_edge))
+            self._dhat_models[dhat_edges] = replace(self.model, scene=sc)
+        return self._dhat_models[dhat_edges]
+
+    def step(self, state: dict, f: int, preset: str, substeps: int | None = None, dhat_edges=None, **overrides):
+        """Frame f from ``state`` (the frame before): (state after, FrameRecord dict);
+        ``dhat_edges``: the barrier's activation distance in mean edges (default the scene's)."""
         from pipelines.samples import simulate_segment
         lead = dict(state, lead_theta=self.theta[max(f - 2, 0):f], lead_root=self.root[max(f - 2, 0):f])
-        X, st, new = simulate_segment(self.model, self.theta[f:f + 1], self.fps, lead, self.root[f:f + 1],
-                                      preset, substeps or None, **overrides)
+        X, st, new = simulate_segment(self._with_dhat(dhat_edges), self.theta[f:f + 1], self.fps, lead,
+                                      self.root[f:f + 1], preset, substeps or None, **overrides)
         if not st["converged"][0]:
             raise RuntimeError(f"{preset} frame {f} did not converge: {st.get('message')}")
         return new, dict(seconds=st["seconds"][0], iterations=st["iterations"][0], substeps=st["substeps"][0],
@@ -136,9 +149,11 @@ class BarCase:
         surf = (ContactSurface(F, None, rest=X, rest_gap=5 * dhat) if whole_surface
                 else ContactSurface(F, ((np.flatnonzero(cen < 0.15), np.flatnonzero(cen > 0.25)),)))
         self.contact_mode = "whole surface" if whole_surface else "named pairs"
-        self.contact = SelfContact(surf,
-                                   ContactSettings(dhat, barrier_stiffness(E * self.mean_edge ** 2, dhat),
-                                                   E * self.mean_edge, 3.0 * self.mean_edge))
+
+        def contact(d):
+            return SelfContact(surf, ContactSettings(d, barrier_stiffness(E * self.mean_edge ** 2, d),
+                                                     E * self.mean_edge, 3.0 * self.mean_edge))
+        self.contact, self._contact_of = contact(dhat), contact
         self.fps, self.substeps, self.frames = fps, 1, frames
         self.n_surface, self.tets, self.nodes = len(X), int(len(T)), int(len(X))
         self.name, self.motion, self.fallback = "bar swing", "procedural bar: right end swung +-0.4 rad", "procedural bar"
@@ -149,8 +164,9 @@ class BarCase:
             state, _ = self.step(state, f, "fast")
         return state
 
-    def step(self, state: dict, f: int, preset: str, substeps: int | None = None, **overrides):
+    def step(self, state: dict, f: int, preset: str, substeps: int | None = None, dhat_edges=None, **overrides):
         sub = int(substeps or self.substeps)
+        contact = self.contact if dhat_edges is None else self._contact_of(dhat_edges * self.mean_edge)
         settings = DynamicsSettings.preset(preset, 1.0 / (self.fps * sub), **overrides)
         x, v = state["x"], state["v"]
         a = np.linspace(0.0, 1.0, sub + 1)[:, None, None]
@@ -159,7 +175,7 @@ class BarCase:
         guide = (1 - a) * self.XS[f - 1][None] + a * self.XS[f][None] if guided else None
         v0 = (self.XS[f - 1] - self.XS[f - 2]) * self.fps if guided and f >= 2 else None
         t0 = time.perf_counter()
-        tr = simulate(self.psi, self.mass, x, self.kin, frames, settings, self.contact, v0=v,
+        tr = simulate(self.psi, self.mass, x, self.kin, frames, settings, contact, v0=v,
                       mean_edge=self.mean_edge, guess_frames=guide, guess_v0=v0)
         st = tr.stats[1:]
         return ({"x": tr.positions[-1], "v": tr.velocities[-1]},
@@ -234,13 +250,18 @@ def summary(case, res: dict, ref: dict, ref_seconds: float, start: int, frames: 
 # --- settings sweep (issue 17 item 4) ----------------------------------------
 
 def settings_runs(substeps: int) -> dict:
-    """The exposed settings: Newton tolerance (with the default sub-step rule) and the sub-step
-    rule (fixed counts, or split when the kinematic motion passes 2 mean edges a step)."""
+    """The exposed settings: Newton tolerance (with the default sub-step rule), the sub-step
+    rule (fixed counts, or split when the kinematic motion passes 2 mean edges a step) and the
+    contact barrier's activation distance d_hat (``[contact] dhat``, default 1 % of the mean
+    edge: a wider barrier sees a contact coming sooner, so fewer CCD-truncated Newton steps,
+    and holds the surfaces up to d_hat apart)."""
     base = PRESETS["fast"][0]
     runs = {f"tol {t:g}": ("fast", None, {"newton": replace(base, tol=t)}) for t in (1e-3, 1e-4, 1e-5, 1e-7)}
     runs["1 step, no split"] = ("fast", substeps, {"motion_fraction": 1e9})
     runs["2 steps"] = ("fast", 2 * substeps, {})
     runs["4 steps, tol 1e-5"] = ("fast", 4 * substeps, {})
+    for k in DHAT_EDGES:
+        runs[f"d_hat {100 * k:g} % edge"] = ("fast", None, {"dhat_edges": k})
     return runs
 
 
@@ -260,11 +281,11 @@ def settings_chart(rows, path: Path, case):
     import matplotlib.pyplot as plt
     floor = 1e-4          # errors below this (the reference's own discretisation) are drawn on it
     fig, ax = plt.subplots(figsize=(7.5, 4.5))
-    n_tol = 0
+    n_tol = n_dh = 0
     for r in rows:
-        tol = r["setting"].startswith("tol")
+        tol, dh = r["setting"].startswith("tol"), r["setting"].startswith("d_hat")
         e = max(r["ref_err_mm"], floor)
-        ax.plot(e, r["frame_s"], "o" if tol else "s", color="C0" if tol else "C3")
+        ax.plot(e, r["frame_s"], "o" if tol else "^" if dh else "s", color="C0" if tol else "C2" if dh else "C3")
         label = (r["setting"] + (f" (< {floor:g} mm)" if r["ref_err_mm"] < floor else "")
                  + (f" (stopped after {r['frames']} frames)" if r["failed"] else ""))
         # the tolerances land on one error: their labels go left, stacked, with leader lines
@@ -273,11 +294,15 @@ def settings_chart(rows, path: Path, case):
                         textcoords="axes fraction", ha="right",
                         arrowprops=dict(arrowstyle="-", lw=0.5, color="0.5"))
             n_tol += 1
+        elif dh:              # may also share a point: stacked below it
+            ax.annotate(label, (e, r["frame_s"]), fontsize=8, xytext=(4, -12 - 10 * n_dh), textcoords="offset points")
+            n_dh += 1
         else:
             ax.annotate(label, (e, r["frame_s"]), fontsize=8, xytext=(4, 3), textcoords="offset points")
     ax.set_xscale("log")          # errors span decades; the costs do not
     ax.plot([], [], "o", color="C0", label="Newton tolerance (default sub-step rule)")
     ax.plot([], [], "s", color="C3", label="sub-step rule (tolerance 1e-5)")
+    ax.plot([], [], "^", color="C2", label="contact activation distance d_hat (default 1 % edge)")
     ax.set_xlabel(f"mean surface-vertex error vs reference ({REF_SUBSTEPS}x sub-steps, tol {REF_TOL:g}) [mm]")
     ax.set_ylim(0, 1.15 * max(r["frame_s"] for r in rows))
     ax.set_ylabel("cost [s / frame, median, one thread]")

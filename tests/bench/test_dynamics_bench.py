@@ -22,6 +22,8 @@ def test_quick_bar_run_prints_one_json_object_last_with_the_keys(tmp_path):
     # the reference is the finest run: each setting's error is against it, 4 steps the smallest
     errs = {r["setting"]: r["ref_err_mm"] for r in out["settings"]}
     assert errs["4 steps, tol 1e-5"] < errs["2 steps"] < errs["tol 1e-05"] and out["ref_err_mm"] > 0
+    # the bar's halves never come within 10 % of an edge: a wider barrier changes nothing there
+    assert abs(errs["d_hat 10 % edge"] - errs["tol 1e-05"]) < 1e-9 and "d_hat 3 % edge" in errs
     assert (tmp_path / "fem" / "dynamics_settings.png").stat().st_size > 0
     assert out["contact"] == "named pairs" and out["ee_pairs"] == 0      # two bar halves that never meet
 
