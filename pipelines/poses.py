@@ -59,11 +59,14 @@ def training_poses(scene, skel, accept=None, adjust=None) -> np.ndarray:
 
 
 def _accepted(draw, n: int, accept, max_ratio: int = 50) -> np.ndarray:
-    """The first ``n`` accepted rows of ``draw(m)`` (a prefix-stable draw), growing m."""
+    """The first ``n`` accepted rows of ``draw(m)`` (a prefix-stable draw), growing m; each
+    row is tested once."""
     m = n
+    verdict = np.zeros(0, bool)
     while True:
         pool = draw(m)
-        ok = np.flatnonzero(np.asarray(accept(pool), bool))
+        verdict = np.concatenate([verdict, np.asarray(accept(pool[len(verdict):]), bool)])
+        ok = np.flatnonzero(verdict)
         if len(ok) >= n:
             return pool[ok[:n]]
         if m >= max_ratio * n:

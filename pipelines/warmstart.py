@@ -37,6 +37,9 @@ SEED = 8
 # waves grow by half of what is solved: more synchronisation points than doubling, for starts
 # predicted from a longer history
 WAVE_GROWTH = 1.5
+# history poses whose gradients enter a wave's fit: with all of them the dense RBF system took
+# 25 s at 409 poses (character/shoulder_l, start error 2.69 mm; 128 nearest: 2.3 s, 2.92 mm)
+MAX_GRADIENT_POSES = 128
 
 
 def plan(thetas: np.ndarray) -> list[np.ndarray]:
@@ -58,7 +61,7 @@ def history_digest(keys) -> str:
 
 
 def wave_starts(thetas: np.ndarray, hist_thetas: np.ndarray, hist_D: np.ndarray, hist_gradients: list,
-                columns: np.ndarray | None = None):
+                columns: np.ndarray | None = None, max_gradient_poses: int = MAX_GRADIENT_POSES):
     """Starts of one wave's poses from the solved samples of the waves before it.
 
     Parameters
@@ -69,6 +72,9 @@ def wave_starts(thetas: np.ndarray, hist_thetas: np.ndarray, hist_D: np.ndarray,
     columns : optional (k,) the angles (indices into θ.ravel()) a start depends on: the
         prediction's inputs and the nearest-neighbour distance. Default the angles the history's
         sensitivities cover (the sampled ones), or every angle when it has none.
+    max_gradient_poses : the history poses whose gradients enter the fit (as pseudo-points):
+        at most this many, those nearest the wave's poses (each pose adds 2k points to a dense
+        RBF system; every pose enters with its value).
 
     Returns
     -------
@@ -81,14 +87,18 @@ def wave_starts(thetas: np.ndarray, hist_thetas: np.ndarray, hist_D: np.ndarray,
         return [None] * q, ["skin"] * q
     if columns is None and any(g is not None for g in hist_gradients):
         columns = np.unique(np.concatenate([np.asarray(g[1], np.int64) for g in hist_gradients if g is not None]))
-    pred = DisplacementPredictor(hist_thetas, hist_D, gradients=list(hist_gradients), columns=columns).predict(thetas)
-    if pred is not None:
-        return [p.astype(np.float32) for p in pred], ["predicted"] * q
     a = np.asarray(thetas, np.float64).reshape(q, -1)
     b = np.asarray(hist_thetas, np.float64).reshape(h, -1)
     if columns is not None:
         a, b = a[:, columns], b[:, columns]
-    near = np.argmin(np.linalg.norm(a[:, None] - b[None], axis=2), axis=1)   # ties: first in key order
+    from scipy.spatial.distance import cdist
+    dist = cdist(a, b)                                                        # (q, h)
+    rows = np.sort(np.argsort(dist.min(axis=0), kind="stable")[:max_gradient_poses])
+    pred = DisplacementPredictor(hist_thetas, hist_D, gradients=list(hist_gradients), columns=columns,
+                                 gradient_rows=rows).predict(thetas)
+    if pred is not None:
+        return [p.astype(np.float32) for p in pred], ["predicted"] * q
+    near = np.argmin(dist, axis=1)                                            # ties: first in key order
     return [np.asarray(hist_D[j], np.float32) for j in near], ["neighbour"] * q
 
 
@@ -150,11 +160,13 @@ class DisplacementPredictor:
         vary in the history among them; default every angle that varies). The stage passes the
         scene's sampled angles: frames of a motion also move joints the random poses hold
         fixed, and a fit over angles only a few history poses vary extrapolates by metres.
+    gradient_rows : optional indices of the poses whose gradients add pseudo-points (default
+        all); every pose adds its value.
     """
     GRADIENT_BASIS = 256
 
     def __init__(self, thetas: np.ndarray, D: np.ndarray, min_per_dim: int = 2, gradients=None,
-                 step: float = 0.15, columns: np.ndarray | None = None):
+                 step: float = 0.15, columns: np.ndarray | None = None, gradient_rows=None):
         th = np.asarray(thetas, np.float64)
         self.n = len(th)
         flat = th.reshape(self.n, -1) if self.n else np.zeros((0, 0))
@@ -167,7 +179,8 @@ class DisplacementPredictor:
         self.gradient_enhanced = bool(self.n and gradients is not None and len(gradients) == self.n
                                       and all(g is not None for g in gradients))
         if self.gradient_enhanced:
-            self._fit_with_gradients(flat, np.asarray(D, np.float64), gradients, step)
+            self._fit_with_gradients(flat, np.asarray(D, np.float64), gradients, step,
+                                     np.arange(self.n) if gradient_rows is None else np.asarray(gradient_rows))
         elif self.n and len(self.columns) and self.n >= min_per_dim * len(self.columns) + 1:
             from scipy.interpolate import RBFInterpolator
             D = np.asarray(D, np.float64)
@@ -179,7 +192,7 @@ class DisplacementPredictor:
             except (np.linalg.LinAlgError, ValueError):   # poses on a lower-dimensional set
                 self.interp = None
 
-    def _fit_with_gradients(self, flat, D, gradients, step):
+    def _fit_with_gradients(self, flat, D, gradients, step, rows):
         from scipy.interpolate import RBFInterpolator
         n = self.n
         # the angles with gradient data vary through the pseudo-points even when the poses agree
@@ -195,13 +208,15 @@ class DisplacementPredictor:
                                  f"({len(cols)}, {', '.join(map(str, D.shape[1:]))}): the stored sample's "
                                  "sensitivity is of another mesh; delete the stage's samples to recompute")
             Js.append(J.reshape(len(cols), -1))
+        Js = [Js[i] for i in rows]
+        gradients = [gradients[i] for i in rows]
         vectors = [Dh - mu] + (Js if n + sum(len(J) for J in Js) <= self.GRADIENT_BASIS else [])
         Q = np.linalg.qr(np.concatenate(vectors).T)[0]          # (3N, r) orthonormal
         cD = (Dh - mu) @ Q
         base = flat[:, self.columns]
         sign = np.array([1.0, -1.0])[None, :, None]
         pts, vals = [base], [cD]
-        for i, (J, (_, cols)) in enumerate(zip(Js, gradients)):   # pseudo-points at θ_i ± step e_c
+        for i, J, (_, cols) in zip(rows, Js, gradients):          # pseudo-points at θ_i ± step e_c
             k = len(cols)
             e = np.zeros((k, 1, len(self.columns)))
             e[np.arange(k), 0, [pos[int(c)] for c in cols]] = step

@@ -107,6 +107,9 @@ def test_rejected_random_poses_are_replaced_by_later_draws_of_the_seed():
     kept = poses.training_poses(sc, sk, accept=accept)
     assert kept.shape == plain.shape and accept(kept).all()
     assert np.array_equal(kept, pool[accept(pool)][:6])          # the first accepted draws, in order
+    tested = []
+    poses.training_poses(sc, sk, accept=lambda th: tested.extend(map(bytes, th)) or accept(th))
+    assert len(tested) > 6 and len(set(tested)) == len(tested)   # more than one round, each draw tested once
     with pytest.raises(ValueError, match="max_skin_penetration"):
         poses.training_poses(sc, sk, accept=lambda th: np.zeros(len(th), bool))
 

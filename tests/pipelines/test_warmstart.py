@@ -4,8 +4,8 @@ import pytest
 
 import pipeline_fakes as fakes
 from pipelines.tasks import local_displacement, skin_frames, start_from_displacement, warm_start
-from pipelines.warmstart import (SEED, DisplacementPredictor, history_digest, plan, solve_order, wave_starts,
-                                 waves)
+from pipelines.warmstart import (MAX_GRADIENT_POSES, SEED, DisplacementPredictor, history_digest, plan,
+                                 solve_order, wave_starts, waves)
 from tetmesh.scene import parse
 
 
@@ -168,6 +168,11 @@ def test_starts_use_the_sampled_angles_when_motion_frames_move_others():
     # over every varying angle (what the stage did before) the same history extrapolates badly
     every = DisplacementPredictor(th[hist], D[hist], gradients=grads).predict(th[test])
     assert np.abs(every - D[test]).max(axis=(1, 2)).max() > skin.max()        # worse than no start
-    # the explicit columns give the same fit
+    # the explicit columns give the same fit (every history pose's gradients: fewer than the cap)
+    assert len(hist) <= MAX_GRADIENT_POSES
     same = DisplacementPredictor(th[hist], D[hist], gradients=grads, columns=cols).predict(th[test])
     assert np.allclose(same, np.stack(starts), atol=1e-6)
+    # the gradients of only the 8 history poses nearest the wave: still far closer than the skin
+    few, _ = wave_starts(th[test], th[hist], D[hist], grads, max_gradient_poses=8)
+    err8 = np.abs(np.stack(few) - D[test]).max(axis=(1, 2))
+    assert np.all(err8 < 0.5 * skin) and not np.allclose(np.stack(few), np.stack(starts), atol=1e-6)
