@@ -89,15 +89,32 @@ def model_physics(model) -> ModelPhysics:
     return _CACHE[key]
 
 
+def _pair_surface(model, ph):
+    """The ContactSurface of the model's named contact pairs (the physics' own unless it is the
+    whole surface), built once per model."""
+    if not whole_surface(model.scene):
+        return ph.contact.surface
+    key = (id(model), model.key)
+    if _PAIRS.get("key") != key:
+        from fem.contact import ContactSurface
+        _PAIRS.update(key=key, surface=ContactSurface(model.mesh.F, model.contact_faces))
+    return _PAIRS["surface"]
+
+
+_PAIRS: dict = {}
+
+
 def skin_penetration(model, thetas: np.ndarray, batch: int = 256) -> np.ndarray:
-    """(P,) deepest interpenetration (m) of the contact parts in the skinned pose, per pose
-    (0 where they are apart or the model has no contact regions)."""
+    """(P,) deepest interpenetration (m) of the named contact parts in the skinned pose, per pose
+    (0 where they are apart or the model names no contact pairs). With ``whole_surface`` too,
+    only the named pairs count: the pose filter and the motion check turn those apart, and the
+    skin's own folds elsewhere are the solve's to separate."""
     thetas = np.asarray(thetas, np.float64)
     out = np.zeros(len(thetas))
     ph = model_physics(model)
-    if ph.contact is None:
+    if ph.contact is None or not len(model.contact_faces):
         return out
-    surf, depth = ph.contact.surface, ph.contact.settings.depth
+    surf, depth = _pair_surface(model, ph), ph.contact.settings.depth
     for s in range(0, len(thetas), batch):      # a loop over poses; each pose is vectorised
         for i, x in enumerate(model.skin(thetas[s:s + batch]), start=s):
             _, d = surf.penetration(x, depth)

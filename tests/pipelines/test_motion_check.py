@@ -75,6 +75,19 @@ def test_training_frames_of_a_motion_are_the_separated_frames_the_dynamics_simul
     np.testing.assert_array_equal(frames, motion_check.separated(model, sc, raw)[0].theta)
 
 
+def test_with_whole_surface_contact_the_named_pairs_decide_the_motion_check(arm):
+    # the skin's own folds (armpit, elbow crease) intersect in skinning; no shoulder rotation
+    # undoes those, so the pose filter and the motion check measure the named pairs only
+    import dataclasses
+    scene, model, _ = arm
+    ws = dataclasses.replace(scene, contact=dataclasses.replace(scene.contact, whole_surface=True))
+    whole = dataclasses.replace(model, scene=ws)
+    m = clip(model.skeleton, JACKS)
+    np.testing.assert_array_equal(skin_penetration(whole, m.theta), skin_penetration(model, m.theta))
+    a, b = checked_motion(whole, ws, m)[0], checked_motion(model, scene, m)[0]
+    np.testing.assert_array_equal(a.theta, b.theta)
+
+
 def test_a_frame_no_rotation_separates_is_refused_by_number(arm, monkeypatch):
     scene, model, _ = arm
     monkeypatch.setattr(motion_check, "MAX_ANGLE", 1e-3)
