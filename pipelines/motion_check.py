@@ -71,11 +71,12 @@ def check_steps(model, scene, motion: Motion) -> None:
             "[dynamics] fps, start it after the jump, or raise [dynamics] max_frame_step")
 
 
-def separated(model, scene, motion: Motion) -> tuple[Motion, Correction | None]:
+def separated(model, scene, motion: Motion, refuse: bool = True) -> tuple[Motion, Correction | None]:
     """``motion`` with every frame's skinned contact parts at most ``[poses]
     max_skin_penetration`` apart-inside, by the smallest ramped rotation of each pair's
     moving side (module docstring); None when no frame needed it. MotionCheckError
-    naming the frames no rotation within the joint limits separates."""
+    naming the frames no rotation within the joint limits separates; with ``refuse`` False
+    those frames are left as they are (the training poses then drop them)."""
     from pipelines.model_physics import skin_penetration
     limit = scene.poses.max_skin_penetration
     if not limit or not len(getattr(model, "contact_faces", ())):
@@ -96,7 +97,7 @@ def separated(model, scene, motion: Motion) -> tuple[Motion, Correction | None]:
         if a is None:
             refused.append(int(f))
         angle[f] = a or 0.0
-    if refused:
+    if refused and refuse:
         raise MotionCheckError(
             f"motion {motion.name!r}: skinning drives the contact parts more than {1000 * limit:g} mm "
             f"into each other at frames {refused[:8]} and no rotation of "
@@ -109,7 +110,7 @@ def separated(model, scene, motion: Motion) -> tuple[Motion, Correction | None]:
     for f in on:
         out[f] = _rotated(skel, theta[f], movers, axes[src[f]], ramp[f])
     after = skin_penetration(model, out)
-    if after.max() > limit * (1 + 1e-6):
+    if refuse and after.max() > limit * (1 + 1e-6):
         f = np.flatnonzero(after > limit * (1 + 1e-6))
         raise MotionCheckError(f"motion {motion.name!r}: the ramped correction leaves frames {f[:8].tolist()} "
                                f"{1000 * after.max():.3g} mm inside; raise [poses] max_skin_penetration")

@@ -46,7 +46,8 @@ def training_poses(scene, skel, accept=None, adjust=None) -> np.ndarray:
         one draw in 50 is accepted.
     adjust : optional ``Motion -> Motion`` applied to each motion before its frames are taken
         (the stage separates skinned contact as the dynamics stage does, so the training
-        frames are the poses the dynamics simulate).
+        frames are the poses the dynamics simulate); frames ``accept`` rejects after it are
+        left out, as rejected random draws are.
     """
     p = scene.poses
     parts = [random_poses(skel, p.random, p.joints, p.amplitude, p.seed)]
@@ -54,7 +55,8 @@ def training_poses(scene, skel, accept=None, adjust=None) -> np.ndarray:
         parts[0] = _accepted(lambda m: random_poses(skel, m, p.joints, p.amplitude, p.seed), p.random, accept)
     for name in p.motions:
         m = motion(name, skel, fps=scene.dynamics.fps, seconds=None, joints=p.joints)
-        parts.append((adjust(m) if adjust is not None else m).theta)
+        frames = (adjust(m) if adjust is not None else m).theta
+        parts.append(frames[np.asarray(accept(frames), bool)] if accept is not None and len(frames) else frames)
     return np.concatenate(parts, axis=0) if parts else np.zeros((0, skel.n_bones, 3))
 
 

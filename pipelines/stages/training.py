@@ -22,7 +22,7 @@ def pose_filter(scene, model):
 def training_thetas(scene, model, d: Path) -> np.ndarray:
     """(P, b, 3) the scene's training poses (``poses.training_poses`` with ``pose_filter``;
     with it, the frames of ``[poses] motions`` get the skinned-contact separation of the
-    dynamics' motions, ``motion_check.separated``).
+    dynamics' motions, ``motion_check.separated``, and a frame it cannot separate is left out).
 
     With a pose filter the accepted draws are kept in ``d/poses.npz`` under a key of what
     decides them (the poses and contact tables, the mesh, the filter's and the pose sources' code), so a re-run
@@ -44,7 +44,7 @@ def training_thetas(scene, model, d: Path) -> np.ndarray:
         except (OSError, ValueError, KeyError, EOFError):
             pass                                  # unreadable: recompute and overwrite
     thetas = poses.training_poses(scene, model.skeleton, accept=accept,
-                                  adjust=lambda m: motion_check.separated(model, scene, m)[0])
+                                  adjust=lambda m: motion_check.separated(model, scene, m, refuse=False)[0])
     Path(d).mkdir(parents=True, exist_ok=True)
     atomic_savez(path, theta=thetas, key=np.array(key))
     return thetas

@@ -75,6 +75,19 @@ def test_training_frames_of_a_motion_are_the_separated_frames_the_dynamics_simul
     np.testing.assert_array_equal(frames, motion_check.separated(model, sc, raw)[0].theta)
 
 
+def test_training_frames_no_rotation_separates_are_left_out(arm, tmp_path, monkeypatch):
+    import dataclasses
+    from pipelines.stages.training import training_thetas
+    scene, model, _ = arm
+    monkeypatch.setattr(motion_check, "MAX_ANGLE", 1e-3)         # no correction is possible
+    sc = dataclasses.replace(scene, poses=dataclasses.replace(scene.poses, random=2, motions=(JACKS,)))
+    raw = poses.motion(JACKS, model.skeleton, fps=sc.dynamics.fps, seconds=None, joints=sc.poses.joints)
+    pen = skin_penetration(model, raw.theta)
+    keep = pen <= sc.poses.max_skin_penetration
+    frames = training_thetas(sc, model, tmp_path)[2:]
+    assert 0 < keep.sum() < len(keep) and np.array_equal(frames, raw.theta[keep])
+
+
 def test_with_whole_surface_contact_the_named_pairs_decide_the_motion_check(arm):
     # the skin's own folds (armpit, elbow crease) intersect in skinning; no shoulder rotation
     # undoes those, so the pose filter and the motion check measure the named pairs only
