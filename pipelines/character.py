@@ -208,7 +208,7 @@ def cut_error(region: Scene, out: Path, model, poses: int = 3, physics=None) -> 
     import h5py
     from pipelines import manifest
     from pipelines.store import atomic_write_text
-    from pipelines.tasks import default_physics, model_of, resolve
+    from pipelines.tasks import default_physics, model_of
     physics = physics or default_physics()
     path = Path(out) / region.name / "cut_error.json"
     with h5py.File(Path(out) / region.name / "quasistatic.h5", "r") as f:
@@ -223,6 +223,20 @@ def cut_error(region: Scene, out: Path, model, poses: int = 3, physics=None) -> 
                                   "code": manifest.code_version("quasistatic")})
     if old and old.get("key") == key:
         return old
+    try:
+        return _cut_error(region, model, big, big_scene, theta, x_qs, key, path, physics)
+    except ValueError as e:          # the grown region's mesh cannot be solved (e.g. a flat tet)
+        res = {"key": key, "region_key": model.key, "cut_err_mm": None, "cut_err_max_mm": None,
+               "poses": int(len(theta)), "vertices": 0, "grown_bones": list(big_scene.region.bones),
+               "grown_tets": int(big.mesh.n_tets), "error": f"the grown region cannot be solved: {e}"}
+        atomic_write_text(path, json.dumps(res, indent=1))
+        return res
+
+
+def _cut_error(region, model, big, big_scene, theta, x_qs, key, path, physics) -> dict:
+    """``cut_error``'s measurement, written to ``path``."""
+    from pipelines.store import atomic_write_text
+    from pipelines.tasks import resolve
     n, nb = model.mesh.n_surface, big.mesh.n_surface
     src, bsrc = model.surface_source[:n], big.surface_source[:nb]
     common, ia, ib = np.intersect1d(src[src >= 0], bsrc[bsrc >= 0], return_indices=True)

@@ -108,9 +108,12 @@ def character_demo(scene: str | Scene, out: Path = Path("out"), workers: int = 2
     for r in scene.regions:
         t = time.perf_counter()
         c = cut_error(r, out, models[r.name], physics=physics)
-        print(f"[character] cut error of '{r.region_name}': mean {c['cut_err_mm']:.3g} mm, max "
-              f"{c['cut_err_max_mm']:.3g} mm over {c['vertices']} vertices, {c['poses']} poses "
-              f"(grown: {c['grown_tets']} tets) ({time.perf_counter() - t:.1f} s)")
+        if c["cut_err_mm"] is None:
+            print(f"[character] cut error of '{r.region_name}' not measured: {c['error']}")
+        else:
+            print(f"[character] cut error of '{r.region_name}': mean {c['cut_err_mm']:.3g} mm, max "
+                  f"{c['cut_err_max_mm']:.3g} mm over {c['vertices']} vertices, {c['poses']} poses "
+                  f"(grown: {c['grown_tets']} tets) ({time.perf_counter() - t:.1f} s)")
         t = time.perf_counter()
         q = qs_motion_error(r, out, models[r.name], physics=physics)
         print(f"[character] QNN at quasistatic solves of {len(q['frames'])} test-motion frames of "

@@ -89,6 +89,22 @@ def test_a_motion_a_region_cannot_perform_is_named_before_any_solve(tmp_path):
     assert not list(tmp_path.rglob("*.h5")) and not list(tmp_path.rglob("samples/*.npz"))
 
 
+def test_a_grown_region_that_cannot_be_solved_leaves_its_cut_error_unmeasured(tmp_path, monkeypatch, capsys):
+    # TetGen may leave a flat tet in the grown region: the character report is still written,
+    # the region's cut error is None with the reason, and the character's mean is None
+    real = fakes.solve
+
+    def solve(model, theta, x0=None):
+        if model.scene.name.endswith("low_grown"):
+            raise ValueError("2 rest tet(s) have zero or negative volume")
+        return real(model, theta, x0)
+    monkeypatch.setattr(fakes, "solve", solve)
+    demo(parse(SCENE), tmp_path, workers=0, progress=False, physics=fakes.PHYSICS, qnn_settings=TINY_QNN)
+    assert "cut error of 'low' not measured: the grown region cannot be solved: 2 rest tet" in capsys.readouterr().out
+    r = json.loads((tmp_path / "fakebody" / "report.json").read_text())
+    assert [x["cut_err_mm"] is None for x in r["regions"]] == [False, True] and r["cut_err_mm"] is None
+
+
 def test_the_grown_region_adds_the_bones_around_each_cut():
     sc = parse(SCENE)
     g = grown(sc.regions[0])
