@@ -367,6 +367,15 @@ def _pictures(models: dict, comp, err: dict, per_region: dict, pics: Path) -> di
     return files
 
 
+#: the per-region table's column headers (mm unless said; test-motion errors against backward Euler)
+HEADERS = {"name": "region", "tets": "tets", "poses": "poses", "lbs_err_mm": "skinning",
+           "qnn_err_mm": "+ QNN", "springs_err_mm": "+ springs", "springs_gain": "springs gain",
+           "lbs_heldout_err_mm": "skinning, held-out poses", "qnn_heldout_err_mm": "QNN, held-out poses",
+           "lbs_qs_motion_err_mm": "skinning, QS test frames", "qnn_qs_motion_err_mm": "QNN, QS test frames",
+           "cut_err_mm": "cut error mean", "cut_err_max_mm": "cut error max",
+           "sim_s_per_frame": "simulated s / frame"}
+
+
 def _html(r: dict) -> str:
     """The character report page: the whole-body numbers, the per-region table, the pictures."""
     import html as h
@@ -379,6 +388,10 @@ def _html(r: dict) -> str:
     rows = "".join("<tr>" + "".join(f"<td>{cell(x[c])}</td>" for c in cols) + "</tr>" for x in r["regions"])
     captions = {"error_qnn": "skinning + QNN: error on the test motion", "heat_kd": "spring damping kd",
                 "error_springs": "skinning + QNN + springs: error on the test motion", "heat_ks": "spring stiffness ks"}
+    cut = (f"Cutting each region with skinned caps costs {cell(r['cut_err_mm'])} mm (mean over its vertices, "
+           "against the region grown a bone past its cuts)." if r["cut_err_mm"] is not None else
+           "What cutting each region with skinned caps costs (against the region grown a bone past its cuts) "
+           "is in the table; it was not measured for every region.")
     pics = "".join(f'<figure><img src="report/{f}" width="720"><figcaption>{h.escape(captions.get(k, k))}'
                    '</figcaption></figure>' for k, f in r["files"].items())
     return f"""<!doctype html><html><head><meta charset="utf-8"><title>{h.escape(r['scene'])}</title>
@@ -397,7 +410,6 @@ against {r['sim_s_per_frame']:.3g} s a frame simulated. The regions disagree by 
 On held-out quasistatic poses the QNN is at {cell(r['qnn_heldout_err_mm'])} mm (skinning
 {cell(r['lbs_heldout_err_mm'])} mm); against quasistatic solves at the test motion's own frames at
 {cell(r['qnn_qs_motion_err_mm'])} mm (skinning {cell(r['lbs_qs_motion_err_mm'])} mm): what the poses
-cover, without the dynamics. Cutting each region with skinned caps costs {cell(r['cut_err_mm'])} mm
-(mean over its vertices, against the region grown a bone past its cuts).</p>
-<table><tr>{''.join(f'<th>{c}</th>' for c in cols)}</tr>{rows}</table>
+cover, without the dynamics. {cut}</p>
+<table><tr>{''.join(f'<th>{h.escape(HEADERS[c])}</th>' for c in cols)}</tr>{rows}</table>
 {pics}</body></html>"""
