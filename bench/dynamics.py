@@ -55,6 +55,7 @@ from fem.materials import InvertibleNeoHookean
 from fem.newton import NewtonSettings
 from fem.potentials import Elastic
 from fem.problem import box_mesh, grid_bar
+from pipelines.model_physics import REST_GAP_DHATS
 
 ROOT = Path(__file__).resolve().parent.parent
 REF_SUBSTEPS, REF_TOL = 4, 1e-8
@@ -146,14 +147,11 @@ class BarCase:
         self.mass = lumped_mass(X, T, 1000.0)
         cen = X[F].mean(1)[:, 0]
         dhat = 0.01 * self.mean_edge
-        surf = (ContactSurface(F, None, rest=X, rest_gap=5 * dhat) if whole_surface
+        surf = (ContactSurface(F, None, rest=X, rest_gap=REST_GAP_DHATS * dhat) if whole_surface
                 else ContactSurface(F, ((np.flatnonzero(cen < 0.15), np.flatnonzero(cen > 0.25)),)))
         self.contact_mode = "whole surface" if whole_surface else "named pairs"
-
-        def contact(d):
-            return SelfContact(surf, ContactSettings(d, barrier_stiffness(E * self.mean_edge ** 2, d),
-                                                     E * self.mean_edge, 3.0 * self.mean_edge))
-        self.contact, self._contact_of = contact(dhat), contact
+        self._surface, self._E, self._contacts = surf, E, {}
+        self.contact = self._contact(dhat)
         self.fps, self.substeps, self.frames = fps, 1, frames
         self.n_surface, self.tets, self.nodes = len(X), int(len(T)), int(len(X))
         self.name, self.motion, self.fallback = "bar swing", "procedural bar: right end swung +-0.4 rad", "procedural bar"
@@ -164,9 +162,17 @@ class BarCase:
             state, _ = self.step(state, f, "fast")
         return state
 
+    def _contact(self, dhat: float):
+        """The bar's SelfContact at activation distance ``dhat`` (m), built once per distance."""
+        if dhat not in self._contacts:
+            E, h = self._E, self.mean_edge
+            self._contacts[dhat] = SelfContact(self._surface, ContactSettings(
+                dhat, barrier_stiffness(E * h ** 2, dhat), E * h, 3.0 * h))
+        return self._contacts[dhat]
+
     def step(self, state: dict, f: int, preset: str, substeps: int | None = None, dhat_edges=None, **overrides):
         sub = int(substeps or self.substeps)
-        contact = self.contact if dhat_edges is None else self._contact_of(dhat_edges * self.mean_edge)
+        contact = self.contact if dhat_edges is None else self._contact(dhat_edges * self.mean_edge)
         settings = DynamicsSettings.preset(preset, 1.0 / (self.fps * sub), **overrides)
         x, v = state["x"], state["v"]
         a = np.linspace(0.0, 1.0, sub + 1)[:, None, None]

@@ -27,13 +27,11 @@ import tetmesh.compose
 from tetmesh.scene import Scene, SceneError
 
 
-def region_models(scene: Scene, out: Path, physics=None, motions: bool = False) -> dict:
-    """Every region's model (cut, cap, TetGen, weights), built or reused, before any solve;
-    with ``motions`` also every region's dynamics motions checked on it
-    (``pipelines.stages.dynamics.checked_motions``).
+def region_models(scene: Scene, out: Path, physics=None) -> dict:
+    """Every region's model (cut, cap, TetGen, weights), built or reused, before any solve.
 
-    Returns {region scene name: model}. A region whose cut fails, or whose motion the region
-    cannot perform, is a ``SceneError`` naming ``regions[i]`` and what to change."""
+    Returns {region scene name: model}. A region whose cut fails is a ``SceneError``
+    naming ``regions[i]`` and what to change."""
     from pipelines.tasks import default_physics, model_of
     from tetmesh.build import check_bones
     from tetmesh.procedural import from_scene
@@ -54,16 +52,21 @@ def region_models(scene: Scene, out: Path, physics=None, motions: bool = False) 
             raise SceneError(f"scene '{scene.name}': regions[{i}] ('{r.region_name}') cannot be meshed: {e}. "
                              f"Change regions[{i}].bones or .threshold (where the region is cut) or its "
                              "mesh table") from e
-    if motions:
-        from pipelines.motion_check import MotionCheckError
-        from pipelines.stages.dynamics import checked_motions
-        for i, r in enumerate(scene.regions):
-            try:
-                checked_motions(r, models[r.name])
-            except MotionCheckError as e:
-                raise SceneError(f"scene '{scene.name}': regions[{i}] ('{r.region_name}'): {e} (the scene's "
-                                 "[dynamics] table)") from None
     return models
+
+
+def check_motions(scene: Scene, models: dict) -> None:
+    """Every region's dynamics motions checked on its model (``pipelines.stages.dynamics.
+    checked_motions``) before any solve: a motion a region cannot perform is a ``SceneError``
+    naming ``regions[i]``."""
+    from pipelines.motion_check import MotionCheckError
+    from pipelines.stages.dynamics import checked_motions
+    for i, r in enumerate(scene.regions):
+        try:
+            checked_motions(r, models[r.name])
+        except MotionCheckError as e:
+            raise SceneError(f"scene '{scene.name}': regions[{i}] ('{r.region_name}'): {e} (the scene's "
+                             "[dynamics] table)") from None
 
 
 def composition(scene: Scene, models: dict):
@@ -223,19 +226,19 @@ def cut_error(region: Scene, out: Path, model, poses: int = 3, physics=None) -> 
                                   "code": manifest.code_version("quasistatic")})
     if old and old.get("key") == key:
         return old
+    res = {"key": key, "region_key": model.key, "poses": int(len(theta)),
+           "grown_bones": list(big_scene.region.bones), "grown_tets": int(big.mesh.n_tets)}
     try:
-        return _cut_error(region, model, big, big_scene, theta, x_qs, key, path, physics)
+        res.update(_cut_difference(model, big, theta, x_qs, physics))
     except ValueError as e:          # the grown region's mesh cannot be solved (e.g. a flat tet)
-        res = {"key": key, "region_key": model.key, "cut_err_mm": None, "cut_err_max_mm": None,
-               "poses": int(len(theta)), "vertices": 0, "grown_bones": list(big_scene.region.bones),
-               "grown_tets": int(big.mesh.n_tets), "error": f"the grown region cannot be solved: {e}"}
-        atomic_write_text(path, json.dumps(res, indent=1))
-        return res
+        res.update(cut_err_mm=None, cut_err_max_mm=None, vertices=0,
+                   error=f"the grown region cannot be solved: {e}")
+    atomic_write_text(path, json.dumps(res, indent=1))
+    return res
 
 
-def _cut_error(region, model, big, big_scene, theta, x_qs, key, path, physics) -> dict:
-    """``cut_error``'s measurement, written to ``path``."""
-    from pipelines.store import atomic_write_text
+def _cut_difference(model, big, theta, x_qs, physics) -> dict:
+    """``cut_error``'s measurement: the two solved surface displacements on shared vertices."""
     from pipelines.tasks import resolve
     n, nb = model.mesh.n_surface, big.mesh.n_surface
     src, bsrc = model.surface_source[:n], big.surface_source[:nb]
@@ -250,11 +253,8 @@ def _cut_error(region, model, big, big_scene, theta, x_qs, key, path, physics) -
         diffs.append(1000.0 * np.linalg.norm(u - ub, axis=1))
         conv.append(bool(st.get("converged", False)))
     d = np.array(diffs)
-    res = {"key": key, "region_key": model.key, "cut_err_mm": float(d.mean()), "cut_err_max_mm": float(d.max()), "poses": int(len(theta)),
-           "vertices": int(len(common)), "grown_bones": list(big_scene.region.bones),
-           "grown_tets": int(big.mesh.n_tets), "converged": conv}
-    atomic_write_text(path, json.dumps(res, indent=1))
-    return res
+    return {"cut_err_mm": float(d.mean()), "cut_err_max_mm": float(d.max()), "vertices": int(len(common)),
+            "converged": conv}
 
 
 def qs_motion_error(region: Scene, out: Path, model, frames: int = 10, physics=None) -> dict:

@@ -86,7 +86,7 @@ def character_demo(scene: str | Scene, out: Path = Path("out"), workers: int = 2
 
     Returns the per-region ``pipelines.demo.demo`` records under 'regions', the report path
     under 'report_path' and the total wall time under 'seconds'."""
-    from pipelines.character import character_report, cut_error, qs_motion_error, region_models
+    from pipelines.character import character_report, check_motions, cut_error, qs_motion_error, region_models
     from pipelines.store import claim_output, stage_lock
     out = Path(out)
     scene = scene if isinstance(scene, Scene) else load(scene)
@@ -97,7 +97,8 @@ def character_demo(scene: str | Scene, out: Path = Path("out"), workers: int = 2
     d.mkdir(parents=True, exist_ok=True)
     claim_output(d, scene)
     token = start_run(d)
-    models = region_models(scene, out, physics, motions=True)
+    models = region_models(scene, out, physics)
+    check_motions(scene, models)
     print(f"[character] {scene.name}: {len(models)} regions, "
           + ", ".join(f"{r.region_name} {models[r.name].mesh.n_tets} tets" for r in scene.regions))
     per = {}

@@ -27,6 +27,7 @@ class ModelPhysics:
     mass: np.ndarray
     mean_edge: float
     fixed: np.ndarray          # (3N,) bool kinematic dofs
+    pairs: object | None = None  # ContactSurface of the named pairs (the contact's own unless whole surface)
 
 
 _CACHE: dict = {}
@@ -69,7 +70,7 @@ def model_physics(model) -> ModelPhysics:
     key = (id(model), model.key, model.scene.digest())
     if key in _CACHE:
         return _CACHE[key]
-    from fem.contact import SelfContact
+    from fem.contact import ContactSurface, SelfContact
     from fem.dynamics import lumped_mass
     from fem.potentials import Elastic, PinSprings
     scene, mesh = model.scene, model.mesh
@@ -78,30 +79,18 @@ def model_physics(model) -> ModelPhysics:
     pins = None
     if len(model.spring_nodes):
         pins = PinSprings(model.spring_nodes, mesh.X[model.spring_nodes], scene.pins.stiffness, mesh.n_nodes)
-    contact = None
+    contact = pairs = None
     if whole_surface(scene) or len(model.contact_faces):
         settings = contact_settings(scene, mesh, h)
         contact = SelfContact(contact_surface(scene, mesh, model.contact_faces, settings.dhat), settings)
+        # the named pairs alone: what the pose filter and the motion check turn apart
+        pairs = (contact.surface if not whole_surface(scene) else
+                 ContactSurface(mesh.F, model.contact_faces) if len(model.contact_faces) else None)
     fixed = np.repeat(np.asarray(model.kinematic, bool), 3)
     _CACHE.clear()
     _CACHE[key] = ModelPhysics(elastic, pins, contact, lumped_mass(mesh.X, mesh.T, scene.material.density),
-                               h, fixed)
+                               h, fixed, pairs)
     return _CACHE[key]
-
-
-def _pair_surface(model, ph):
-    """The ContactSurface of the model's named contact pairs (the physics' own unless it is the
-    whole surface), built once per model."""
-    if not whole_surface(model.scene):
-        return ph.contact.surface
-    key = (id(model), model.key)
-    if _PAIRS.get("key") != key:
-        from fem.contact import ContactSurface
-        _PAIRS.update(key=key, surface=ContactSurface(model.mesh.F, model.contact_faces))
-    return _PAIRS["surface"]
-
-
-_PAIRS: dict = {}
 
 
 def skin_penetration(model, thetas: np.ndarray, batch: int = 256) -> np.ndarray:
@@ -112,9 +101,9 @@ def skin_penetration(model, thetas: np.ndarray, batch: int = 256) -> np.ndarray:
     thetas = np.asarray(thetas, np.float64)
     out = np.zeros(len(thetas))
     ph = model_physics(model)
-    if ph.contact is None or not len(model.contact_faces):
+    if ph.pairs is None:
         return out
-    surf, depth = _pair_surface(model, ph), ph.contact.settings.depth
+    surf, depth = ph.pairs, ph.contact.settings.depth
     for s in range(0, len(thetas), batch):      # a loop over poses; each pose is vectorised
         for i, x in enumerate(model.skin(thetas[s:s + batch]), start=s):
             _, d = surf.penetration(x, depth)

@@ -37,8 +37,8 @@ SEED = 8
 # waves grow by half of what is solved: more synchronisation points than doubling, for starts
 # predicted from a longer history
 WAVE_GROWTH = 1.5
-# history poses whose gradients enter a wave's fit: with all of them the dense RBF system took
-# 25 s at 409 poses (character/shoulder_l, start error 2.69 mm; 128 nearest: 2.3 s, 2.92 mm)
+# history poses whose gradients enter a wave's fit, the nearest to the wave: each adds 2k
+# pseudo-points to a dense RBF system, whose solve grows with the cube of its size
 MAX_GRADIENT_POSES = 128
 
 
