@@ -52,7 +52,21 @@ def region_models(scene: Scene, out: Path, physics=None) -> dict:
             raise SceneError(f"scene '{scene.name}': regions[{i}] ('{r.region_name}') cannot be meshed: {e}. "
                              f"Change regions[{i}].bones or .threshold (where the region is cut) or its "
                              "mesh table") from e
+        unsampled = unsampled_bones(r, models[r.name])
+        if unsampled:
+            print(f"[scene] warning: skinning moves regions[{i}] ('{r.region_name}') with {', '.join(unsampled)}, "
+                  f"which its poses do not sample, so its QNN cannot tell those poses apart: add them to "
+                  f"regions[{i}].poses.joints")
     return models
+
+
+def unsampled_bones(region: Scene, model) -> list[str]:
+    """The bones that deform the region's surface (``tetmesh.rig.deforming_bones``) and that its
+    random poses leave at rest (none when ``poses.joints`` is empty: every bone is sampled)."""
+    from tetmesh.rig import deforming_bones
+    joints = set(region.poses.joints)
+    return [] if not joints else [
+        b for b in deforming_bones(model.skeleton, model.W[:model.mesh.n_surface]) if b not in joints]
 
 
 def check_motions(scene: Scene, models: dict) -> None:

@@ -309,13 +309,33 @@ def within_limits(skel: Skeleton, theta, atol: float = 1e-12) -> np.ndarray:
     return np.all((t >= lo - atol) & (t <= hi + atol), axis=(1, 2))
 
 
+def free_bones(skel: Skeleton) -> np.ndarray:
+    """(b,) bool: bones free (±180°) on every axis, the roots and global-orientation bones."""
+    return np.all(skel.limits[..., 1] - skel.limits[..., 0] >= 2 * np.pi - 1e-9, axis=1)
+
+
 def sampled_bones(skel: Skeleton, joints=()) -> np.ndarray:
     """(k,) indices of the bones ``random_poses`` moves: ``joints``, or when empty every bone
     with an anatomical range (all but those free, ±180°, on every axis)."""
     if len(joints):
         return np.asarray(skel.indices(joints))
-    free = np.all(skel.limits[..., 1] - skel.limits[..., 0] >= 2 * np.pi - 1e-9, axis=1)
-    return np.flatnonzero(~free)
+    return np.flatnonzero(~free_bones(skel))
+
+
+def deforming_bones(skel: Skeleton, W, min_weight: float = 0.2) -> tuple[str, ...]:
+    """Names, in rig order, of the bones whose rotation deforms a surface of skinning weights
+    ``W`` (n, b): each bone carrying at least ``min_weight`` of some vertex, and its ancestors,
+    without the free bones (a free root's rotation moves everything rigidly)."""
+    W = np.asarray(W, np.float64)
+    if W.ndim != 2 or W.shape[1] != skel.n_bones:
+        raise ValueError(f"W must be (n, {skel.n_bones}) skinning weights, got {W.shape}")
+    free, parents = free_bones(skel), np.asarray(skel.parents)
+    keep = np.zeros(skel.n_bones, bool)
+    for b in np.flatnonzero(W.max(axis=0, initial=0.0) >= min_weight):     # bones, not vertices
+        while b >= 0 and not keep[b] and not free[b]:
+            keep[b] = True
+            b = int(parents[b])
+    return tuple(skel.names[b] for b in np.flatnonzero(keep))
 
 
 def random_poses(skel: Skeleton, n: int, joints=(), amplitude: float = 1.0, seed: int = 0) -> np.ndarray:

@@ -6,7 +6,7 @@ import pytest
 
 import pipeline_fakes as fakes
 from learn_fixtures import TINY_QNN
-from pipelines.character import composition, grown, region_models
+from pipelines.character import composition, grown, region_models, unsampled_bones
 from pipelines.demo import character_demo, demo
 from tetmesh.scene import SceneError, parse
 
@@ -57,6 +57,19 @@ def test_a_character_runs_each_region_then_composes_them(tmp_path, capsys):
     r2 = json.loads((tmp_path / "fakebody" / "report.json").read_text())
     assert r2["runs"] == 2 and r2["first_run_s"] == r["first_run_s"] and r2["lbs_err_mm"] == r["lbs_err_mm"]
     assert r2["first_run_resumed"] == 0
+
+
+def test_the_bones_that_deform_a_region_but_that_its_poses_leave_at_rest_are_found():
+    from types import SimpleNamespace as NS
+    from tetmesh.character import load_anny
+    ge = load_anny("game_engine").skeleton
+    W = np.zeros((3, ge.n_bones))
+    W[0, ge.index("calf_l")] = W[0, ge.index("foot_l")] = 0.5
+    W[2, ge.index("hand_l")] = 1.0                  # an interior node: not the surface
+    model = NS(skeleton=ge, W=W, mesh=NS(n_surface=2))
+    assert unsampled_bones(NS(poses=NS(joints=("calf_l",))), model) == ["thigh_l", "foot_l"]
+    assert unsampled_bones(NS(poses=NS(joints=("thigh_l", "calf_l", "foot_l"))), model) == []
+    assert unsampled_bones(NS(poses=NS(joints=())), model) == []        # every bone is sampled
 
 
 def test_first_run_seconds_names_the_killed_runs_before_it():

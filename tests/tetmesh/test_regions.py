@@ -37,6 +37,18 @@ def test_the_shipped_character_scene_has_its_regions():
     assert {r.material for r in s.regions} == {s.material}      # one flesh: regions that overlap agree on it
 
 
+def test_the_shipped_character_regions_sample_every_bone_that_deforms_them():
+    from tetmesh.procedural import from_scene
+    from tetmesh.rig import deforming_bones
+    from tetmesh.surface import region_surface
+    s = scene.load("character")
+    ch = from_scene(s.character)
+    for r in s.regions:
+        surf = region_surface(ch, r.region.bones, r.region.threshold)
+        missing = set(deforming_bones(ch.skeleton, surf.W)) - set(r.poses.joints)
+        assert not missing, f"{r.region_name}: skinning moves it with {sorted(missing)}, which it does not sample"
+
+
 @pytest.mark.parametrize("entries,top,needle", [
     ([{"name": "a", "bones": ["upperarm_l"], "contact": {"pairs": [[["upperarm_l"], ["spine_03"]]]}}], {},
      r"regions\[0\] \('a'\)\.contact\.pairs .*spine_03 not in regions\[0\]"),

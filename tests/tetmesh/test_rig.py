@@ -191,6 +191,22 @@ def test_random_poses_default_moves_every_bone_with_a_range(ge):
     assert rig.within_limits(ge, th).all()
 
 
+def test_deforming_bones_are_the_weighted_ones_and_their_ancestors_below_the_free_root(ge):
+    W = np.zeros((3, ge.n_bones))
+    W[0, ge.index("hand_l")] = 0.3                 # pulls in lowerarm, upperarm, clavicle, spines
+    W[0, ge.index("pelvis")] = 0.7                 # free: its rotation is rigid
+    W[1, ge.index("thigh_r")] = 0.19               # below the threshold
+    W[1, ge.index("calf_r")] = 0.81
+    W[2, ge.index("neck_01")] = 1.0
+    got = rig.deforming_bones(ge, W)
+    assert got == ("spine_01", "spine_02", "spine_03", "clavicle_l", "upperarm_l", "lowerarm_l", "hand_l",
+                   "neck_01", "thigh_r", "calf_r")       # thigh_r as calf_r's ancestor, in rig order
+    assert "thigh_r" not in rig.deforming_bones(ge, W[[0, 2]])
+    assert rig.deforming_bones(ge, W, min_weight=0.9) == ("spine_01", "spine_02", "spine_03", "neck_01")
+    with pytest.raises(ValueError, match="skinning weights"):
+        rig.deforming_bones(ge, W[:, :5])
+
+
 def test_unknown_bone_lists_close_names(ge):
     with pytest.raises(ValueError, match="upperarm_l"):
         ge.index("uperarm_l")
