@@ -69,15 +69,15 @@ def unsampled_bones(region: Scene, model) -> list[str]:
         b for b in deforming_bones(model.skeleton, model.W[:model.mesh.n_surface]) if b not in joints]
 
 
-def check_motions(scene: Scene, models: dict) -> None:
+def check_motions(scene: Scene, models: dict, out: Path | None = None) -> None:
     """Every region's dynamics motions checked on its model (``pipelines.stages.dynamics.
-    checked_motions``) before any solve: a motion a region cannot perform is a ``SceneError``
-    naming ``regions[i]``."""
+    checked_motions``, stored under ``out/<region>/motion_check`` when ``out`` is given) before
+    any solve: a motion a region cannot perform is a ``SceneError`` naming ``regions[i]``."""
     from pipelines.motion_check import MotionCheckError
     from pipelines.stages.dynamics import checked_motions
     for i, r in enumerate(scene.regions):
         try:
-            checked_motions(r, models[r.name])
+            checked_motions(r, models[r.name], None if out is None else Path(out) / r.name / "motion_check")
         except MotionCheckError as e:
             raise SceneError(f"scene '{scene.name}': regions[{i}] ('{r.region_name}'): {e} (the scene's "
                              "[dynamics] table)") from None

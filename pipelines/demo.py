@@ -98,7 +98,7 @@ def character_demo(scene: str | Scene, out: Path = Path("out"), workers: int = 2
     claim_output(d, scene)
     token = start_run(d)
     models = region_models(scene, out, physics)
-    check_motions(scene, models)
+    check_motions(scene, models, out)
     print(f"[character] {scene.name}: {len(models)} regions, "
           + ", ".join(f"{r.region_name} {models[r.name].mesh.n_tets} tets" for r in scene.regions))
     per = {}

@@ -11,7 +11,8 @@ A motion the dynamics stage simulates must be one the region can perform:
   corrected by the smallest extra rotation of each contact pair's moving side
   (the first side's top bones: the shoulder for an arm) about its joint, away
   from the other side, ramped in and out over ``RAMP_SECONDS`` so the correction
-  adds no jerk; a frame no rotation within the joint limits separates is refused.
+  adds no jerk (a frame the ramp leaves inside is turned further, about its own axis);
+  a frame no rotation within the joint limits separates is refused.
 """
 from __future__ import annotations
 
@@ -25,7 +26,8 @@ from tetmesh.rig import clamp_to_limits, euler_xyz, forward_kinematics, posed_jo
 
 RAMP_SECONDS = 0.1        # half-width of the correction's ramp
 MAX_ANGLE = np.pi / 3     # largest correction tried (rad)
-BISECTIONS = 12           # correction angle to MAX_ANGLE / 2^12
+GRID = 64                 # angles tried from 0 to MAX_ANGLE
+REPAIRS = 4               # rounds that turn frames the ramp left inside further
 
 
 class MotionCheckError(ValueError):
@@ -104,15 +106,25 @@ def separated(model, scene, motion: Motion, refuse: bool = True) -> tuple[Motion
             f"{', '.join(skel.names[b] for b in movers)} within the joint limits separates them; "
             "trim the motion, retarget it with a joint map that suits this character, or raise "
             "[poses] max_skin_penetration")
-    ramp, src = _ramped(angle, max(1, int(round(RAMP_SECONDS * motion.fps))))
-    out = theta.copy()
-    on = np.flatnonzero(ramp > 0)
-    for f in on:
-        out[f] = _rotated(skel, theta[f], movers, axes[src[f]], ramp[f])
-    after = skin_penetration(model, out)
-    if refuse and after.max() > limit * (1 + 1e-6):
-        f = np.flatnonzero(after > limit * (1 + 1e-6))
-        raise MotionCheckError(f"motion {motion.name!r}: the ramped correction leaves frames {f[:8].tolist()} "
+    w = max(1, int(round(RAMP_SECONDS * motion.fps)))
+    for _ in range(REPAIRS + 1):
+        ramp, src = _ramped(angle, w)
+        out = theta.copy()
+        on = np.flatnonzero(ramp > 0)
+        for f in on:
+            out[f] = _rotated(skel, theta[f], movers, axes[src[f]], ramp[f])
+        after = skin_penetration(model, out)
+        still = np.setdiff1d(np.flatnonzero(after > limit * (1 + 1e-6)), refused)
+        if not len(still):
+            break
+        # a frame turned about a neighbour's axis, or between two passing angles, can stay
+        # inside: it takes its own axis, one grid step past the angle the ramp gave it
+        for f in still:
+            if angle[f] == 0.0:
+                axes[f] = _away_axes(model, skel, theta[f], movers, others)
+            angle[f] = min(max(angle[f], ramp[f]) + MAX_ANGLE / GRID, MAX_ANGLE)
+    if refuse and len(still):
+        raise MotionCheckError(f"motion {motion.name!r}: the ramped correction leaves frames {still[:8].tolist()} "
                                f"{1000 * after.max():.3g} mm inside; raise [poses] max_skin_penetration")
     return replace(motion, theta=out), Correction(tuple(int(f) for f in on), float(ramp.max()), float(pen.max()), float(after.max()))
 
@@ -178,20 +190,17 @@ def _rotated(skel, theta: np.ndarray, movers, axes: np.ndarray, angle: float) ->
 
 
 def _smallest_angle(model, skel, theta, movers, axes, limit) -> float | None:
-    """Smallest angle (bisection to MAX_ANGLE / 2^BISECTIONS) whose rotation leaves at most
-    ``limit`` skinned interpenetration; None when MAX_ANGLE does not."""
+    """Smallest of GRID angles from 0 to MAX_ANGLE from which every larger one leaves at most
+    ``limit`` skinned interpenetration; None when MAX_ANGLE does not. The measured depth is
+    not monotone in the angle (a vertex leaves and re-enters the contact band), so a
+    bisection may stop at a lone passing angle between failing ones."""
     from pipelines.model_physics import skin_penetration
-
-    def ok(a):
-        return skin_penetration(model, _rotated(skel, theta, movers, axes, a)[None])[0] <= limit
-
-    if not ok(MAX_ANGLE):
-        return None
-    lo, hi = 0.0, MAX_ANGLE
-    for _ in range(BISECTIONS):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (lo, mid) if ok(mid) else (mid, hi)
-    return hi
+    grid = np.linspace(0.0, MAX_ANGLE, GRID + 1)
+    fails = np.flatnonzero(skin_penetration(model, np.stack(
+        [_rotated(skel, theta, movers, axes, a) for a in grid])) > limit)
+    if not len(fails):
+        return 0.0
+    return None if fails[-1] == GRID else float(grid[fails[-1] + 1])
 
 
 def _ramped(angle: np.ndarray, w: int) -> tuple[np.ndarray, np.ndarray]:

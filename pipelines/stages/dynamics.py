@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -31,16 +32,46 @@ def dynamics_motions(scene) -> tuple[str, ...]:
     return names or ("sweep",)
 
 
-def checked_motions(scene, model) -> dict:
+def checked_motions(scene, model, cache: Path | None = None) -> dict:
     """{name: (motion, correction or None)}: the scene's dynamics motions as the stage simulates
     them, each checked and separated (``motion_check.checked_motion``: a MotionCheckError names
-    the frames and the fix) before any solve."""
+    the frames and the fix) before any solve. With ``cache`` (a directory), a motion checked
+    before with the same model, frames, limits and code is read back, not checked again."""
     dyn = scene.dynamics
     out = {}
     for name in dynamics_motions(scene):
         m = poses.motion(name, model.skeleton, fps=dyn.fps, seconds=dyn.seconds, joints=scene.poses.joints)
-        out[name] = checked_motion(model, scene, m)
+        out[name] = checked_motion(model, scene, m) if cache is None else _stored_check(model, scene, m, Path(cache))
     return out
+
+
+def _stored_check(model, scene, m, cache: Path):
+    """``checked_motion`` of ``m`` through ``cache/<name>.npz``, keyed by all that decides it."""
+    from pipelines import motion_check, model_physics
+    from pipelines.motion_check import Correction
+    from tetmesh.io import atomic_savez
+    limits = manifest.inputs_digest({"max_skin_penetration": scene.poses.max_skin_penetration,
+                                     "max_frame_step": scene.dynamics.max_frame_step,
+                                     "contact": scene.to_dict().get("contact")})
+    code = "|".join(manifest.source_digest(Path(mod.__file__)) for mod in (motion_check, model_physics))
+    key = manifest.sample_key(limits, model.key, np.concatenate([np.ravel(m.theta), np.ravel(m.root_translation)]),
+                              code, f"{m.name}|{m.fps}")
+    path = cache / f"{m.name}.npz"
+    try:
+        with np.load(path) as z:
+            if str(z["key"]) == key:
+                corr = None if not int(z["corrected"]) else Correction(
+                    tuple(int(f) for f in z["frames"]), float(z["max_angle"]), float(z["before"]), float(z["after"]))
+                return replace(m, theta=z["theta"]), corr
+    except (OSError, KeyError, ValueError):
+        pass                                    # missing, stale or unreadable: check again
+    fixed, corr = checked_motion(model, scene, m)
+    cache.mkdir(parents=True, exist_ok=True)
+    atomic_savez(path, key=key, theta=np.asarray(fixed.theta, np.float64), corrected=int(corr is not None),
+                 frames=np.asarray(corr.frames if corr else (), np.int64),
+                 max_angle=corr.max_angle if corr else 0.0, before=corr.before if corr else 0.0,
+                 after=corr.after if corr else 0.0)
+    return fixed, corr
 
 
 def dynamics(scene, out: Path, workers: int = 2, scheduler: str | None = None, progress: bool = True,
@@ -69,7 +100,7 @@ def _dynamics(scene, out, workers, scheduler, progress, physics, segment_frames)
     inputs = manifest.physics_inputs(scene, "dynamics")
     ih, code = manifest.inputs_digest(inputs), manifest.code_version("dynamics")
     motions, corrections = {}, {}
-    for name, (m, corr) in checked_motions(scene, model).items():     # before any solve
+    for name, (m, corr) in checked_motions(scene, model, d / "motion_check").items():   # before any solve
         if corr is not None:
             corrections[name] = corr.to_dict()
         segs = []

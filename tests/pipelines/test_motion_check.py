@@ -170,3 +170,34 @@ def test_a_segment_is_the_same_on_one_and_two_threads(arm, tmp_path):
     assert np.array_equal(one["iterations"], two["iterations"]) and one["converged"].all()
     travel = np.abs(one["X"][-1] - one["X"][0]).max()
     assert travel > 1e-3 and np.abs(one["X"] - two["X"]).max() <= 1e-12 * max(travel, 1.0) + 1e-12
+
+
+def test_the_correction_angle_is_one_past_which_every_larger_angle_separates(monkeypatch):
+    # a depth that leaves the contact band at a lone angle and comes back: not the answer
+    import pipelines.model_physics as mp
+    monkeypatch.setattr(motion_check, "_rotated", lambda skel, th, movers, axes, a: np.full((1, 3), a))
+    lone = motion_check.MAX_ANGLE / 2                         # where a bisection looks first
+    depth = lambda a: np.where(np.isclose(a, lone) | (a > 0.9), 0.0, 0.05)
+    monkeypatch.setattr(mp, "skin_penetration", lambda model, th: depth(np.asarray(th)[:, 0, 0]))
+    a = motion_check._smallest_angle(None, None, np.zeros((1, 3)), [0], np.zeros((1, 3)), 0.01)
+    assert 0.9 < a <= 0.9 + motion_check.MAX_ANGLE / motion_check.GRID
+    monkeypatch.setattr(mp, "skin_penetration", lambda model, th: np.full(len(th), 0.05))
+    assert motion_check._smallest_angle(None, None, np.zeros((1, 3)), [0], np.zeros((1, 3)), 0.01) is None
+
+
+def test_a_stored_motion_check_is_read_back_and_redone_when_its_limits_change(arm, tmp_path, monkeypatch):
+    import dataclasses
+    import importlib
+    stage = importlib.import_module("pipelines.stages.dynamics")   # the package exports the stage function by that name
+    scene, model, _ = arm
+    first = stage.checked_motions(scene, model, tmp_path)
+    calls = []
+    monkeypatch.setattr(stage, "checked_motion", lambda *a: calls.append(a) or checked_motion(*a))
+    again = stage.checked_motions(scene, model, tmp_path)
+    assert not calls and first.keys() == again.keys()
+    for k in first:
+        np.testing.assert_array_equal(first[k][0].theta, again[k][0].theta)
+        assert first[k][1] == again[k][1]
+    looser = dataclasses.replace(scene, poses=dataclasses.replace(scene.poses, max_skin_penetration=0.05))
+    stage.checked_motions(looser, model, tmp_path)
+    assert len(calls) == len(first)
