@@ -99,7 +99,7 @@ def character_report(scene: Scene, out: Path, models: dict) -> tuple[Path, bool]
     the per-region table, the regions' largest disagreement, the runtime on every vertex.
     Returns (html path, reused): reused while every region's report and cut error, the
     compose table and this module's code are what the stored report was made from."""
-    from pipelines import manifest
+    from pipelines import manifest, poses, runtime as runtime_code
     from pipelines.learn import load_springs, motion_data, qnn_dir
     from pipelines.report.evaluate import motion_errors, springs_gain
     from qnn.infer import QNN
@@ -110,7 +110,7 @@ def character_report(scene: Scene, out: Path, models: dict) -> tuple[Path, bool]
                      for f in ("report.json", "cut_error.json", "qs_motion.json")]
                     for r in scene.regions],
         "compose": scene.digest("compose"),
-        "code": [manifest.source_digest(Path(m.__file__)) for m in (sys.modules[__name__], tetmesh.compose)]})
+        "code": [manifest.source_digest(Path(m.__file__)) for m in (sys.modules[__name__], tetmesh.compose, runtime_code)]})
     old = manifest.read_json(d / "report.json")
     if old and old.get("key") == key and (d / "report.html").exists():
         print(f"[report] {scene.name}: reused ({d / 'report.html'})")
@@ -148,7 +148,9 @@ def character_report(scene: Scene, out: Path, models: dict) -> tuple[Path, bool]
     err = {k: 1000.0 * np.linalg.norm(comp.compose(zero, disp[k]) - truth, axis=-1) for k in ("skinning", "qnn", "springs")}
     mean = {k: float(v[:, sim].mean()) for k, v in err.items()}
     overlap, pair = comp.overlap(disp["truth"])
-    runtime = whole_body_cost(models, comp, per_region)
+    ch = next(iter(models.values())).character
+    played = poses.motion(test[0], ch.skeleton, fps=test[1], seconds=scene.dynamics.seconds)
+    runtime = whole_body_cost(models, comp, per_region, played.theta, test[1], d / "runtime")
     result = {
         "key": key, "scene": scene.name, "surface_vertices": int(comp.n), "simulated_vertices": int(sim.sum()),
         "test_motion": test[0], "test_frames": test[2], "regions": rows,
@@ -314,37 +316,35 @@ def qs_motion_error(region: Scene, out: Path, model, frames: int = 10, physics=N
     return res
 
 
-def whole_body_cost(models: dict, comp, per_region: dict, repeats: int = 7) -> dict:
-    """Measured ms per frame, one core, of the whole character: skinning of every vertex, each
-    region's QNN and springs update on its rows, and the composition."""
-    import scipy.sparse as sp
-    from pipelines.report.costs import median_ms, one_torch_thread, spring_step
+def whole_body_cost(models: dict, comp, per_region: dict, theta: np.ndarray, fps: float, work: Path,
+                    repeats: int = 7) -> dict:
+    """Measured ms per frame, one core, of the whole character as an engine runs it
+    (``pipelines.runtime.BodyRuntime``: every vertex skinned, each region's QNN in ONNX and its
+    springs on the rows it weighs, composed) on the frames ``theta`` (N, b, 3) of a motion at ``fps``, and
+    of the skinning alone. The QNNs are exported (checked against torch) into ``work``."""
+    from pipelines.report.costs import median_ms
+    from pipelines.runtime import BodyRuntime, RegionRuntime
+    from qnn.export import export_onnx
+    from qnn.onnxrt import onnx_d_local, onnx_session
     from tetmesh.rig import forward_kinematics
-    from tetmesh.skinning import lbs_transforms, polar_rotations
+    from tetmesh.skinning import lbs_transforms
     ch = next(iter(models.values())).character
-    W, V = sp.csr_matrix(np.asarray(ch.W)), np.asarray(ch.V, np.float64)
-    th = np.zeros((1, ch.skeleton.n_bones, 3))
-    steps = [spring_step(params) for _, _, params in per_region.values()]
+    regions = []
+    for name, (m, qnn, params) in per_region.items():
+        sess = onnx_session(export_onnx(qnn, Path(work) / f"{name}.onnx"))
+        regions.append(RegionRuntime(qnn.joint_index, lambda f, s=sess: onnx_d_local(s, f), params.ks, params.kd))
+    rt = BodyRuntime(ch.skeleton, ch.V, ch.W, comp, regions, fps)
+    frames = iter(np.resize(np.arange(len(theta)), 10 ** 6))
 
     def skin():
-        A = lbs_transforms(W, forward_kinematics(ch.skeleton, th))[0]
-        return A, np.einsum("nij,nj->ni", A[:, :, :3], V) + A[:, :, 3]
+        A = lbs_transforms(rt.W, forward_kinematics(rt.skeleton, theta[next(frames)][None]))[0]
+        return A[:, :, 0] * rt.V[:, 0:1] + A[:, :, 1] * rt.V[:, 1:2] + A[:, :, 2] * rt.V[:, 2:3] + A[:, :, 3]
 
-    def frame():
-        A, x = skin()
-        u = []
-        for (m, qnn, _), rows, target, step in zip(per_region.values(), comp.rows, comp.target, steps):
-            d = np.zeros((m.mesh.n_surface, 3))
-            d[rows] = np.einsum("nij,nj->ni", polar_rotations(A[target, :, :3], method="newton"),
-                                qnn.d_local(th)[0][rows])
-            step()
-            u.append(d)
-        return comp.compose(x, u)
-
-    with one_torch_thread():
-        t_skin = median_ms(skin, repeats=repeats)
-        t_all = median_ms(frame, repeats=repeats)
-    return {"skinning_ms": t_skin, "total_ms": t_all, "vertices": int(comp.n)}
+    for _ in range(3):                  # past the springs' start: a frame out per frame in
+        rt.push(theta[next(frames)])
+    return {"skinning_ms": median_ms(skin, repeats=repeats), "total_ms": median_ms(lambda: rt.push(theta[next(frames)]),
+                                                                                  repeats=repeats),
+            "vertices": int(comp.n), "simulated_vertices": int(len(rt.simulated)), "qnn_runtime": "onnxruntime"}
 
 
 def _pictures(models: dict, comp, err: dict, per_region: dict, pics: Path) -> dict:
@@ -418,7 +418,8 @@ Test motion <b>{h.escape(r['test_motion'])}</b> ({r['test_frames']} frames, neve
 backward Euler composed over the simulated vertices:
 skinning <b>{r['lbs_err_mm']:.3f} mm</b>, skinning + QNN <b>{r['qnn_err_mm']:.3f} mm</b>,
 + springs <b>{r['springs_err_mm']:.3f} mm</b> (springs gain {r['springs_gain']:.2f}).
-Runtime {r['runtime_ms_per_frame']:.3g} ms a frame for all {r['surface_vertices']} vertices on one core,
+Runtime {r['runtime_ms_per_frame']:.3g} ms a frame for all {r['surface_vertices']} vertices on one core (skinning
+{r['cost_ms_per_frame']['skinning_ms']:.3g} ms; the QNNs in onnxruntime, springs and composition the rest),
 against {r['sim_s_per_frame']:.3g} s a frame simulated. The regions disagree by at most
 {r['overlap_err_mm']:.3g} mm where they overlap ({h.escape(r['overlap_pair'] or 'no overlap')}).
 On held-out quasistatic poses the QNN is at {cell(r['qnn_heldout_err_mm'])} mm (skinning

@@ -140,6 +140,128 @@ class Deformer:
         return {k: r[k] for k in r.files}
 
 
+@dataclass(frozen=True)
+class RegionRuntime:
+    """One simulated region at runtime: the bones feeding its QNN (``joint_index``), the QNN
+    ``d_local``: (1, J*9) float32 rotation features -> (1, n_r, 3) local displacements of its
+    surface rows (an ONNX session's ``qnn.onnxrt.onnx_d_local``, or ``qnn.infer.predict``),
+    and its springs ``ks``, ``kd`` (n_r,)."""
+    joint_index: np.ndarray
+    d_local: object
+    ks: np.ndarray
+    kd: np.ndarray
+
+
+class BodyRuntime:
+    """Skinning + QNN + springs of a whole character, a frame at a time on one core.
+
+    Every vertex is skinned; each region's QNN displaces, and its springs follow, only
+    the rows its composition weighs (``tetmesh.compose.Composition``, weight > 0); the
+    regions' displacements are blended by the composition's weights in one sparse
+    product. The springs' cubic needs two frames of look-ahead, so ``push(theta)``
+    returns the frame two before (None for the first), and ``flush()`` the last one;
+    the frames equal ``comp.compose`` of each region's springs trajectory
+    (``springs.runtime.run``) to round-off.
+    """
+
+    def __init__(self, skeleton, V, W, comp, regions, fps: float):
+        import scipy.sparse as sp
+        from springs.runtime import FrameStepper
+        if len(regions) != len(comp.rows):
+            raise ValueError(f"{len(regions)} region runtimes for a composition of {len(comp.rows)} regions")
+        self.skeleton, self.V, self.W = skeleton, np.asarray(V, np.float64), sp.csr_matrix(W)
+        self.regions, self.dt = tuple(regions), 1.0 / float(fps)
+        den = comp.total_weight()
+        keep = [w > 0 for w in comp.weight]
+        self.rows = [r[k] for r, k in zip(comp.rows, keep)]
+        targets = [t[k] for t, k in zip(comp.target, keep)]
+        self.simulated = np.unique(np.concatenate(targets)) if targets else np.zeros(0, np.int64)
+        self.pos = [np.searchsorted(self.simulated, t) for t in targets]
+        alpha = np.concatenate([w[k] / den[t] for w, k, t in zip(comp.weight, keep, targets)])
+        cols = np.arange(len(alpha))
+        self.blend = sp.csr_matrix((alpha, (np.concatenate(self.pos), cols)), shape=(len(self.simulated), len(alpha)))
+        self.steppers = [FrameStepper(np.asarray(g.ks)[r], np.asarray(g.kd)[r], self.dt)
+                         for g, r in zip(self.regions, self.rows)]
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the motion: the next ``push`` starts a new one."""
+        self._hist, self._state = [], None
+
+    def pose(self, theta) -> tuple[np.ndarray, list]:
+        """Skinned positions (n, 3) of every vertex and, per region, skinning + QNN
+        positions (k_r, 3) of its weighed rows, for one pose theta (b, 3)."""
+        from qnn.skin import rotation_features
+        from tetmesh.rig import forward_kinematics
+        from tetmesh.skinning import lbs_transforms, polar_rotations
+        th = np.asarray(theta, np.float64)[None]
+        A = lbs_transforms(self.W, forward_kinematics(self.skeleton, th))[0]
+        V = self.V
+        x = A[:, :, 0] * V[:, 0:1] + A[:, :, 1] * V[:, 1:2] + A[:, :, 2] * V[:, 2:3] + A[:, :, 3]
+        Au = A[self.simulated]
+        R = polar_rotations(Au, method="newton")
+        xu = x[self.simulated]
+        nets = []
+        for g, rows, pos in zip(self.regions, self.rows, self.pos):
+            d = np.asarray(g.d_local(rotation_features(th, g.joint_index))[0], np.float64)[rows]
+            Rp = R[pos]
+            nets.append(xu[pos] + Rp[:, :, 0] * d[:, 0:1] + Rp[:, :, 1] * d[:, 1:2] + Rp[:, :, 2] * d[:, 2:3])
+        return x, nets
+
+    def push(self, theta) -> np.ndarray | None:
+        """Take the next frame's pose; return the whole surface (n, 3) two frames before it."""
+        h = self._hist
+        h.append(self.pose(theta))
+        if len(h) == 1:
+            return None
+        if len(h) == 2:                  # the springs start on the QNN, at its first difference
+            self._state = [(a.copy(), (b - a) / self.dt) for a, b in zip(h[0][1], h[1][1])]
+            return self._emit(h[0])
+        if len(h) == 3:                  # the first interval: a ghost sample before frame 0
+            return self._advance(_ghost(h[0], h[1]), h[0], h[1], h[2][1])
+        out = self._advance(h[0][1], h[1], h[2], h[3][1])
+        h.pop(0)
+        return out
+
+    def flush(self) -> np.ndarray | None:
+        """The last frame of the motion (its interval takes a ghost sample after it)."""
+        h = self._hist
+        if len(h) < 2:
+            return None
+        before = h[-3][1] if len(h) >= 3 else _ghost(h[0], h[1])
+        out = self._advance(before, h[-2], h[-1], _ghost(h[-1], h[-2]))
+        self._hist = []
+        return out
+
+    def _advance(self, w0, w1, w2, w3) -> np.ndarray:
+        """Springs one interval on the window (w0, w1, w2, w3): w1, w2 (skin, nets) samples,
+        w0, w3 nets; the frame of w2."""
+        for st, (x, v), a, b, c, d in zip(self.steppers, self._state, w0, w1[1], w2[1], w3):
+            st.advance(x, v, a, b, c, d)
+        return self._emit(w2)
+
+    def _emit(self, sample) -> np.ndarray:
+        x = sample[0]
+        xu = x[self.simulated]
+        out = x.copy()
+        if self.pos:
+            out[self.simulated] += self.blend @ np.concatenate([s - xu[p] for (s, _), p in zip(self._state, self.pos)])
+        return out
+
+    def play(self, theta) -> np.ndarray:
+        """(N, n, 3) whole-surface positions of a motion theta (N, b, 3), N >= 2."""
+        self.reset()
+        out = [f for f in (self.push(t) for t in theta) if f is not None]
+        out.append(self.flush())
+        self.reset()
+        return np.stack(out)
+
+
+def _ghost(a, b) -> list:
+    """Per region, the sample mirrored past ``a`` from ``b`` (2 a − b) of two (skin, nets) samples."""
+    return [2.0 * x - y for x, y in zip(a[1], b[1])]
+
+
 def polar_rotations(M) -> np.ndarray:
     """(..., 3, 3) rotation factors of blended skinning transforms (``tetmesh.skinning``'s Newton
     polar iteration); a transform without one (det <= 0) is a ``BundleError``."""

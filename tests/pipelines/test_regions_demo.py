@@ -138,3 +138,51 @@ def test_a_stage_on_a_multi_region_scene_runs_each_region(monkeypatch, tmp_path,
     for r in ("up", "low"):
         assert (out / "fakebody" / r / "quasistatic.h5").exists()
     assert not (out / "fakebody" / "quasistatic.h5").exists()      # the character itself is no region
+
+
+def test_the_whole_body_runtime_streams_the_composed_springs_of_every_region(tmp_path):
+    # per frame, two frames behind its input: the composition of each region's springs
+    # trajectory over the whole motion, run offline on skinning + the same QNN
+    from pipelines.runtime import BodyRuntime, RegionRuntime
+    from qnn.skin import rotation_features
+    from springs.runtime import FrameStepper, run
+    from tetmesh.rig import forward_kinematics
+    from tetmesh.skinning import lbs, lbs_transforms, polar_rotations
+    sc = parse(SCENE)
+    models = region_models(sc, tmp_path, fakes.PHYSICS)
+    comp = composition(sc, models)
+    ch = next(iter(models.values())).character
+    skel, rng = ch.skeleton, np.random.default_rng(5)
+    regions = []
+    for m in models.values():
+        J, n = 2, m.mesh.n_surface
+        M = rng.normal(size=(J * 9, n * 3)) * 2e-3
+        regions.append(RegionRuntime(np.arange(J), lambda f, M=M, n=n: np.tanh(f @ M).reshape(len(f), n, 3),
+                                     rng.uniform(20, 400, n), rng.uniform(0.5, 5, n)))
+    import tetmesh.compose
+    # the whole bar (every vertex simulated), and its upper region alone (the rest skinned)
+    upper = tetmesh.compose.Composition(comp.n, comp.rows[:1], comp.target[:1], comp.weight[:1], comp.names[:1])
+    for c, regs in ((comp, regions), (upper, regions[:1])):
+        rt = BodyRuntime(skel, ch.V, ch.W, c, regs, fps=30.0)
+
+        def offline(theta):
+            G = forward_kinematics(skel, theta)
+            x, A, u = lbs(ch.V, ch.W, G), lbs_transforms(ch.W, G), []
+            for g, rows, t in zip(regs, c.rows, c.target):
+                d = g.d_local(rotation_features(theta, g.joint_index))[:, rows]
+                net = x[:, t] + np.einsum("fnij,fnj->fni", polar_rotations(A[:, t]), d)
+                full = np.zeros((len(theta), len(g.ks), 3))
+                full[:, rows] = run(FrameStepper(g.ks[rows], g.kd[rows], 1 / 30.0), net).x - x[:, t]
+                u.append(full)
+            return x, c.compose(x, u)
+
+        for N in (9, 3, 2):              # steady state, and the motions too short for one
+            theta = np.zeros((N, skel.n_bones, 3))
+            theta[:, :2] = 0.3 * np.sin(np.linspace(0, 2, N))[:, None, None] * rng.normal(size=(2, 3))
+            x, want = offline(theta)
+            got = rt.play(theta)
+            assert got.shape == want.shape == (N, comp.n, 3)
+            moved = np.linalg.norm(want - x, axis=-1)
+            assert moved.max() > 1e-4 and np.all(moved[:, ~c.simulated] == 0)
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    assert comp.simulated.all() and not upper.simulated.all()
