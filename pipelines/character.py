@@ -16,6 +16,7 @@ parse time): each a ``SceneError`` naming the region key and the fix.
 """
 from __future__ import annotations
 
+import inspect
 import json
 import sys
 import time
@@ -135,6 +136,7 @@ def character_report(scene: Scene, out: Path, models: dict) -> tuple[Path, bool]
                "springs_gain": rep["springs_gain"], "sim_s_per_frame": rep["sim_s_per_frame"],
                "qnn_heldout_err_mm": rep.get("qnn_heldout_err_mm"), "lbs_heldout_err_mm": rep.get("lbs_heldout_err_mm"),
                "cut_err_mm": cut.get("cut_err_mm"), "cut_err_max_mm": cut.get("cut_err_max_mm"),
+               "cut_err_interior_mm": cut.get("cut_err_interior_mm"),
                "qnn_qs_motion_err_mm": qsm.get("qnn_qs_motion_err_mm"),
                "lbs_qs_motion_err_mm": qsm.get("lbs_qs_motion_err_mm"), "vertices": int(len(comp_rows(m)))}
         rows.append(row)
@@ -158,7 +160,7 @@ def character_report(scene: Scene, out: Path, models: dict) -> tuple[Path, bool]
         "poses": int(min(r["poses"] for r in rows)),
         "lbs_err_mm": mean["skinning"], "qnn_err_mm": mean["qnn"], "springs_err_mm": mean["springs"],
         **{k: _vertex_mean(rows, k) for k in ("qnn_heldout_err_mm", "lbs_heldout_err_mm", "qnn_qs_motion_err_mm",
-                                              "lbs_qs_motion_err_mm", "cut_err_mm")},
+                                              "lbs_qs_motion_err_mm", "cut_err_mm", "cut_err_interior_mm")},
         "springs_gain": springs_gain(mean["springs"], mean["qnn"]),
         "runtime_ms_per_frame": runtime["total_ms"], "cost_ms_per_frame": runtime,
         "sim_s_per_frame": float(sum(r["sim_s_per_frame"] for r in rows)),
@@ -222,7 +224,8 @@ def cut_error(region: Scene, out: Path, model, poses: int = 3, physics=None) -> 
     """What cutting the region with skinned caps costs: at ``poses`` of its converged training
     poses (spread evenly), the region's solved surface displacement against that of the region
     grown a bone past every cut, on the character vertices both hold, in mm (mean over vertices
-    and poses, and max). Stored in ``OUT/<region>/cut_error.json`` under a key of both models
+    and poses, and max; and the mean on the interior, the vertices at least ``[compose] width``
+    from the caps, where the composition takes the region's solution unblended). Stored in ``OUT/<region>/cut_error.json`` under a key of both models
     and the poses; reused while that holds."""
     import h5py
     from pipelines import manifest
@@ -239,23 +242,25 @@ def cut_error(region: Scene, out: Path, model, poses: int = 3, physics=None) -> 
     big_scene = grown(region, tuple(old["grown_bones"]) if same else None)
     big = model_of(physics, big_scene, out)
     key = manifest.inputs_digest({"region": model.key, "grown": big.key, "theta": theta.tolist(),
-                                  "code": manifest.code_version("quasistatic")})
+                                  "code": manifest.code_version("quasistatic"), "width": region.compose.width,
+                                  "measure": inspect.getsource(_cut_difference)})
     if old and old.get("key") == key:
         return old
     res = {"key": key, "region_key": model.key, "poses": int(len(theta)),
            "grown_bones": list(big_scene.region.bones), "grown_tets": int(big.mesh.n_tets)}
     try:
-        res.update(_cut_difference(model, big, theta, x_qs, physics))
+        res.update(_cut_difference(model, big, theta, x_qs, physics, region.compose.width))
     except ValueError as e:          # the grown region's mesh cannot be solved (e.g. a flat tet)
-        res.update(cut_err_mm=None, cut_err_max_mm=None, vertices=0,
+        res.update(cut_err_mm=None, cut_err_max_mm=None, cut_err_interior_mm=None, vertices=0,
                    error=f"the grown region cannot be solved: {e}")
     atomic_write_text(path, json.dumps(res, indent=1))
     return res
 
 
-def _cut_difference(model, big, theta, x_qs, physics) -> dict:
+def _cut_difference(model, big, theta, x_qs, physics, width: float) -> dict:
     """``cut_error``'s measurement: the two solved surface displacements on shared vertices."""
     from pipelines.tasks import resolve
+    from tetmesh.compose import cap_distance
     n, nb = model.mesh.n_surface, big.mesh.n_surface
     src, bsrc = model.surface_source[:n], big.surface_source[:nb]
     common, ia, ib = np.intersect1d(src[src >= 0], bsrc[bsrc >= 0], return_indices=True)
@@ -269,8 +274,10 @@ def _cut_difference(model, big, theta, x_qs, physics) -> dict:
         diffs.append(1000.0 * np.linalg.norm(u - ub, axis=1))
         conv.append(bool(st.get("converged", False)))
     d = np.array(diffs)
+    inner = cap_distance(model.mesh.X[:n], model.mesh.F, model.cap[:n], limit=width)[ia] >= width
     return {"cut_err_mm": float(d.mean()), "cut_err_max_mm": float(d.max()), "vertices": int(len(common)),
-            "converged": conv}
+            "cut_err_interior_mm": float(d[:, inner].mean()) if inner.any() else None,
+            "interior_vertices": int(inner.sum()), "converged": conv}
 
 
 def qs_motion_error(region: Scene, out: Path, model, frames: int = 10, physics=None) -> dict:
@@ -387,6 +394,7 @@ HEADERS = {"name": "region", "tets": "tets", "poses": "poses", "lbs_err_mm": "sk
            "lbs_heldout_err_mm": "skinning, held-out poses", "qnn_heldout_err_mm": "QNN, held-out poses",
            "lbs_qs_motion_err_mm": "skinning, QS test frames", "qnn_qs_motion_err_mm": "QNN, QS test frames",
            "cut_err_mm": "cut error mean", "cut_err_max_mm": "cut error max",
+           "cut_err_interior_mm": "cut error, interior",
            "sim_s_per_frame": "simulated s / frame"}
 
 
@@ -395,7 +403,7 @@ def _html(r: dict) -> str:
     import html as h
     cols = ("name", "tets", "poses", "lbs_err_mm", "qnn_err_mm", "springs_err_mm", "springs_gain",
             "lbs_heldout_err_mm", "qnn_heldout_err_mm", "lbs_qs_motion_err_mm", "qnn_qs_motion_err_mm",
-            "cut_err_mm", "cut_err_max_mm", "sim_s_per_frame")
+            "cut_err_mm", "cut_err_max_mm", "cut_err_interior_mm", "sim_s_per_frame")
 
     def cell(v):
         return "—" if v is None else f"{v:.3g}" if isinstance(v, float) else h.escape(str(v))
@@ -403,7 +411,9 @@ def _html(r: dict) -> str:
     captions = {"error_qnn": "skinning + QNN: error on the test motion", "heat_kd": "spring damping kd",
                 "error_springs": "skinning + QNN + springs: error on the test motion", "heat_ks": "spring stiffness ks"}
     cut = (f"Cutting each region with skinned caps costs {cell(r['cut_err_mm'])} mm (mean over its vertices, "
-           "against the region grown a bone past its cuts)." if r["cut_err_mm"] is not None else
+           "against the region grown a bone past its cuts), and "
+           f"{cell(r.get('cut_err_interior_mm'))} mm on the interior (at least the compose width from the caps, "
+           "where the composition takes the region's solution unblended)." if r["cut_err_mm"] is not None else
            "What cutting each region with skinned caps costs (against the region grown a bone past its cuts) "
            "is in the table; it was not measured for every region.")
     pics = "".join(f'<figure><img src="report/{f}" width="720"><figcaption>{h.escape(captions.get(k, k))}'

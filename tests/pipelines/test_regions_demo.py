@@ -39,6 +39,7 @@ def test_a_character_runs_each_region_then_composes_them(tmp_path, capsys):
     assert r["lbs_err_mm"] == pytest.approx(per_vertex[comp.simulated].mean(), rel=1e-6)
     # the cut error: the grown region (both bones) solves the same fake problem, to the solver's tolerance
     assert all(0 <= x["cut_err_mm"] < 1e-3 for x in r["regions"])
+    assert all(0 <= x["cut_err_interior_mm"] < 1e-3 for x in r["regions"])
     # skinning against quasistatic solves at the test motion's frames, recomputed here from the fake
     q = json.loads((tmp_path / "fakebody" / "up" / "qs_motion.json").read_text())
     m = models["fakebody/up"]
