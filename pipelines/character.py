@@ -225,8 +225,10 @@ def cut_error(region: Scene, out: Path, model, poses: int = 3, physics=None) -> 
     poses (spread evenly), the region's solved surface displacement against that of the region
     grown a bone past every cut, on the character vertices both hold, in mm (mean over vertices
     and poses, and max; and the mean on the interior, the vertices at least ``[compose] width``
-    from the caps, where the composition takes the region's solution unblended). Stored in ``OUT/<region>/cut_error.json`` under a key of both models
-    and the poses; reused while that holds."""
+    from the caps, where the composition takes the region's solution unblended). A grown
+    region that cannot be solved (TetGen may leave a flat tet where a cut meets the surface)
+    is grown by one bone fewer (``grown_fallbacks``). Stored in ``OUT/<region>/cut_error.json``
+    under a key of both models and the poses; reused while that holds."""
     import h5py
     from pipelines import manifest
     from pipelines.store import atomic_write_text
@@ -239,22 +241,39 @@ def cut_error(region: Scene, out: Path, model, poses: int = 3, physics=None) -> 
         theta, x_qs = f["theta"][:][pick], f["x_qs"][:][pick]
     old = manifest.read_json(path)
     same = old and old.get("region_key") == model.key and old.get("grown_bones")
-    big_scene = grown(region, tuple(old["grown_bones"]) if same else None)
-    big = model_of(physics, big_scene, out)
-    key = manifest.inputs_digest({"region": model.key, "grown": big.key, "theta": theta.tolist(),
-                                  "code": manifest.code_version("quasistatic"), "width": region.compose.width,
-                                  "measure": inspect.getsource(_cut_difference)})
-    if old and old.get("key") == key:
-        return old
-    res = {"key": key, "region_key": model.key, "poses": int(len(theta)),
-           "grown_bones": list(big_scene.region.bones), "grown_tets": int(big.mesh.n_tets)}
-    try:
-        res.update(_cut_difference(model, big, theta, x_qs, physics, region.compose.width))
-    except ValueError as e:          # the grown region's mesh cannot be solved (e.g. a flat tet)
-        res.update(cut_err_mm=None, cut_err_max_mm=None, cut_err_interior_mm=None, vertices=0,
-                   error=f"the grown region cannot be solved: {e}")
+    first, failed, keys = grown(region, tuple(old["grown_bones"]) if same else None), [], []
+    for bones in grown_fallbacks(region, first.region.bones):
+        big_scene = grown(region, bones)
+        big = model_of(physics, big_scene, out)
+        key = manifest.inputs_digest({"region": model.key, "grown": big.key, "theta": theta.tolist(),
+                                      "code": manifest.code_version("quasistatic"), "width": region.compose.width,
+                                      "measure": [inspect.getsource(f) for f in (_cut_difference, grown_fallbacks)]})
+        keys.append(key)
+        if old and old.get("key") == key:
+            return old
+        res = {"key": key, "region_key": model.key, "poses": int(len(theta)),
+               "grown_bones": list(big_scene.region.bones), "grown_tets": int(big.mesh.n_tets)}
+        try:
+            res.update(_cut_difference(model, big, theta, x_qs, physics, region.compose.width))
+        except ValueError as e:      # the grown region's mesh cannot be solved (e.g. a flat tet)
+            failed.append(f"{e} (grown by {', '.join(b for b in bones if b not in region.region.bones)})")
+            continue
+        res["grown_unsolvable"] = failed
+        atomic_write_text(path, json.dumps(res, indent=1))
+        return res
+    # unmeasured under the first try's key: a rerun with nothing changed does not try them again
+    res.update(key=keys[0], grown_bones=list(first.region.bones), cut_err_mm=None, cut_err_max_mm=None,
+               cut_err_interior_mm=None, vertices=0, error=f"the grown region cannot be solved: {failed[0]}",
+               grown_unsolvable=failed)
     atomic_write_text(path, json.dumps(res, indent=1))
     return res
+
+
+def grown_fallbacks(region: Scene, bones: tuple) -> list[tuple]:
+    """The grown bone sets ``cut_error`` tries in turn: ``bones``, then without one of the
+    bones it added at a time (the last added first), each still grown past some cut."""
+    added = [b for b in bones if b not in region.region.bones]
+    return [tuple(bones)] + ([tuple(x for x in bones if x != a) for a in reversed(added)] if len(added) > 1 else [])
 
 
 def _cut_difference(model, big, theta, x_qs, physics, width: float) -> dict:

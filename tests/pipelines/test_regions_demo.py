@@ -187,3 +187,12 @@ def test_the_whole_body_runtime_streams_the_composed_springs_of_every_region(tmp
             assert moved.max() > 1e-4 and np.all(moved[:, ~c.simulated] == 0)
             np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
     assert comp.simulated.all() and not upper.simulated.all()
+
+
+def test_a_grown_region_falls_back_to_one_added_bone_fewer_and_never_to_none():
+    from types import SimpleNamespace as NS
+    from pipelines.character import grown_fallbacks
+    region = NS(region=NS(bones=("thigh_l", "calf_l")))
+    assert grown_fallbacks(region, ("thigh_l", "calf_l", "pelvis", "foot_l")) == [
+        ("thigh_l", "calf_l", "pelvis", "foot_l"), ("thigh_l", "calf_l", "pelvis"), ("thigh_l", "calf_l", "foot_l")]
+    assert grown_fallbacks(region, ("thigh_l", "calf_l", "pelvis")) == [("thigh_l", "calf_l", "pelvis")]
