@@ -12,6 +12,10 @@ look-ahead for the cubic target). A bundle is the directory
 
 plays the bundle's reference motion (or a BVH, retargeted by the bundle's
 joint map) and prints the errors against the bundled ground truth.
+
+``BodyRuntime`` steps a whole multi-region character the same way, streamed a
+frame at a time: every vertex skinned, each region's QNN and springs on the rows
+its composition weighs, the regions blended by ``tetmesh.compose``'s weights.
 """
 from __future__ import annotations
 
