@@ -17,6 +17,7 @@ parse time): each a ``SceneError`` naming the region key and the fix.
 from __future__ import annotations
 
 import inspect
+import itertools
 import json
 import sys
 import time
@@ -352,24 +353,17 @@ def whole_body_cost(models: dict, comp, per_region: dict, theta: np.ndarray, fps
     from pipelines.runtime import BodyRuntime, RegionRuntime
     from qnn.export import export_onnx
     from qnn.onnxrt import onnx_d_local, onnx_session
-    from tetmesh.rig import forward_kinematics
-    from tetmesh.skinning import lbs_transforms
     ch = next(iter(models.values())).character
     regions = []
     for name, (m, qnn, params) in per_region.items():
         sess = onnx_session(export_onnx(qnn, Path(work) / f"{name}.onnx"))
         regions.append(RegionRuntime(qnn.joint_index, lambda f, s=sess: onnx_d_local(s, f), params.ks, params.kd))
     rt = BodyRuntime(ch.skeleton, ch.V, ch.W, comp, regions, fps)
-    frames = iter(np.resize(np.arange(len(theta)), 10 ** 6))
-
-    def skin():
-        A = lbs_transforms(rt.W, forward_kinematics(rt.skeleton, theta[next(frames)][None]))[0]
-        return A[:, :, 0] * rt.V[:, 0:1] + A[:, :, 1] * rt.V[:, 1:2] + A[:, :, 2] * rt.V[:, 2:3] + A[:, :, 3]
-
+    frames = itertools.cycle(theta)
     for _ in range(3):                  # past the springs' start: a frame out per frame in
-        rt.push(theta[next(frames)])
-    return {"skinning_ms": median_ms(skin, repeats=repeats), "total_ms": median_ms(lambda: rt.push(theta[next(frames)]),
-                                                                                  repeats=repeats),
+        rt.push(next(frames))
+    return {"skinning_ms": median_ms(lambda: rt.skin(next(frames)), repeats=repeats),
+            "total_ms": median_ms(lambda: rt.push(next(frames)), repeats=repeats),
             "vertices": int(comp.n), "simulated_vertices": int(len(rt.simulated)), "qnn_runtime": "onnxruntime"}
 
 

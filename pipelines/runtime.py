@@ -192,24 +192,25 @@ class BodyRuntime:
         """Forget the motion: the next ``push`` starts a new one."""
         self._hist, self._state = [], None
 
+    def skin(self, theta) -> tuple[np.ndarray, np.ndarray]:
+        """Blended transforms (n, 3, 4) and skinned positions (n, 3) of every vertex, pose theta (b, 3)."""
+        from qnn.skin import skinned_positions
+        from tetmesh.rig import forward_kinematics
+        from tetmesh.skinning import lbs_transforms
+        A = lbs_transforms(self.W, forward_kinematics(self.skeleton, np.asarray(theta, np.float64)[None]))
+        return A[0], skinned_positions(A, self.V)[0]
+
     def pose(self, theta) -> tuple[np.ndarray, list]:
         """Skinned positions (n, 3) of every vertex and, per region, skinning + QNN
         positions (k_r, 3) of its weighed rows, for one pose theta (b, 3)."""
-        from qnn.skin import rotation_features
-        from tetmesh.rig import forward_kinematics
-        from tetmesh.skinning import lbs_transforms, polar_rotations
+        from qnn.skin import rotation_features, world_displacements
+        A, x = self.skin(theta)
+        R, xu = polar_rotations(A[self.simulated]), x[self.simulated]
         th = np.asarray(theta, np.float64)[None]
-        A = lbs_transforms(self.W, forward_kinematics(self.skeleton, th))[0]
-        V = self.V
-        x = A[:, :, 0] * V[:, 0:1] + A[:, :, 1] * V[:, 1:2] + A[:, :, 2] * V[:, 2:3] + A[:, :, 3]
-        Au = A[self.simulated]
-        R = polar_rotations(Au, method="newton")
-        xu = x[self.simulated]
         nets = []
         for g, rows, pos in zip(self.regions, self.rows, self.pos):
             d = np.asarray(g.d_local(rotation_features(th, g.joint_index))[0], np.float64)[rows]
-            Rp = R[pos]
-            nets.append(xu[pos] + Rp[:, :, 0] * d[:, 0:1] + Rp[:, :, 1] * d[:, 1:2] + Rp[:, :, 2] * d[:, 2:3])
+            nets.append(xu[pos] + world_displacements(R[pos][None], d[None])[0])
         return x, nets
 
     def push(self, theta) -> np.ndarray | None:
