@@ -255,6 +255,11 @@ class BodyRuntime:
 
     def play(self, theta) -> np.ndarray:
         """(N, n, 3) whole-surface positions of a motion theta (N, b, 3), N >= 2."""
+        theta = np.asarray(theta, np.float64)
+        b = self.skeleton.n_bones
+        if theta.ndim != 3 or theta.shape[0] < 2 or theta.shape[1:] != (b, 3) or not np.isfinite(theta).all():
+            raise BundleError(f"theta must be (N >= 2, {b}, 3) finite Euler XYZ radians of the rig's bones, "
+                              f"got {theta.shape}{'' if np.isfinite(theta).all() else ' with NaN/inf'}")
         self.reset()
         out = [f for f in (self.push(t) for t in theta) if f is not None]
         out.append(self.flush())

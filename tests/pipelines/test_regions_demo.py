@@ -187,6 +187,10 @@ def test_the_whole_body_runtime_streams_the_composed_springs_of_every_region(tmp
             assert moved.max() > 1e-4 and np.all(moved[:, ~c.simulated] == 0)
             np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
     assert comp.simulated.all() and not upper.simulated.all()
+    from pipelines.runtime import BundleError
+    for bad in (theta[:1], theta[:, :1], np.where(np.arange(N)[:, None, None] == 1, np.nan, theta)):
+        with pytest.raises(BundleError, match=r"theta must be \(N >= 2"):
+            rt.play(bad)
 
 
 def test_a_grown_region_falls_back_to_one_added_bone_fewer_and_never_to_none():
