@@ -62,7 +62,7 @@ def exact(S, x, vf, ee, r):
 
 
 def ours(S, x, r):
-    c, e = S.candidates(x, r, distinct=False), S.edge_candidates(x, r)
+    c, e = S.candidates(x, r), S.edge_candidates(x, r)
     return np.sort(c.v * len(S.F) + c.f), np.sort(e.e[:, 0] * len(S.edges) + e.e[:, 1])
 
 

@@ -143,7 +143,7 @@ def main(argv=None):
            "group_vertices": int(len(S.vertices)), "radius_over_edge": 0.5}
 
     # near pairs
-    t_ours, c = median_time(lambda: S.candidates(x, radius, distinct=False))
+    t_ours, c = median_time(lambda: S.candidates(x, radius))
     ours = np.c_[c.v, c.f]
     t_fcl, fp = median_time(lambda: fcl_pairs(x, F, S.directed, radius))
     cm, cv, cf = ipctk_mesh(x, F, [g for pr in pairs for g in pr])

@@ -202,15 +202,19 @@ class ContactSurface:
                 self._excluded_vf, self._excluded_ee = self._rest_exclusions(float(rest_gap))
 
     # ---------------------------------------------------------------- queries
-    def candidates(self, x: np.ndarray, radius: float, distinct: bool = True) -> Pairs:
-        """Vertex-triangle pairs closer than ``radius`` (unsigned distance).
+    def candidates(self, x: np.ndarray, radius: float) -> Pairs:
+        """Vertex-triangle pairs closer than ``radius`` (unsigned distance), every pair.
+
+        A vertex nearest to an edge shared by two triangles is in two pairs: each pair's
+        distance is continuous in x, so their barrier sum is too. Keeping one pair per closest
+        feature would not be: as the vertex crosses from one triangle's face region into the
+        shared edge's region the pair count drops by one at an unchanged distance, and the
+        energy jumps by a whole barrier term (Newton then stalls on the step).
 
         Parameters
         ----------
         x : (n, 3) float64 current node positions.
         radius : float, metres.
-        distinct : keep one pair per (vertex, closest feature) — a vertex nearest to an edge
-            shared by two triangles counts once (as in IPC's collision set); False: every pair.
         """
         vs, fs = [], []
         if self.whole:
@@ -226,10 +230,9 @@ class ContactSurface:
                 continue
             vs.append(np.repeat(verts, lens))
             fs.append(faces[np.concatenate([h for h in hits if h]).astype(np.int64)])
-        return self._pairs(x, vs, fs, radius, distinct,
-                           None if self._excluded_vf is None else self._rest_excluded_vf)
+        return self._pairs(x, vs, fs, radius, None if self._excluded_vf is None else self._rest_excluded_vf)
 
-    def _pairs(self, x, vs, fs, radius, distinct=True, drop=None):
+    def _pairs(self, x, vs, fs, radius, drop=None):
         if not vs:
             z = np.zeros(0, dtype=np.int64)
             return Pairs(z, z, np.zeros((0, 4), dtype=np.int64), z, np.zeros(0))
@@ -246,20 +249,8 @@ class ContactSurface:
         kind = point_triangle_distance_type(p, t[:, 0], t[:, 1], t[:, 2])
         s = point_triangle_distance(p, t[:, 0], t[:, 1], t[:, 2], kind)
         near = np.nonzero(s < radius * radius)[0]
-        if distinct:
-            near = near[self._distinct_features(v[near], f[near], kind[near])]
         v, f = v[near], f[near]
         return Pairs(v, f, np.column_stack([v, self.F[f]]), kind[near], s[near])
-
-    def _distinct_features(self, v, f, kind):
-        """Indices keeping one pair per (vertex, closest feature): a vertex nearest
-        to a shared edge or corner is counted once, as IPC's collision set does."""
-        nv = self.F.max() + 1
-        feature = np.where(kind == PT, f,                                        # face id
-                  np.where(kind >= PE0, len(self.F) + self._edge_of[f, np.clip(kind - PE0, 0, 2)],
-                           len(self.F) + self._edge_of.max() + 1 + self.F[f, np.clip(kind, 0, 2)]))
-        _, first = np.unique(v * (len(self.F) + self._edge_of.max() + 1 + nv) + feature, return_index=True)
-        return np.sort(first)
 
     def signed_distances(self, x: np.ndarray, depth: float):
         """Per-vertex closest point on the other group and its signed distance.
@@ -324,7 +315,7 @@ class ContactSurface:
         while len(frontier):
             known[frontier] = True
             v, f = vertex_face_pairs(x, frontier, self.F, self.directed[0][1], depth)
-            c = self._pairs(x, [v], [f], depth, distinct=False, drop=self._ring_vf)
+            c = self._pairs(x, [v], [f], depth, drop=self._ring_vf)
             if len(c.v) == 0:
                 break
             parts.append(self._closest_signed(x, c))
@@ -361,7 +352,7 @@ class ContactSurface:
             if lens.sum():
                 vs.append(np.repeat(verts, lens))
                 fs.append(faces[np.concatenate([hh for hh in hits if hh]).astype(np.int64)])
-        return self._pairs(x, vs, fs, depth, distinct=False)
+        return self._pairs(x, vs, fs, depth)
 
     # ------------------------------------------------------- whole-surface rules
     def _ring_vf(self, v, f):
@@ -390,7 +381,7 @@ class ContactSurface:
     def _rest_exclusions(self, gap):
         """Keys of the vertex-face (v k + f) and edge-edge (a m + b) pairs closer than ``gap`` at rest
         and within each other's 2-ring (see the class docstring)."""
-        c = self.candidates(self.rest, gap, distinct=False)
+        c = self.candidates(self.rest, gap)
         near = self._ring_vf(c.v, c.f)
         vf = np.unique(c.v[near] * len(self.F) + c.f[near])
         ee = np.zeros(0, dtype=np.int64)

@@ -74,7 +74,7 @@ def test_projected_hessian_is_psd_and_symmetric(region):
 def test_barrier_matches_ipc_toolkit(region):
     """Same barrier per primitive pair as ipctk. ipctk weights a vertex-vertex or
     edge-vertex collision by the number of point-triangle/edge-edge pairs that
-    reduce to it (``weight``), we count one pair per (vertex, feature) and
+    reduce to it (``weight``), we keep every point-triangle pair in each
     direction: compare per-pair values."""
     import ipctk
     X, S = _pair_scene(region, 0.4 * DHAT)
@@ -325,3 +325,29 @@ def test_exact_barrier_hessian_gives_newton_its_quadratic_tail_in_resting_contac
     assert r[-1] <= 10 * r[-2] ** 2 and r[-2] <= 10 * r[-3] ** 2         # quadratic
     assert q[-1] > 100 * q[-2] ** 2                                     # linear
     assert exact.stats.iterations < proj.stats.iterations
+
+
+def test_barrier_energy_is_continuous_where_a_vertex_crosses_into_a_shared_edges_region():
+    """A vertex above a convex ridge (two triangles sharing an edge, the second folded down)
+    moves across the boundary of the first triangle's face region. On the face side the first
+    triangle is nearest at its face and the second at the shared edge; past it both are nearest
+    at the edge, at the same distance. Keeping one pair per (vertex, feature) drops a whole
+    barrier term there; every pair kept, the energy is continuous."""
+    h = 0.3 * DHAT
+    ridge = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.5, -1.0, 0.0], [0.5, 0.7, -0.7]])
+    probe = np.array([[0.5, 0.0, h], [0.4, 0.0, 1.0], [0.6, 0.0, 1.0]])
+    F = np.array([[0, 1, 2], [1, 0, 3], [4, 5, 6]])
+    S = ContactSurface(F, [(np.array([2]), np.array([0, 1]))])
+    B = BarrierContact(S, DHAT, 1e4)
+    X = np.vstack([ridge, probe])
+
+    def energy(y):
+        Y = X.copy()
+        Y[4, 1] = y
+        return B.energy(Y.ravel())
+    term = B._b(np.array([h * h]))[0]
+    assert term > 0
+    for eps in (1e-7, 1e-9):
+        assert abs(energy(eps) - energy(-eps)) < 1e-4 * term
+    # on the face side: the face at height h and the shared edge at sqrt(h^2 + y^2)
+    assert energy(-1e-3) == pytest.approx(term + B._b(np.array([h * h + 1e-6]))[0], rel=1e-12)

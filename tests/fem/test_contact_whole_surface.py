@@ -165,7 +165,7 @@ def test_broad_phases_find_the_same_pairs_and_steps():
     dx = rng.normal(scale=0.05, size=X.shape)
     kd, ipc = (ContactSurface(F, None, rest=X, rest_gap=1e-3, broad_phase=b) for b in ("kdtree", "ipctk"))
     for r in (1e-3, 0.07, 0.12):
-        a, b = kd.candidates(x, r, distinct=False), ipc.candidates(x, r, distinct=False)
+        a, b = kd.candidates(x, r), ipc.candidates(x, r)
         assert len(a.v) > 10 or r < 0.01
         assert set(zip(a.v, a.f)) == set(zip(b.v, b.f))
         a, b = kd.edge_candidates(x, r), ipc.edge_candidates(x, r)
