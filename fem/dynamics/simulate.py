@@ -37,6 +37,11 @@ class DynamicsSettings:
         the dynamic displacement carried on with its own velocity (v_guide: the guide's velocity
         over the step before), so a step starts where the skin goes plus where the flesh was
         heading relative to it. Either competes with the inertial predictor by energy.
+    guess_paths : with contact, each warm start is also tried along its own path from the step's
+        start (the free flesh moving with the bones), its free vertices clamped where CCD says
+        they would come within d_hat; without it a start is reached only through the kinematic
+        move with the flesh left behind, which drives the bones' surface into the flesh in a
+        fast motion and forces sub-steps or the penalty phase.
     """
     dt: float
     gravity: tuple = (0.0, 0.0, 0.0)
@@ -44,16 +49,17 @@ class DynamicsSettings:
     max_substeps: int = 64
     newton: NewtonSettings = field(default_factory=lambda: NewtonSettings(tol=1e-5, max_iters=40))
     predictor: str = "inertial"
+    guess_paths: bool = False
 
     @classmethod
     def preset(cls, name: str, dt: float, **overrides) -> "DynamicsSettings":
         """Named settings: 'main' (inertial predictor, a fresh PARDISO analysis per Hessian
-        pattern: the solver before issue 17) or 'fast' (guided predictor, analyses kept across
-        contact patterns); the same Newton tolerance. ``overrides`` replace fields."""
+        pattern: the solver before issue 17) or 'fast' (guided predictor, each start also along its
+        own path, analyses kept across contact patterns); the same Newton tolerance. ``overrides`` replace fields."""
         if name not in PRESETS:
             raise ValueError(f"unknown dynamics preset {name!r}; choose one of {', '.join(PRESETS)}")
-        newton, predictor = PRESETS[name]
-        return cls(dt=dt, **{"newton": newton, "predictor": predictor, **overrides})
+        newton, predictor, paths = PRESETS[name]
+        return cls(dt=dt, **{"newton": newton, "predictor": predictor, "guess_paths": paths, **overrides})
 
     def __post_init__(self):
         check_dt(self.dt, "dt")
@@ -67,10 +73,10 @@ class DynamicsSettings:
             raise ValueError(f"predictor must be 'inertial' or 'guided', got {self.predictor!r}")
 
 
-# name -> (NewtonSettings, predictor); see DynamicsSettings.preset
+# name -> (NewtonSettings, predictor, guess_paths); see DynamicsSettings.preset
 PRESETS = {
-    "main": (NewtonSettings(tol=1e-5, max_iters=40), "inertial"),
-    "fast": (NewtonSettings(tol=1e-5, max_iters=40, keep_analysis=True), "guided"),
+    "main": (NewtonSettings(tol=1e-5, max_iters=40), "inertial", False),
+    "fast": (NewtonSettings(tol=1e-5, max_iters=40, keep_analysis=True), "guided", True),
 }
 
 
@@ -180,7 +186,7 @@ def simulate(internal, mass: np.ndarray, x0: np.ndarray, kinematic_nodes: np.nda
                     target = (frames[f - 1] + (k / sub) * (frames[f] - frames[f - 1])).ravel()
                     shift = _guess_shift(settings, guess_frames, guess_v0, f, k, sub, vs)
                     xs, vs, it, cs = backward_euler_step(internal, mass, xs, vs, kin_dofs, target, h, g,
-                                                         contact, settings.newton, shift)
+                                                         contact, settings.newton, shift, settings.guess_paths)
                     iters, csec = iters + it, csec + cs
                 break
             except RoundoffStall as e:

@@ -45,11 +45,14 @@ class _Timed:
         return self._timed(self.pot.hessian)(x, **kw)
 
 
-def backward_euler_step(internal, mass, x, v, kin_dofs, target, h, g, contact, nsettings, shift=None):
+def backward_euler_step(internal, mass, x, v, kin_dofs, target, h, g, contact, nsettings, shift=None,
+                        guess_paths=False):
     """One backward-Euler step from (x, v) (3n,) with kinematic dofs at ``target``.
 
     ``shift`` (3n,), optional: a guessed displacement of the whole mesh for this step (e.g.
     the skinning motion), tried as a warm start besides the predictor x_n + h v_n + h^2 g.
+    ``guess_paths``: with contact, each guess is also tried straight from x (the whole mesh
+    moving at once), not only from the kinematic move.
     Returns x_new, v_new, Newton iterations, seconds spent in contact.
     """
     x_tilde = x + h * v + h * h * np.tile(g, len(x) // 3)
@@ -75,16 +78,24 @@ def backward_euler_step(internal, mass, x, v, kin_dofs, target, h, g, contact, n
         timers.append(_Timed(p))
         return timers[-1]
 
-    if contact.penetrating(start):
-        csec = time.perf_counter() - t
-        x0 = min(guesses, key=inertial.energy)
-        r, _ = solve_with_contact(inertial, x0, contact, fixed, nsettings, wrap=timed)
-    else:
+    x3 = x.reshape(-1, 3)
+    kin3 = np.zeros(len(x3), bool)
+    kin3[kin_dofs // 3] = True
+    # each guess from x, its free vertices clamped where their pairs would come within d_hat:
+    # the free flesh moves with the bones, where the kinematic move alone drives the bones'
+    # surface into flesh that has not followed yet; valid when CCD clears the whole path
+    starts = []
+    for gs in guesses if guess_paths else ():
+        dx = (gs - x).reshape(-1, 3)
+        steps = contact.surface.vertex_steps(x3, dx, min_distance=contact.settings.dhat)
+        local = dx * np.where(kin3, 1.0, steps)[:, None]
+        if contact.surface.max_step(x3, local) >= 1.0:
+            starts.append(x + local.ravel())
+    penetrating = contact.penetrating(start)
+    if not penetrating and contact.surface.max_step(x3, (start - x).reshape(-1, 3)) >= 1.0:
         # kinematic move, then each guess only as far as CCD allows; a CCD-truncated guess can
         # push resting contacts deep into the barrier, so the unmoved state competes too
-        if contact.surface.max_step(x.reshape(-1, 3), (start - x).reshape(-1, 3)) < 1.0:
-            raise NewtonError("the kinematic motion of this step collides; sub-step")
-        starts = [start]
+        starts.append(start)
         s3 = start.reshape(-1, 3)
         for gs in guesses:
             dx = (gs - start).reshape(-1, 3)
@@ -96,8 +107,15 @@ def backward_euler_step(internal, mass, x, v, kin_dofs, target, h, g, contact, n
             else:
                 a = contact.surface.max_step(s3, dx, min_distance=contact.settings.dhat)
                 starts.append(start + a * dx.ravel())
+    if starts:
         csec = time.perf_counter() - t
         pot = Sum([inertial, timed(contact.barrier)])
         x0 = min(starts, key=pot.energy)
         r = newton(pot, x0, fixed, nsettings)
+    elif penetrating:
+        csec = time.perf_counter() - t
+        x0 = min(guesses, key=inertial.energy)
+        r, _ = solve_with_contact(inertial, x0, contact, fixed, nsettings, wrap=timed)
+    else:
+        raise NewtonError("the kinematic motion of this step collides; sub-step")
     return r.x, (r.x - x) / h, r.stats.iterations, csec + sum(tm.seconds for tm in timers)

@@ -299,3 +299,34 @@ def test_guided_predictor_carries_the_velocity_relative_to_the_guide():
         DynamicsSettings(dt=0.1, predictor="skin")
     with pytest.raises(ValueError, match="preset"):
         DynamicsSettings.preset("fastest", 0.1)
+
+
+def _bone_kicks_flesh():
+    """A kinematic block (the bone) 1 mm below a free block at rest (the flesh), lifted 3 cm a
+    frame; the guide motion lifts both."""
+    Xa, Ta, Fa = _block(np.array([0.0, 0.0, -0.1]), 0.1)
+    Xb, Tb, Fb = _block(np.array([0.02, 0.02, 0.001]), 0.06)
+    X, T, F = np.vstack([Xa, Xb]), np.vstack([Ta, Tb + 8]), np.vstack([Fa, Fb + 8])
+    S = ContactSurface(F, [(np.arange(len(Fa)), np.arange(len(Fa), len(F)))])
+    dhat = 2e-4
+    contact = SelfContact(S, ContactSettings(dhat, barrier_stiffness(5.0, dhat), 1e5, 0.02))
+    guide = np.repeat(X[None], 3, axis=0)
+    guide[:, :, 2] += np.array([0.0, 0.03, 0.06])[:, None]
+    return (Elastic(X, T, InvertibleNeoHookean.from_youngs(5e4, 0.3)), lumped_mass(X, T, 1000.0), X,
+            np.arange(8), guide, contact)
+
+
+def test_a_start_along_the_guide_path_saves_the_sub_steps_of_a_colliding_kinematic_move():
+    """Lifting the bone alone would drive it through the flesh at rest above it; moving the whole
+    mesh along the guide is collision-free, so the frame needs no split, and never penetrates."""
+    psi, m, X, kin, guide, contact = _bone_kicks_flesh()
+    runs = {paths: simulate(psi, m, X, kin, guide[:, kin], DynamicsSettings.preset("fast", 1 / 30, guess_paths=paths),
+                            contact, guess_frames=guide) for paths in (False, True)}
+    assert runs[False].stat("substeps")[1] >= 2
+    assert runs[True].stat("substeps")[1] == 1
+    for tr in runs.values():
+        assert tr.stat("max_penetration").max() == 0.0
+        for x in tr.positions:
+            assert np.sqrt(contact.surface.candidates(x, contact.settings.dhat).s.min(initial=np.inf)) > 0
+        assert tr.positions[-1][8:, 2].min() > 0.06          # the flesh was carried up, not left behind
+    assert DynamicsSettings.preset("fast", 1 / 30).guess_paths and not DynamicsSettings.preset("main", 1 / 30).guess_paths
