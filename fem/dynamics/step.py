@@ -45,6 +45,23 @@ class _Timed:
         return self._timed(self.pot.hessian)(x, **kw)
 
 
+# rounds of per-vertex clamping of a warm start's path: clamping some vertices changes the
+# relative motion of their neighbours' pairs, which the next round's CCD sees
+CLAMP_ROUNDS = 5
+
+
+def _clamped_path(contact, x3, dx, kinematic):
+    """(n, 3) the path ``dx`` from ``x3`` with its free vertices clamped, round by round, where
+    their pairs would come within d_hat, or None when CCD does not clear it in CLAMP_ROUNDS."""
+    w = np.ones(len(x3))
+    for _ in range(CLAMP_ROUNDS):
+        local = dx * w[:, None]
+        if contact.surface.max_step(x3, local) >= 1.0:
+            return local
+        w = np.where(kinematic, 1.0, w * contact.surface.vertex_steps(x3, local, min_distance=contact.settings.dhat))
+    return None
+
+
 def backward_euler_step(internal, mass, x, v, kin_dofs, target, h, g, contact, nsettings, shift=None,
                         guess_paths=False):
     """One backward-Euler step from (x, v) (3n,) with kinematic dofs at ``target``.
@@ -84,17 +101,17 @@ def backward_euler_step(internal, mass, x, v, kin_dofs, target, h, g, contact, n
     # each guess from x, its free vertices clamped where their pairs would come within d_hat:
     # the free flesh moves with the bones, where the kinematic move alone drives the bones'
     # surface into flesh that has not followed yet; valid when CCD clears the whole path
-    starts = []
+    starts, penetrating = [], False
     for gs in guesses if guess_paths else ():
-        dx = (gs - x).reshape(-1, 3)
-        steps = contact.surface.vertex_steps(x3, dx, min_distance=contact.settings.dhat)
-        local = dx * np.where(kin3, 1.0, steps)[:, None]
-        if contact.surface.max_step(x3, local) >= 1.0:
+        local = _clamped_path(contact, x3, (gs - x).reshape(-1, 3), kin3)
+        if local is not None:
             starts.append(x + local.ravel())
-    penetrating = contact.penetrating(start)
-    if not penetrating and contact.surface.max_step(x3, (start - x).reshape(-1, 3)) >= 1.0:
-        # kinematic move, then each guess only as far as CCD allows; a CCD-truncated guess can
-        # push resting contacts deep into the barrier, so the unmoved state competes too
+    if not starts:
+        penetrating = contact.penetrating(start)
+    if not starts and not penetrating and contact.surface.max_step(x3, (start - x).reshape(-1, 3)) >= 1.0:
+        # no clear guess path: the kinematic move, then each guess only as far as CCD allows; a
+        # CCD-truncated guess can push resting contacts deep into the barrier, so the unmoved
+        # state competes too
         starts.append(start)
         s3 = start.reshape(-1, 3)
         for gs in guesses:
