@@ -11,7 +11,11 @@ Motion: the scene's dynamics motion (default its train motion: the CMU jumping j
 (``pipelines.samples.simulate_segment``). Frames 0..K-1 are a lead-in simulated once with the
 'fast' preset; from that state both presets run frames K..K+N-1, interleaved frame by frame
 in this one process (so machine load hits both alike), and a reference runs the same frames
-at 4x the sub-steps and Newton tolerance 1e-8. Without the scene model (``--quick``, or no
+at 4x the sub-steps and the presets' Newton tolerance 1e-5: tighter, where the arm meets
+the torso the solve can end beside a near-saddle of the contact step (the exact Hessian there
+is indefinite, projected Newton slides slowly along the soft direction and stops as a
+round-off stall), while the tolerance moves the trajectory
+far less than the sub-steps do (``--settings`` charts both). Without the scene model (``--quick``, or no
 built model in ``--model-out``) a procedural bar swung at its free end stands in, labelled
 ``"fallback": "procedural bar"`` in the JSON.
 
@@ -58,7 +62,7 @@ from fem.problem import box_mesh, grid_bar
 from pipelines.model_physics import REST_GAP_DHATS
 
 ROOT = Path(__file__).resolve().parent.parent
-REF_SUBSTEPS, REF_TOL = 4, 1e-8
+REF_SUBSTEPS, REF_TOL = 4, 1e-5
 DHAT_EDGES = (0.03, 0.1)          # the barrier activation distances swept, in mean edges
 
 
@@ -265,7 +269,7 @@ def settings_runs(substeps: int) -> dict:
     runs = {f"tol {t:g}": ("fast", None, {"newton": replace(base, tol=t)}) for t in (1e-3, 1e-4, 1e-5, 1e-7)}
     runs["1 step, no split"] = ("fast", substeps, {"motion_fraction": 1e9})
     runs["2 steps"] = ("fast", 2 * substeps, {})
-    runs["4 steps, tol 1e-5"] = ("fast", 4 * substeps, {})
+    runs["4 steps, tol 1e-3"] = ("fast", 4 * substeps, {"newton": replace(base, tol=1e-3)})
     for k in DHAT_EDGES:
         runs[f"d_hat {100 * k:g} % edge"] = ("fast", None, {"dhat_edges": k})
     return runs
@@ -307,7 +311,7 @@ def settings_chart(rows, path: Path, case):
             ax.annotate(label, (e, r["frame_s"]), fontsize=8, xytext=(4, 3), textcoords="offset points")
     ax.set_xscale("log")          # errors span decades; the costs do not
     ax.plot([], [], "o", color="C0", label="Newton tolerance (default sub-step rule)")
-    ax.plot([], [], "s", color="C3", label="sub-step rule (tolerance 1e-5)")
+    ax.plot([], [], "s", color="C3", label="sub-step rule (tolerance 1e-5 unless named)")
     ax.plot([], [], "^", color="C2", label="contact activation distance d_hat (default 1 % edge)")
     ax.set_xlabel(f"mean surface-vertex error vs reference ({REF_SUBSTEPS}x sub-steps, tol {REF_TOL:g}) [mm]")
     ax.set_ylim(0, 1.15 * max(r["frame_s"] for r in rows))

@@ -19,9 +19,10 @@ def test_quick_bar_run_prints_one_json_object_last_with_the_keys(tmp_path):
     assert out["speedup"] == out["frame_s_before"] / out["frame_s"]
     assert out["window"] == {"start": 3, "frames": 3} and len(out["per_frame"]["fast"]["seconds"]) == 3
     assert out["max_penetration"] == 0.0 and out["fast_vs_main_mm"] < 1e-3
-    # the reference is the finest run: each setting's error is against it, 4 steps the smallest
+    # the reference is the finest run (4 steps): each setting's error is against it, and the
+    # sub-steps move the trajectory more than the tolerance does
     errs = {r["setting"]: r["ref_err_mm"] for r in out["settings"]}
-    assert errs["4 steps, tol 1e-5"] < errs["2 steps"] < errs["tol 1e-05"] and out["ref_err_mm"] > 0
+    assert errs["4 steps, tol 1e-3"] < errs["2 steps"] < errs["tol 1e-05"] and out["ref_err_mm"] > 0
     # the bar's halves never come within 10 % of an edge: a wider barrier changes nothing there
     assert abs(errs["d_hat 10 % edge"] - errs["tol 1e-05"]) < 1e-9 and "d_hat 3 % edge" in errs
     assert (tmp_path / "fem" / "dynamics_settings.png").stat().st_size > 0
