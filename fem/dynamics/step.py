@@ -100,9 +100,11 @@ def backward_euler_step(internal, mass, x, v, kin_dofs, target, h, g, contact, n
     kin3[kin_dofs // 3] = True
     # each guess from x, its free vertices clamped where their pairs would come within d_hat:
     # the free flesh moves with the bones, where the kinematic move alone drives the bones'
-    # surface into flesh that has not followed yet; valid when CCD clears the whole path
+    # surface into flesh that has not followed yet; valid when CCD clears the whole path. Only
+    # for the whole surface, where a clear path from a state free of crossings ends free of
+    # them: named pairs are open patches, and a vertex can pass round one's rim
     starts, penetrating = [], False
-    for gs in guesses if guess_paths else ():
+    for gs in guesses if guess_paths and contact.surface.whole else ():
         local = _clamped_path(contact, x3, (gs - x).reshape(-1, 3), kin3)
         if local is not None:
             starts.append(x + local.ravel())

@@ -307,7 +307,7 @@ def _bone_kicks_flesh():
     Xa, Ta, Fa = _block(np.array([0.0, 0.0, -0.1]), 0.1)
     Xb, Tb, Fb = _block(np.array([0.02, 0.02, 0.001]), 0.06)
     X, T, F = np.vstack([Xa, Xb]), np.vstack([Ta, Tb + 8]), np.vstack([Fa, Fb + 8])
-    S = ContactSurface(F, [(np.arange(len(Fa)), np.arange(len(Fa), len(F)))])
+    S = ContactSurface(F, None, rest=X)                  # the whole surface
     dhat = 2e-4
     contact = SelfContact(S, ContactSettings(dhat, barrier_stiffness(5.0, dhat), 1e5, 0.02))
     guide = np.repeat(X[None], 3, axis=0)
@@ -318,7 +318,8 @@ def _bone_kicks_flesh():
 
 def test_a_start_along_the_guide_path_saves_the_sub_steps_of_a_colliding_kinematic_move():
     """Lifting the bone alone would drive it through the flesh at rest above it; moving the whole
-    mesh along the guide is collision-free, so the frame needs no split, and never penetrates."""
+    mesh along the guide is collision-free, so the frame needs no split, and never penetrates.
+    Named pairs keep the kinematic-move start (an open patch can be passed round its rim)."""
     psi, m, X, kin, guide, contact = _bone_kicks_flesh()
     runs = {paths: simulate(psi, m, X, kin, guide[:, kin], DynamicsSettings.preset("fast", 1 / 30, guess_paths=paths),
                             contact, guess_frames=guide) for paths in (False, True)}
@@ -330,3 +331,6 @@ def test_a_start_along_the_guide_path_saves_the_sub_steps_of_a_colliding_kinemat
             assert np.sqrt(contact.surface.candidates(x, contact.settings.dhat).s.min(initial=np.inf)) > 0
         assert tr.positions[-1][8:, 2].min() > 0.06          # the flesh was carried up, not left behind
     assert DynamicsSettings.preset("fast", 1 / 30).guess_paths and not DynamicsSettings.preset("main", 1 / 30).guess_paths
+    named = SelfContact(ContactSurface(contact.surface.F, [(np.arange(12), np.arange(12, 24))]), contact.settings)
+    tr = simulate(psi, m, X, kin, guide[:, kin], DynamicsSettings.preset("fast", 1 / 30), named, guess_frames=guide)
+    assert tr.stat("substeps")[1] >= 2 and tr.stat("max_penetration").max() == 0.0
