@@ -103,11 +103,13 @@ def backward_euler_step(internal, mass, x, v, kin_dofs, target, h, g, contact, n
     # surface into flesh that has not followed yet; valid when CCD clears the whole path. Only
     # for the whole surface, where a clear path from a state free of crossings ends free of
     # them: named pairs are open patches, and a vertex can pass round one's rim
+    # the guesses in the order of their energy without contact: the first clear path is taken
     starts, penetrating = [], False
-    for gs in guesses if guess_paths and contact.surface.whole else ():
+    for gs in sorted(guesses, key=inertial.energy) if guess_paths and contact.surface.whole else ():
         local = _clamped_path(contact, x3, (gs - x).reshape(-1, 3), kin3)
         if local is not None:
             starts.append(x + local.ravel())
+            break
     if not starts:
         penetrating = contact.penetrating(start)
     if not starts and not penetrating and contact.surface.max_step(x3, (start - x).reshape(-1, 3)) >= 1.0:
