@@ -334,3 +334,32 @@ def test_a_start_along_the_guide_path_saves_the_sub_steps_of_a_colliding_kinemat
     named = SelfContact(ContactSurface(contact.surface.F, [(np.arange(12), np.arange(12, 24))]), contact.settings)
     tr = simulate(psi, m, X, kin, guide[:, kin], DynamicsSettings.preset("fast", 1 / 30), named, guess_frames=guide)
     assert tr.stat("substeps")[1] >= 2 and tr.stat("max_penetration").max() == 0.0
+
+
+def test_a_warm_start_path_is_clamped_round_by_round_and_never_at_a_kinematic_vertex(monkeypatch):
+    """A free triangle falls onto a still one below its corner, a free vertex above the falling
+    triangle falls with it: clamping the triangle makes that vertex cross it, which only the
+    next round sees. A kinematic vertex is never clamped: then no path is clear."""
+    import fem.dynamics.step as step
+    X = np.array([[-0.1, -0.1, 0.0], [0.1, -0.1, 0.0], [0.0, 0.1, 0.0],        # still obstacle
+                  [0.0, 0.0, 0.01], [1.0, 0.0, 0.01], [0.0, 1.0, 0.01],        # falling triangle
+                  [0.15, 0.05, 0.02], [0.15, 3.0, 0.02], [3.0, 0.05, 0.02]])   # a vertex above it
+    S = ContactSurface(np.array([[0, 1, 2], [3, 4, 5], [6, 7, 8]]), None, rest=X)
+    dhat = 1e-3
+    contact = SelfContact(S, ContactSettings(dhat, barrier_stiffness(1.0, dhat), 1e3, 0.01))
+    dx = np.zeros_like(X)
+    dx[3:, 2] = -0.05
+    free = np.zeros(len(X), bool)
+    assert S.max_step(X, dx) < 1
+    rounds = {}
+    for r in (2, 3):
+        monkeypatch.setattr(step, "CLAMP_ROUNDS", r)
+        rounds[r] = step._clamped_path(contact, X, dx, free)
+    assert rounds[2] is None                       # a single clamp leaves the vertex crossing
+    path = rounds[3]
+    assert S.max_step(X, path) >= 1.0 and np.all(path[:, 2] <= 0) and np.all(path[:, 2] >= dx[:, 2])
+    assert path[6, 2] < path[3, 2] < 0             # both clamped, the vertex above kept above
+    kinematic = free.copy()
+    kinematic[6:] = True
+    monkeypatch.setattr(step, "CLAMP_ROUNDS", 5)
+    assert step._clamped_path(contact, X, dx, kinematic) is None
