@@ -121,7 +121,10 @@ def main(argv=None) -> dict:
                   "active_sobolev": (w_sob, True)}
 
     def fit(idx, w, seed):
-        cfg = PCAMLPConfig.from_dict(dict(stage.pca, components=int(max(1, min(32, len(idx) // 3)))))
+        # at most a third as many modes as the basis has samples: the values, and with the
+        # Sobolev term their derivatives along each sampled angle (``qnn.sobolev.tangent_samples``)
+        rows = len(idx) * (1 + (data.dd_local.shape[1] if w > 0 else 0))
+        cfg = PCAMLPConfig.from_dict(dict(stage.pca, components=int(max(1, min(32, rows // 3)))))
         return train(data, "pca", cfg, TrainConfig.from_dict(dict(base.to_dict(), seed=seed, sobolev_weight=w)),
                      Split(np.sort(idx), val, test))
 

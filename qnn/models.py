@@ -110,21 +110,30 @@ class PCADecoder(nn.Module):
         return (self.mean + coef @ self.basis).reshape(-1, self.n, 3)
 
 
-def pca_basis(y: np.ndarray, k: int) -> dict:
+def pca_basis(y: np.ndarray, k: int, tangents: np.ndarray | None = None) -> dict:
     """PCA of normalised training targets y (N, n, 3) by SVD.
 
+    ``tangents`` (M, n, 3), optional: first-order samples of the same field (a pose's
+    derivative along one angle times that angle's spread), stacked under the centred values
+    before the SVD, so that a few poses with their derivatives span the modes that many poses
+    would (gradient-enhanced PCA).
+
     Returns basis (k', n*3), scale (k',), mean (n*3,) as float32 tensors,
-    k' = min(k, N, n*3), and ``explained`` the captured variance fraction.
+    k' = min(k, rows, n*3), and ``explained`` the captured variance fraction of y.
     """
     Y = np.asarray(y, np.float64).reshape(len(y), -1)
     mean = Y.mean(0)
-    _, s, Vt = np.linalg.svd(Y - mean, full_matrices=False)
+    A = Y - mean
+    if tangents is not None and len(tangents):
+        A = np.vstack([A, np.asarray(tangents, np.float64).reshape(len(tangents), -1)])
+    _, s, Vt = np.linalg.svd(A, full_matrices=False)
     k = min(k, len(s))
-    var = s ** 2
+    var = ((Y - mean) ** 2).sum()
+    captured = (((Y - mean) @ Vt[:k].T) ** 2).sum()
     return {"basis": torch.as_tensor(Vt[:k], dtype=torch.float32),
-            "scale": torch.as_tensor(np.maximum(s[:k], 1e-12) / np.sqrt(len(Y)), dtype=torch.float32),
+            "scale": torch.as_tensor(np.maximum(s[:k], 1e-12) / np.sqrt(len(A)), dtype=torch.float32),
             "mean": torch.as_tensor(mean, dtype=torch.float32),
-            "explained": float(var[:k].sum() / max(var.sum(), 1e-300))}
+            "explained": float(captured / max(var, 1e-300))}
 
 
 class QNNModel(nn.Module):

@@ -52,6 +52,17 @@ def sobolev_targets(data: QuasistaticData, joint_index: np.ndarray, std: np.ndar
                           np.asarray(data.has_sens, bool), cols)
 
 
+def tangent_samples(data: QuasistaticData, sob: SobolevTargets, rows: np.ndarray) -> np.ndarray:
+    """(M, n, 3) first-order samples of the normalised field for a PCA basis: each of the
+    ``rows`` poses' derivative along each sampled angle, times that angle's spread (std) over
+    the rows, the change one typical step of the angle makes (``qnn.models.pca_basis``)."""
+    rows = np.asarray(rows, np.int64)
+    spread = data.theta.reshape(len(data.theta), -1)[np.ix_(rows, sob.columns)].std(axis=0)
+    rows = rows[sob.has[rows]]
+    dY = sob.dY[torch.as_tensor(rows)].numpy().astype(np.float64) * spread[None, :, None, None]
+    return dY.reshape(-1, dY.shape[2], 3)
+
+
 def normalised_jvp(model: QNNModel, X: torch.Tensor, T: torch.Tensor):
     """(normalised(X), its derivative along T), both (B, n, 3), by forward mode.
 

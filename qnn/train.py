@@ -23,7 +23,7 @@ from .config import CNNConfig, PCAMLPConfig, TrainConfig
 from .data import DatasetError, QuasistaticData
 from .models import QNNModel, build_model, pca_basis
 from .skin import local_frames, rotation_features, world_displacements
-from .sobolev import directions, sobolev_loss, sobolev_targets
+from .sobolev import directions, sobolev_loss, sobolev_targets, tangent_samples
 from .uvmap import uv_samples
 
 
@@ -116,7 +116,8 @@ def train(data: QuasistaticData, kind: str, model_config, train_config: TrainCon
     sob = sobolev_targets(data, jidx, std) if cfg.sobolev_weight > 0 else None
     explained, pca = None, None
     if kind == "pca":
-        pca = pca_basis(Y[split.train].numpy(), model_config.components)
+        pca = pca_basis(Y[split.train].numpy(), model_config.components,
+                        None if sob is None else tangent_samples(data, sob, split.train))
         explained = pca["explained"]
     points = uv_samples(data.F, data.face_uv, data.uv, data.n_vertices) if kind == "cnn" else None
     model = build_model(kind, X.shape[1], model_config, points=points, n=data.n_vertices,

@@ -64,6 +64,35 @@ def test_pca_basis_captures_low_rank_data_exactly():
     assert np.allclose((Y @ B[:3].T) @ B[:3], Y, atol=1e-4)
 
 
+def test_pca_basis_with_tangents_spans_from_three_poses_what_values_alone_cannot():
+    """A field quadratic in two angles lives in 5 modes (2 linear, 3 quadratic). Three poses'
+    centred values span at most 2 of them; with each pose's two derivatives the basis holds
+    all 5 and reproduces poses it never saw."""
+    rng = np.random.default_rng(1)
+    modes = rng.normal(size=(5, 40 * 3))
+
+    def field(t):
+        a, b = t[..., 0], t[..., 1]
+        return np.stack([a, b, a * a, a * b, b * b], -1) @ modes
+
+    def jac(t):                                    # (P, 2 angles, 120)
+        a, b = t[:, 0], t[:, 1]
+        z, o = np.zeros_like(a), np.ones_like(a)
+        return np.stack([np.stack([o, z, 2 * a, b, z], -1), np.stack([z, o, z, a, 2 * b], -1)], 1) @ modes
+    train, unseen = rng.uniform(-1, 1, (3, 2)), rng.uniform(-1, 1, (20, 2))
+    y, tangents = field(train).reshape(3, 40, 3), 0.5 * jac(train).reshape(6, 40, 3)
+
+    def residual(p):
+        B, mu = p["basis"].double().numpy(), p["mean"].double().numpy()
+        Y = field(unseen) - mu
+        return np.linalg.norm(Y - (Y @ B.T) @ B) / np.linalg.norm(Y)
+    values, both = pca_basis(y, 5), pca_basis(y, 5, tangents)
+    assert values["basis"].shape[0] == 3 and residual(values) > 0.05
+    assert both["basis"].shape[0] == 5 and residual(both) < 1e-5
+    assert both["explained"] > 1 - 1e-6 and np.isclose(values["explained"], 1.0)
+    assert pca_basis(y, 5, tangents[:0])["basis"].shape == values["basis"].shape
+
+
 def test_pca_decoder_maps_zero_coefficients_to_the_mean():
     rng = np.random.default_rng(0)
     p = pca_basis(rng.normal(size=(30, 10, 3)), 4)
