@@ -13,7 +13,8 @@ class QNNSettings:
     """What ``train_qnn`` trains.
 
     pca, cnn : model config dicts (``qnn.config.PCAMLPConfig`` / ``CNNConfig``);
-        ``components = 0`` means ``min(32, train poses // 3)``.
+        ``components = 0`` means ``min(32, basis samples // 3)``: train poses, times one plus
+        the sampled angles when the PCA basis takes the derivatives (the Sobolev term).
     train : ``qnn.config.TrainConfig`` dict shared by both kinds; stopped by epochs and
         patience only (no wall-clock budget: the same data trains the same network on any
         machine load; torch uses every core of the process). The Sobolev settings are spelled
@@ -115,7 +116,10 @@ def train_qnn(scene, out: Path, model=None, settings: QNNSettings = QNNSettings(
     split = pose_split(data.n_poses, tcfg.fractions, tcfg.seed)
     pca = dict(settings.pca)
     if not pca.get("components"):
-        pca["components"] = int(max(1, min(32, len(split.train) // 3)))
+        # a third as many modes as the basis has samples: the values, and under the Sobolev
+        # term their derivatives along each sampled angle (``qnn.sobolev.tangent_samples``)
+        tangents = data.dd_local.shape[1] if tcfg.sobolev_weight > 0 and "pca" in settings.sobolev_kinds else 0
+        pca["components"] = int(max(1, min(32, len(split.train) * (1 + tangents) // 3)))
     cfgs = {"pca": PCAMLPConfig.from_dict(pca), "cnn": CNNConfig.from_dict(dict(settings.cnn))}
     tf = surface_transforms(model)
     d.mkdir(parents=True, exist_ok=True)
