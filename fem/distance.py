@@ -36,7 +36,7 @@ def face_params(p, tri):
     a, b, c = (e1 * e1).sum(1), (e1 * e2).sum(1), (e2 * e2).sum(1)
     d, e = (e1 * w).sum(1), (e2 * w).sum(1)
     det = a * c - b * b
-    det = np.where(det > 0, det, np.inf)          # degenerate triangle: never "inside"
+    det = np.where(det > 0, det, np.inf)          # degenerate triangle: (0, 0), which is not "inside" it
     return np.stack([(c * d - b * e) / det, (a * e - b * d) / det], axis=1)
 
 
@@ -54,7 +54,9 @@ def point_triangle_distance_type(p, t0, t1, t2) -> np.ndarray:
     """
     p, tri = _as_tri(p, t0, t1, t2)
     uv = face_params(p, tri)
-    inside = (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv.sum(1) <= 1)
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    flat = (e1 * e1).sum(1) * (e2 * e2).sum(1) - (e1 * e2).sum(1) ** 2 <= 0     # |e1 x e2|^2 = 0
+    inside = (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv.sum(1) <= 1) & ~flat
     best = np.full(len(p), np.inf)
     kind = np.full(len(p), PT, dtype=np.int64)
     for k, (i, j) in enumerate(TRIANGLE_EDGES):          # 3 edges, vectorised over pairs

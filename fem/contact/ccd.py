@@ -115,11 +115,12 @@ def _pt_sqdist(y):
     d = e1x * wx + e1y * wy + e1z * wz
     e = e2x * wx + e2y * wy + e2z * wz
     det = a * c - b * b
-    if not det > 0:                                   # as face_params: degenerate -> inf
+    flat = not det > 0                                # as face_params: degenerate -> inf
+    if flat:
         det = np.inf
     u = (c * d - b * e) / det
     v = (a * e - b * d) / det
-    inside = u >= 0 and v >= 0 and u + v <= 1
+    inside = u >= 0 and v >= 0 and u + v <= 1 and not flat
     # closest edge or vertex, first strictly smaller wins (edges t0t1, t1t2, t2t0)
     best = np.inf
     kind = PT

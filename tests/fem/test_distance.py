@@ -90,3 +90,14 @@ def test_psd_projection_clamps_only_negative_part():
     assert np.linalg.eigvalsh(P).min() > -1e-10
     B = A @ A.transpose(0, 2, 1)                      # already PSD: unchanged
     np.testing.assert_allclose(psd_projection(B), B, atol=1e-9)
+
+
+def test_a_degenerate_triangle_is_measured_to_its_segment_not_its_first_corner():
+    """A collinear triangle has no face region: a point beside it is nearest to its edges
+    (here 0.1 from the segment), where a zero-area "inside" test read it as t0 (2.0 away)."""
+    from fem.contact.ccd import _pt_sqdist
+    p, t0, t1, t2 = (np.array([[2.0, 0.1, 0.0]]), np.zeros((1, 3)), np.array([[2.0, 0.0, 0.0]]),
+                     np.array([[1.0, 0.0, 0.0]]))
+    assert point_triangle_distance_type(p, t0, t1, t2)[0] != PT
+    assert point_triangle_distance(p, t0, t1, t2)[0] == pytest.approx(0.01, rel=1e-12)
+    assert _pt_sqdist(np.vstack([p, t0, t1, t2])) == pytest.approx(0.01, rel=1e-12)
