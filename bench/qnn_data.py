@@ -43,6 +43,7 @@ import numpy as np  # noqa: E402
 from pipelines.learn import QNNSettings  # noqa: E402
 from pipelines.store import SampleStore  # noqa: E402
 from qnn.config import PCAMLPConfig, TrainConfig  # noqa: E402
+from qnn.models import default_components  # noqa: E402
 from qnn.data import load_quasistatic  # noqa: E402
 from qnn.skin import rotation_features  # noqa: E402
 from qnn.train import Split, evaluate, predict, train  # noqa: E402
@@ -121,10 +122,8 @@ def main(argv=None) -> dict:
                   "active_sobolev": (w_sob, True)}
 
     def fit(idx, w, seed):
-        # at most a third as many modes as the basis has samples: the values, and with the
-        # Sobolev term their derivatives along each sampled angle (``qnn.sobolev.tangent_samples``)
-        rows = len(idx) * (1 + (data.dd_local.shape[1] if w > 0 else 0))
-        cfg = PCAMLPConfig.from_dict(dict(stage.pca, components=int(max(1, min(32, rows // 3)))))
+        modes = default_components(len(idx), data.dd_local.shape[1] if w > 0 else 0)    # as the stage
+        cfg = PCAMLPConfig.from_dict(dict(stage.pca, components=modes))
         return train(data, "pca", cfg, TrainConfig.from_dict(dict(base.to_dict(), seed=seed, sobolev_weight=w)),
                      Split(np.sort(idx), val, test))
 

@@ -30,14 +30,22 @@ def _as_tri(p, t0, t1, t2):
     return p, tri
 
 
-def face_params(p, tri):
-    """(P, 2) parameters (u, v) of the projection of p on the triangle's plane."""
+def _face_solve(p, tri):
+    """(P, 2) face parameters (u, v) of p and (P,) bool: the triangle is degenerate (zero area),
+    where (u, v) = (0, 0) and no point is inside it."""
     e1, e2, w = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], p - tri[:, 0]
     a, b, c = (e1 * e1).sum(1), (e1 * e2).sum(1), (e2 * e2).sum(1)
     d, e = (e1 * w).sum(1), (e2 * w).sum(1)
     det = a * c - b * b
-    det = np.where(det > 0, det, np.inf)          # degenerate triangle: (0, 0), which is not "inside" it
-    return np.stack([(c * d - b * e) / det, (a * e - b * d) / det], axis=1)
+    flat = ~(det > 0)
+    det = np.where(flat, np.inf, det)
+    return np.stack([(c * d - b * e) / det, (a * e - b * d) / det], axis=1), flat
+
+
+def face_params(p, tri):
+    """(P, 2) parameters (u, v) of the projection of p on the triangle's plane ((0, 0) on a
+    degenerate triangle)."""
+    return _face_solve(p, tri)[0]
 
 
 def point_triangle_distance_type(p, t0, t1, t2) -> np.ndarray:
@@ -53,9 +61,7 @@ def point_triangle_distance_type(p, t0, t1, t2) -> np.ndarray:
     (P,) int64 region codes 0..6 (see module docstring).
     """
     p, tri = _as_tri(p, t0, t1, t2)
-    uv = face_params(p, tri)
-    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-    flat = (e1 * e1).sum(1) * (e2 * e2).sum(1) - (e1 * e2).sum(1) ** 2 <= 0     # |e1 x e2|^2 = 0
+    uv, flat = _face_solve(p, tri)
     inside = (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv.sum(1) <= 1) & ~flat
     best = np.full(len(p), np.inf)
     kind = np.full(len(p), PT, dtype=np.int64)

@@ -110,6 +110,13 @@ class PCADecoder(nn.Module):
         return (self.mean + coef @ self.basis).reshape(-1, self.n, 3)
 
 
+def default_components(poses: int, angles: int = 0) -> int:
+    """Default PCA mode count: a third of the basis's samples, at most 32. The samples are the
+    training poses' values and, when the basis takes derivatives (``tangents`` of
+    :func:`pca_basis`), their derivatives along each of ``angles`` sampled angles."""
+    return int(max(1, min(32, poses * (1 + angles) // 3)))
+
+
 def pca_basis(y: np.ndarray, k: int, tangents: np.ndarray | None = None) -> dict:
     """PCA of normalised training targets y (N, n, 3) by SVD.
 
@@ -123,13 +130,13 @@ def pca_basis(y: np.ndarray, k: int, tangents: np.ndarray | None = None) -> dict
     """
     Y = np.asarray(y, np.float64).reshape(len(y), -1)
     mean = Y.mean(0)
-    A = Y - mean
+    Yc = Y - mean
+    A = Yc
     if tangents is not None and len(tangents):
-        A = np.vstack([A, np.asarray(tangents, np.float64).reshape(len(tangents), -1)])
+        A = np.vstack([Yc, np.asarray(tangents, np.float64).reshape(len(tangents), -1)])
     _, s, Vt = np.linalg.svd(A, full_matrices=False)
     k = min(k, len(s))
-    var = ((Y - mean) ** 2).sum()
-    captured = (((Y - mean) @ Vt[:k].T) ** 2).sum()
+    captured, var = ((Yc @ Vt[:k].T) ** 2).sum(), (Yc ** 2).sum()
     return {"basis": torch.as_tensor(Vt[:k], dtype=torch.float32),
             "scale": torch.as_tensor(np.maximum(s[:k], 1e-12) / np.sqrt(len(A)), dtype=torch.float32),
             "mean": torch.as_tensor(mean, dtype=torch.float32),

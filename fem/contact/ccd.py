@@ -102,6 +102,11 @@ def additive_ccd_times(x: np.ndarray, dx: np.ndarray, eta: float = 0.9, max_iter
 # the same region rules and the same floating-point operations in the same order.
 
 @numba.njit(cache=True)
+def _dot3(ax, ay, az, bx, by, bz):
+    return ax * bx + ay * by + az * bz
+
+
+@numba.njit(cache=True)
 def _pt_sqdist(y):
     """Squared distance from point y[0] to triangle (y[1], y[2], y[3]), y (4, 3)."""
     px, py, pz = y[0, 0], y[0, 1], y[0, 2]
@@ -109,13 +114,11 @@ def _pt_sqdist(y):
     e1x, e1y, e1z = y[2, 0] - ax, y[2, 1] - ay, y[2, 2] - az
     e2x, e2y, e2z = y[3, 0] - ax, y[3, 1] - ay, y[3, 2] - az
     wx, wy, wz = px - ax, py - ay, pz - az
-    a = e1x * e1x + e1y * e1y + e1z * e1z
-    b = e1x * e2x + e1y * e2y + e1z * e2z
-    c = e2x * e2x + e2y * e2y + e2z * e2z
-    d = e1x * wx + e1y * wy + e1z * wz
-    e = e2x * wx + e2y * wy + e2z * wz
+    a, b = _dot3(e1x, e1y, e1z, e1x, e1y, e1z), _dot3(e1x, e1y, e1z, e2x, e2y, e2z)
+    c = _dot3(e2x, e2y, e2z, e2x, e2y, e2z)
+    d, e = _dot3(e1x, e1y, e1z, wx, wy, wz), _dot3(e2x, e2y, e2z, wx, wy, wz)
     det = a * c - b * b
-    flat = not det > 0                                # as face_params: degenerate -> inf
+    flat = not det > 0                                # as fem.distance._face_solve
     if flat:
         det = np.inf
     u = (c * d - b * e) / det
@@ -124,16 +127,17 @@ def _pt_sqdist(y):
     # closest edge or vertex, first strictly smaller wins (edges t0t1, t1t2, t2t0)
     best = np.inf
     kind = PT
+    t_edge = 0.0                                      # the chosen edge's unclipped projection
     for m in range(3):
         i, j = m, (m + 1) % 3
         qx, qy, qz = y[1 + i, 0], y[1 + i, 1], y[1 + i, 2]
         ex, ey, ez = y[1 + j, 0] - qx, y[1 + j, 1] - qy, y[1 + j, 2] - qz
-        t = ((px - qx) * ex + (py - qy) * ey + (pz - qz) * ez) / max(ex * ex + ey * ey + ez * ez, 1e-300)
-        t = min(max(t, 0.0), 1.0)
+        t_raw = _dot3(px - qx, py - qy, pz - qz, ex, ey, ez) / max(_dot3(ex, ey, ez, ex, ey, ez), 1e-300)
+        t = min(max(t_raw, 0.0), 1.0)
         rx, ry, rz = px - qx - t * ex, py - qy - t * ey, pz - qz - t * ez
-        s = rx * rx + ry * ry + rz * rz
+        s = _dot3(rx, ry, rz, rx, ry, rz)
         if s < best:
-            best = s
+            best, t_edge = s, t_raw
             kind = i if t <= 0.0 else (j if t >= 1.0 else PE0 + m)
     if inside:
         kind = PT
@@ -147,11 +151,7 @@ def _pt_sqdist(y):
     elif kind == PT:
         w0, w1, w2 = 1.0 - (u + v), u, v
     else:                                             # edge region: unclipped projection
-        i = kind - PE0
-        j = (i + 1) % 3
-        qx, qy, qz = y[1 + i, 0], y[1 + i, 1], y[1 + i, 2]
-        ex, ey, ez = y[1 + j, 0] - qx, y[1 + j, 1] - qy, y[1 + j, 2] - qz
-        t = ((px - qx) * ex + (py - qy) * ey + (pz - qz) * ez) / max(ex * ex + ey * ey + ez * ez, 1e-300)
+        i, t = kind - PE0, t_edge
         if i == 0:
             w0, w1 = 1.0 - t, t
         elif i == 1:
@@ -170,11 +170,8 @@ def _ee_sqdist(y):
     ux, uy, uz = y[1, 0] - y[0, 0], y[1, 1] - y[0, 1], y[1, 2] - y[0, 2]
     vx, vy, vz = y[3, 0] - y[2, 0], y[3, 1] - y[2, 1], y[3, 2] - y[2, 2]
     wx, wy, wz = y[0, 0] - y[2, 0], y[0, 1] - y[2, 1], y[0, 2] - y[2, 2]
-    a = ux * ux + uy * uy + uz * uz
-    b = ux * vx + uy * vy + uz * vz
-    c = vx * vx + vy * vy + vz * vz
-    d = ux * wx + uy * wy + uz * wz
-    e = vx * wx + vy * wy + vz * wz
+    a, b, c = _dot3(ux, uy, uz, ux, uy, uz), _dot3(ux, uy, uz, vx, vy, vz), _dot3(vx, vy, vz, vx, vy, vz)
+    d, e = _dot3(ux, uy, uz, wx, wy, wz), _dot3(vx, vy, vz, wx, wy, wz)
     det = a * c - b * b
     ok = det > PARALLEL * a * c
     den = det if ok else 1.0
@@ -198,10 +195,9 @@ def _ee_sqdist(y):
         else:
             gx, gy, gz = ux, uy, uz
         qx, qy, qz = y[ip, 0] - y[iq, 0], y[ip, 1] - y[iq, 1], y[ip, 2] - y[iq, 2]
-        t = (qx * gx + qy * gy + qz * gz) / max(gx * gx + gy * gy + gz * gz, 1e-300)
-        t = min(max(t, 0.0), 1.0)
+        t = min(max(_dot3(qx, qy, qz, gx, gy, gz) / max(_dot3(gx, gy, gz, gx, gy, gz), 1e-300), 0.0), 1.0)
         rx, ry, rz = qx - t * gx, qy - t * gy, qz - t * gz
-        s = rx * rx + ry * ry + rz * rz
+        s = _dot3(rx, ry, rz, rx, ry, rz)
         if s < best:
             best = s
             kind = lo if t <= 0.0 else (hi if t >= 1.0 else mid)
@@ -211,7 +207,6 @@ def _ee_sqdist(y):
     sa = 1.0 if kind == EA1_EB0 or kind == EA1_EB1 or kind == EA1_EB else 0.0
     sb = 1.0 if kind == EA0_EB1 or kind == EA1_EB1 or kind == EA_EB1 else 0.0
     if kind == EA_EB:
-        det = a * c - b * b
         if det == 0:
             det = 1e-300
         sa = (b * e - c * d) / det

@@ -37,11 +37,11 @@ class DynamicsSettings:
         the dynamic displacement carried on with its own velocity (v_guide: the guide's velocity
         over the step before), so a step starts where the skin goes plus where the flesh was
         heading relative to it. Either competes with the inertial predictor by energy.
-    guess_paths : with contact, each warm start is also tried along its own path from the step's
-        start (the free flesh moving with the bones), its free vertices clamped where CCD says
-        they would come within d_hat; without it a start is reached only through the kinematic
-        move with the flesh left behind, which drives the bones' surface into the flesh in a
-        fast motion and forces sub-steps or the penalty phase.
+    guess_paths : with whole-surface contact, each warm start is first tried along its own path
+        from the step's start (the free flesh moving with the bones), its free vertices clamped
+        where CCD says they would come within d_hat; otherwise a start is reached only through
+        the kinematic move with the flesh left behind, which drives the bones' surface into the
+        flesh in a fast motion and forces sub-steps or the penalty phase.
     """
     dt: float
     gravity: tuple = (0.0, 0.0, 0.0)
@@ -54,8 +54,8 @@ class DynamicsSettings:
     @classmethod
     def preset(cls, name: str, dt: float, **overrides) -> "DynamicsSettings":
         """Named settings: 'main' (inertial predictor, a fresh PARDISO analysis per Hessian
-        pattern: the solver before issue 17) or 'fast' (guided predictor, each start also along its
-        own path, analyses kept across contact patterns); the same Newton tolerance. ``overrides`` replace fields."""
+        pattern: the solver before issue 17) or 'fast' (guided predictor, guess paths, analyses
+        kept across contact patterns); the same Newton tolerance. ``overrides`` replace fields."""
         if name not in PRESETS:
             raise ValueError(f"unknown dynamics preset {name!r}; choose one of {', '.join(PRESETS)}")
         newton, predictor, paths = PRESETS[name]

@@ -68,8 +68,8 @@ def backward_euler_step(internal, mass, x, v, kin_dofs, target, h, g, contact, n
 
     ``shift`` (3n,), optional: a guessed displacement of the whole mesh for this step (e.g.
     the skinning motion), tried as a warm start besides the predictor x_n + h v_n + h^2 g.
-    ``guess_paths``: with contact, each guess is also tried straight from x (the whole mesh
-    moving at once), not only from the kinematic move.
+    ``guess_paths``: with whole-surface contact, the guesses are first tried straight from x
+    (the whole mesh moving at once); the kinematic move is the fallback.
     Returns x_new, v_new, Newton iterations, seconds spent in contact.
     """
     x_tilde = x + h * v + h * h * np.tile(g, len(x) // 3)
@@ -96,38 +96,37 @@ def backward_euler_step(internal, mass, x, v, kin_dofs, target, h, g, contact, n
         return timers[-1]
 
     x3 = x.reshape(-1, 3)
-    kin3 = np.zeros(len(x3), bool)
-    kin3[kin_dofs // 3] = True
-    # each guess from x, its free vertices clamped where their pairs would come within d_hat:
-    # the free flesh moves with the bones, where the kinematic move alone drives the bones'
-    # surface into flesh that has not followed yet; valid when CCD clears the whole path. Only
-    # for the whole surface, where a clear path from a state free of crossings ends free of
-    # them: named pairs are open patches, and a vertex can pass round one's rim
-    # the guesses in the order of their energy without contact: the first clear path is taken
     starts, penetrating = [], False
-    for gs in sorted(guesses, key=inertial.energy) if guess_paths and contact.surface.whole else ():
-        local = _clamped_path(contact, x3, (gs - x).reshape(-1, 3), kin3)
-        if local is not None:
-            starts.append(x + local.ravel())
-            break
+    if guess_paths and contact.surface.whole:
+        # each guess straight from x, the free flesh moving with the bones (the kinematic move
+        # alone drives the bones' surface into flesh that has not followed), its free vertices
+        # clamped until CCD clears the path; in the order of the guesses' energy without
+        # contact, the first clear one. Whole surface only: a clear path from a state free of
+        # crossings ends free of them, while a vertex can pass round a named patch's rim
+        kin3 = np.zeros(len(x3), bool)
+        kin3[kin_dofs // 3] = True
+        for gs in sorted(guesses, key=inertial.energy):
+            local = _clamped_path(contact, x3, (gs - x).reshape(-1, 3), kin3)
+            if local is not None:
+                starts.append(x + local.ravel())
+                break
     if not starts:
         penetrating = contact.penetrating(start)
-    if not starts and not penetrating and contact.surface.max_step(x3, (start - x).reshape(-1, 3)) >= 1.0:
-        # no clear guess path: the kinematic move, then each guess only as far as CCD allows; a
-        # CCD-truncated guess can push resting contacts deep into the barrier, so the unmoved
-        # state competes too
-        starts.append(start)
-        s3 = start.reshape(-1, 3)
-        for gs in guesses:
-            dx = (gs - start).reshape(-1, 3)
-            # clamp only the vertices of pairs that would come close (a global clamp would also
-            # hold back the far-away flesh and leave it badly strained), then verify by CCD
-            local = dx * contact.surface.vertex_steps(s3, dx, min_distance=contact.settings.dhat)[:, None]
-            if contact.surface.max_step(s3, local) >= 1.0:
-                starts.append(start + local.ravel())
-            else:
-                a = contact.surface.max_step(s3, dx, min_distance=contact.settings.dhat)
-                starts.append(start + a * dx.ravel())
+        if not penetrating and contact.surface.max_step(x3, (start - x).reshape(-1, 3)) >= 1.0:
+            # the kinematic move, then each guess only as far as CCD allows; a CCD-truncated
+            # guess can push resting contacts deep into the barrier, so the unmoved state competes
+            starts.append(start)
+            s3 = start.reshape(-1, 3)
+            for gs in guesses:
+                dx = (gs - start).reshape(-1, 3)
+                # clamp only the vertices of pairs that would come close (a global clamp would also
+                # hold back the far-away flesh and leave it badly strained), then verify by CCD
+                local = dx * contact.surface.vertex_steps(s3, dx, min_distance=contact.settings.dhat)[:, None]
+                if contact.surface.max_step(s3, local) >= 1.0:
+                    starts.append(start + local.ravel())
+                else:
+                    a = contact.surface.max_step(s3, dx, min_distance=contact.settings.dhat)
+                    starts.append(start + a * dx.ravel())
     if starts:
         csec = time.perf_counter() - t
         pot = Sum([inertial, timed(contact.barrier)])

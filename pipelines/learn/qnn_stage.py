@@ -13,8 +13,8 @@ class QNNSettings:
     """What ``train_qnn`` trains.
 
     pca, cnn : model config dicts (``qnn.config.PCAMLPConfig`` / ``CNNConfig``);
-        ``components = 0`` means ``min(32, basis samples // 3)``: train poses, times one plus
-        the sampled angles when the PCA basis takes the derivatives (the Sobolev term).
+        ``components = 0`` means ``qnn.models.default_components`` (the PCA basis takes the
+        derivatives under the Sobolev term).
     train : ``qnn.config.TrainConfig`` dict shared by both kinds; stopped by epochs and
         patience only (no wall-clock budget: the same data trains the same network on any
         machine load; torch uses every core of the process). The Sobolev settings are spelled
@@ -85,7 +85,10 @@ def train_qnn(scene, out: Path, model=None, settings: QNNSettings = QNNSettings(
     from qnn.config import CODE_VERSION
     src = Path(out) / scene.name / "quasistatic.h5"
     d = qnn_dir(scene.name, out)
-    key = manifest.key(manifest.LEARN_VERSION, CODE_VERSION, manifest.scene_hash(src), asdict(settings))
+    # the training code is in the key: a changed basis or loss trains again instead of reusing
+    code = [manifest.source_digest(f) for f in sorted((Path(__file__).parents[2] / "qnn").glob("*.py"))]
+    key = manifest.key(manifest.LEARN_VERSION, CODE_VERSION, manifest.scene_hash(src), asdict(settings),
+                       code + [manifest.source_digest(Path(__file__))])
     man = manifest.read_json(d / "manifest.json")
     if man and man.get("key") == key and (d / "qnn.pt").exists() and all(
             (d / f"{k}.pt").exists() for k in settings.kinds):
@@ -97,6 +100,7 @@ def train_qnn(scene, out: Path, model=None, settings: QNNSettings = QNNSettings(
     from qnn.config import CNNConfig, PCAMLPConfig, TrainConfig
     from qnn.data import load_quasistatic
     from qnn.infer import QNN
+    from qnn.models import default_components
     from qnn.train import evaluate, loss_curve_png, pose_split, train
     if model is None:
         from tetmesh.build import scene_model
@@ -115,11 +119,9 @@ def train_qnn(scene, out: Path, model=None, settings: QNNSettings = QNNSettings(
             print(f"[qnn] {scene.name}:{note}")
     split = pose_split(data.n_poses, tcfg.fractions, tcfg.seed)
     pca = dict(settings.pca)
-    if not pca.get("components"):
-        # a third as many modes as the basis has samples: the values, and under the Sobolev
-        # term their derivatives along each sampled angle (``qnn.sobolev.tangent_samples``)
+    if not pca.get("components"):          # under the Sobolev term the basis takes the derivatives
         tangents = data.dd_local.shape[1] if tcfg.sobolev_weight > 0 and "pca" in settings.sobolev_kinds else 0
-        pca["components"] = int(max(1, min(32, len(split.train) * (1 + tangents) // 3)))
+        pca["components"] = default_components(len(split.train), tangents)
     cfgs = {"pca": PCAMLPConfig.from_dict(pca), "cnn": CNNConfig.from_dict(dict(settings.cnn))}
     tf = surface_transforms(model)
     d.mkdir(parents=True, exist_ok=True)

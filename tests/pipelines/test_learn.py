@@ -29,6 +29,16 @@ def test_train_qnn_trains_both_then_reuses(tiny, monkeypatch):
     again = learn.train_qnn(sc, out, model=model, settings=TINY_QNN, verbose=False)
     assert again.reused and again.key == first.key and calls == []
     assert first.path.stat().st_mtime_ns == mtime
+    # changed training code is a new key: it trains again
+    real = manifest.source_digest
+    monkeypatch.setattr(manifest, "source_digest",
+                        lambda f: real(f) + ("changed" if str(f).endswith("qnn/models.py") else ""))
+
+    def retrain(*a, **k):
+        raise RuntimeError("retrained")
+    monkeypatch.setattr(qnn.train, "train", retrain)
+    with pytest.raises(RuntimeError, match="retrained"):
+        learn.train_qnn(sc, out, model=model, settings=TINY_QNN, verbose=False)
     # a changed setting is a new key: it would retrain
     other = learn.QNNSettings(pca=TINY_QNN.pca, cnn=TINY_QNN.cnn, train={**TINY_QNN.train, "seed": 1})
     assert (manifest.key(manifest.LEARN_VERSION, "h", other.__dict__)
