@@ -34,7 +34,8 @@ HDF5 schema
     A_rot       (P, n, 3, 3) float32  that R (d_world = A_rot @ d_local)
     x_qs_volume (P, N, 3) float32   equilibrium of all N mesh nodes
     converged   (P,) bool           all True (failed solves are in /failed)
-    sample_id   (P,) int64          index of the pose in the stage's pose list
+    sample_id   (P,) int64          index of the pose in the stage's pose list (with
+                                    [poses] select = "active", in its candidate pool)
     optional, where the physics has a sensitivity (``pipelines.samples``):
     dd_local    (P, k, n, 3) float32  d d_local / d theta.ravel()[sens_columns] (zeros
                                     where has_sens is False)
@@ -45,6 +46,7 @@ HDF5 schema
                                     the start whose equilibrium is kept: "skin",
                                     "neighbour" (the nearest pose of the earlier
                                     waves) or "predicted" (pipelines.warmstart)
+    stats/sensitivity_seconds (P,) float64  the sensitivity's cost (NaN where none)
     stats/energy (P,) float64       total potential energy at that equilibrium
     stats/retried (P,) bool         the first start did not converge; the other won
     stats/compared (P,) bool        also solved from the skin ([poses] compare_every)
@@ -54,6 +56,8 @@ HDF5 schema
                 vertex of each node (-1 on caps), uv (u, 2) float64,
                 face_uv (k, 3) int64 into uv
     /failed     theta (q, b, 3), sample_id (q,), stats/* for unconverged solves
+    /selection  ([poses] select = "active") per selected wave: trained_on, candidates
+                (w,) int64, seconds (w,) float64 (the ensemble's training and prediction)
 
 Chunks are one sample along P (``(1, n, 3)``): trainers read random poses.
 No compression: float positions compress little and it slows random reads.

@@ -165,7 +165,14 @@ class PoseSpec:
 
     ``compare_every`` (0 = never): about one pose in this many (chosen by its content key) is
     also solved from the skin, and ``stats/multi_equilibrium`` says whether that reached a
-    different equilibrium than the kept one (the cost: one cold solve per compared pose)."""
+    different equilibrium than the kept one (the cost: one cold solve per compared pose).
+
+    ``select``: which poses are solved. "spread" (the default) solves every pose above, in
+    waves from rest outward; "active" solves as many, but past the first waves each wave takes
+    the candidates where an ensemble of QNNs trained on the poses solved so far disagrees most
+    (``qnn.active``). Its candidates are ``candidates`` times ``random`` seeded draws (the
+    first ``random`` are the spread run's) and the motions' frames. ``bench/qnn_data.py``
+    charts the two against the cost of their ground truth."""
     random: int = 64
     seed: int = 0
     joints: tuple[str, ...] = ()
@@ -173,9 +180,14 @@ class PoseSpec:
     motions: tuple[str, ...] = ()
     max_skin_penetration: float = 0.0
     compare_every: int = 0
+    select: str = "spread"
+    candidates: int = 3
 
     def _validate(self):
         yield self.random >= 0, "random must be >= 0"
+        yield self.select in ("active", "spread"), \
+            f"select must be 'active' (where the QNN ensemble disagrees) or 'spread' (every pose), got {self.select!r}"
+        yield self.candidates >= 1, "candidates must be >= 1 (random draws considered per random pose solved)"
         yield self.compare_every >= 0, "compare_every must be >= 0 (0 = never)"
         yield 0.0 < self.amplitude <= 1.0, "amplitude must be in (0, 1] (fraction of the joint range)"
         yield (math.isfinite(self.max_skin_penetration) and self.max_skin_penetration >= 0,

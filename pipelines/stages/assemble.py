@@ -37,11 +37,53 @@ def sensitivity_arrays(good, n: int) -> dict:
     return {"dd_local": (dd, np.float32), "sens_columns": (cols, np.int64), "has_sens": (has, bool)}
 
 
-def quasistatic(scene, model, store: SampleStore, keys, thetas, content, code, path) -> dict:
+def _stack(items, name, shape, dtype):
+    return np.stack([s[name] for _, s in items]).astype(dtype) if items else np.zeros((0,) + shape, dtype)
+
+
+def sample_arrays(good, model) -> dict:
+    """The per-pose arrays of ``quasistatic.h5`` (name -> (array, dtype)) of the solved samples
+    ``good`` [(sample id, sample dict)]: what the QNN reads, in the file or in memory."""
+    b = model.skeleton.n_bones
+    n, N = model.mesh.n_surface, model.mesh.n_nodes
+    root = {"theta": (_stack(good, "theta", (b, 3), np.float64), np.float64),
+            "x_skin": (_stack(good, "x_skin", (n, 3), np.float32), np.float32),
+            "x_qs": (np.stack([s["x"][:n] for _, s in good]) if good else np.zeros((0, n, 3)), np.float32),
+            "d_local": (_stack(good, "d_local", (n, 3), np.float32), np.float32),
+            "A_rot": (_stack(good, "A_rot", (n, 3, 3), np.float32), np.float32),
+            "x_qs_volume": (_stack(good, "x", (N, 3), np.float32), np.float32),
+            "converged": (np.ones(len(good), bool), bool),
+            "sample_id": (np.array([i for i, _ in good], np.int64), np.int64)}
+    root.update(sensitivity_arrays(good, n))
+    return root
+
+
+def training_data(scene, model, store: SampleStore, keys, ids):
+    """The solved samples of ``keys`` (sample ids ``ids``) as ``qnn.data.QuasistaticData``,
+    in memory: what ``load_quasistatic`` reads from the file these samples would publish."""
+    from qnn.data import QuasistaticData
+    good = [(int(i), s) for i, k in zip(ids, keys) if (s := store.load(k)) is not None]
+    a = {k: np.asarray(v, t) for k, (v, t) in sample_arrays(good, model).items()}
+    surf = {k: np.asarray(v, t) for k, (v, t) in surface(model).items()}
+    return QuasistaticData(
+        scene=scene.name, rig=scene.character.rig, bones=tuple(model.skeleton.names),
+        joints=tuple(scene.poses.joints), code_version="in-memory", scene_hash="in-memory",
+        theta=a["theta"], x_skin=a["x_skin"], x_qs=a["x_qs"], d_local=a["d_local"], sample_id=a["sample_id"],
+        uv=surf["uv"], face_uv=surf["face_uv"], F=surf["F"], source=surf["source"], A_rot=a["A_rot"],
+        dd_local=a.get("dd_local"), sens_columns=a.get("sens_columns"), has_sens=a.get("has_sens"))
+
+
+def quasistatic(scene, model, store: SampleStore, keys, thetas, content, code, path, ids=None,
+                unselected: int = 0, selection=None) -> dict:
     """Gather the per-sample files into ``quasistatic.h5`` (atomically); returns the counts of
-    failed, missing and multi-equilibrium samples."""
-    good, bad, missing = [], [], 0
-    for i, k in enumerate(keys):
+    failed, missing and multi-equilibrium samples.
+
+    ids : the sample id of each key (default its position); unselected : poses of the budget
+    whose wave is not selected yet (counted missing); selection : the records of the selected
+    waves ('active', ``quasistatic.Selector``), written to /selection."""
+    ids = list(range(len(keys))) if ids is None else [int(i) for i in ids]
+    good, bad, missing = [], [], int(unselected)
+    for i, k in zip(ids, keys):
         s = store.load(k)
         if s is not None:
             good.append((i, s))
@@ -52,10 +94,6 @@ def quasistatic(scene, model, store: SampleStore, keys, thetas, content, code, p
         else:
             missing += 1
     b = model.skeleton.n_bones
-    n, N = model.mesh.n_surface, model.mesh.n_nodes
-
-    def stack(items, name, shape, dtype):
-        return np.stack([s[name] for _, s in items]).astype(dtype) if items else np.zeros((0,) + shape, dtype)
 
     def stat(items, name, dtype, default=0):
         return np.array([s["stats"].get(name, default) for _, s in items], dtype)
@@ -66,26 +104,21 @@ def quasistatic(scene, model, store: SampleStore, keys, thetas, content, code, p
                          content if not missing else "incomplete:" + content)
     attrs.update(d_local_frame="R^T (x_qs - x_skin), R = polar rotation of the blended LBS 3x3",
                  qs_solve_s=float(np.median(secs)) if len(secs) else 0.0,
-                 poses_total=len(keys), poses_missing=missing)
-    root = {"theta": (stack(good, "theta", (b, 3), np.float64), np.float64),
-            "x_skin": (stack(good, "x_skin", (n, 3), np.float32), np.float32),
-            "x_qs": (np.stack([s["x"][:n] for _, s in good]) if good else np.zeros((0, n, 3)), np.float32),
-            "d_local": (stack(good, "d_local", (n, 3), np.float32), np.float32),
-            "A_rot": (stack(good, "A_rot", (n, 3, 3), np.float32), np.float32),
-            "x_qs_volume": (stack(good, "x", (N, 3), np.float32), np.float32),
-            "converged": (np.ones(len(good), bool), bool),
-            "sample_id": (np.array([i for i, _ in good], np.int64), np.int64)}
-    root.update(sensitivity_arrays(good, n))
+                 poses_total=len(keys) + int(unselected), poses_missing=missing)
+    root = sample_arrays(good, model)
     stats = {"iterations": (stat(good, "iterations", np.int64), np.int64),
              "residual": (stat(good, "residual", np.float64, np.nan), np.float64),
-             "seconds": (secs, np.float64), "warm": (stat(good, "warm", bool, False), bool),
+             "seconds": (secs, np.float64),
+             "sensitivity_seconds": (stat(good, "sensitivity_seconds", np.float64, np.nan), np.float64),
+             "warm": (stat(good, "warm", bool, False), bool),
              "start": (np.array([str(s["stats"].get("start", "")) for _, s in good], dtype="S9"), "S9"),
              "energy": (stat(good, "energy", np.float64, np.nan), np.float64),
              "retried": (stat(good, "retried", bool, False), bool),
              "compared": (np.array(["other_converged" in s["stats"] for _, s in good], bool), bool),
              "other_energy": (stat(good, "other_energy", np.float64, np.nan), np.float64),
              "multi_equilibrium": (multi, bool)}
-    failed = {"theta": (np.stack([thetas[i] for i, _ in bad]) if bad else np.zeros((0, b, 3)), np.float64),
+    failed = {"theta": (np.stack([thetas[ids.index(i)] for i, _ in bad]) if bad else np.zeros((0, b, 3)),
+                        np.float64),
               "sample_id": (np.array([i for i, _ in bad], np.int64), np.int64)}
     failed_stats = {"iterations": (stat(bad, "iterations", np.int64), np.int64),
                     "residual": (stat(bad, "residual", np.float64, np.nan), np.float64),
@@ -93,6 +126,10 @@ def quasistatic(scene, model, store: SampleStore, keys, thetas, content, code, p
                     "message": (np.array([str(s["stats"].get("message", "")) for _, s in bad], dtype="S"), "S")}
     if not bad:
         failed_stats["message"] = (np.zeros(0, "S1"), "S1")
-    write_h5(path, attrs, {"": root, "stats": stats, "surface": surface(model), "failed": failed,
-                           "failed/stats": failed_stats})
+    groups = {"": root, "stats": stats, "surface": surface(model), "failed": failed, "failed/stats": failed_stats}
+    if selection:
+        groups["selection"] = {"trained_on": (np.array([r["trained_on"] for r in selection]), np.int64),
+                               "candidates": (np.array([r["candidates"] for r in selection]), np.int64),
+                               "seconds": (np.array([r["seconds"] for r in selection]), np.float64)}
+    write_h5(path, attrs, groups)
     return {"failed": len(bad), "missing": missing, "multi": int(multi.sum())}

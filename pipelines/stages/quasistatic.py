@@ -5,10 +5,15 @@ pose set alone; each wave's starts are predicted from exactly the samples of the
 waves before it, and each sample's key names that history. A run therefore sends
 only the missing samples, a wave at a time, and a resumed run, or a run on any
 number of workers, writes the same numbers as one uninterrupted run.
+
+With ``[poses] select = "active"`` the waves after the first ones take the candidates an
+ensemble of QNNs trained on the solved samples disagrees most on (``Selector``); each choice
+is a function of those samples, recorded under their keys, so the same holds.
 """
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import math
 import time
 from pathlib import Path
@@ -21,7 +26,7 @@ from pipelines.stages.common import StageReport, changes_note, client, run_seria
 from pipelines.stages.training import training_thetas
 from pipelines.store import QUASISTATIC_SCHEMA, SampleStore, claim_output, h5_attr, stage_lock, verify_h5
 from pipelines.tasks import Physics, PoseChunk, default_physics, local_displacement, model_of, solve_chunk
-from pipelines.warmstart import history_digest, plan, wave_starts
+from pipelines.warmstart import SEED, history_digest, plan, solve_order, wave_starts
 from tetmesh.scene import SceneError
 
 
@@ -30,21 +35,60 @@ def chunk_size(n_missing: int, workers: int) -> int:
     return int(min(16, max(4, math.ceil(n_missing / max(1, 3 * max(workers, 1))))))
 
 
+class SampleKeys:
+    """Content keys of the samples, a wave at a time: the physics inputs, mesh, code and pose,
+    the solver and sensitivity named by ``physics``, the equilibrium check, and the keys of the
+    waves before the pose's own (the samples its start is predicted from)."""
+
+    def __init__(self, scene, model, physics: Physics):
+        self.inputs = manifest.inputs_digest(manifest.physics_inputs(scene, "quasistatic"))
+        self.code = manifest.code_version("quasistatic")
+        self.mesh = model.key
+        self.base = f"{physics.solve}|{physics.sensitivity}|compare_every={scene.poses.compare_every}"
+        self.history: list[str] = []
+
+    def wave(self, thetas: np.ndarray) -> list[str]:
+        """The keys of one wave's poses ``thetas``; the wave joins the history of the next."""
+        extra = f"{self.base}|history={history_digest(self.history)}"
+        keys = [manifest.sample_key(self.inputs, self.mesh, t, self.code, extra) for t in thetas]
+        self.history += keys
+        return keys
+
+
 def sample_keys(scene, model, physics: Physics, thetas: np.ndarray, groups: list) -> list[str]:
-    """(P,) content keys: the physics inputs, mesh, code and pose, the solver and sensitivity
-    named by ``physics``, the equilibrium check, and the keys of the waves before the pose's
-    own (the samples its start is predicted from)."""
-    ih = manifest.inputs_digest(manifest.physics_inputs(scene, "quasistatic"))
-    code = manifest.code_version("quasistatic")
-    base = f"{physics.solve}|{physics.sensitivity}|compare_every={scene.poses.compare_every}"
-    keys: list = [None] * len(thetas)
-    history: list[str] = []
+    """(P,) ``SampleKeys`` of the poses ``thetas`` solved in the waves ``groups``."""
+    sk, keys = SampleKeys(scene, model, physics), [None] * len(thetas)
     for g in groups:
-        extra = f"{base}|history={history_digest(history)}"
-        for i in g:
-            keys[i] = manifest.sample_key(ih, model.key, thetas[i], code, extra)
-        history += [keys[i] for i in g]
+        for i, k in zip(g, sk.wave(thetas[g])):
+            keys[i] = k
     return keys
+
+
+def pose_pool(scene, model, d: Path, limit: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(pool (Q, b, 3), budget (B,) indices into it): the poses a wave may take and the ones a
+    'spread' run solves (``[poses] select``). An 'active' pool holds ``candidates`` times the
+    random draws (prefix-stable: the first ``random`` are the spread run's) and the motions'
+    frames; it solves as many poses as the budget. ``limit`` keeps the first budget poses."""
+    p = scene.poses
+    if p.select == "spread":
+        pool = training_thetas(scene, model, d)
+        budget = np.arange(len(pool))
+    else:
+        drawn = p.random * p.candidates
+        pool = training_thetas(scene, model, d, random=drawn)
+        budget = np.r_[np.arange(p.random), np.arange(drawn, len(pool))].astype(np.int64)
+    return pool, budget if limit is None else budget[: int(limit)]
+
+
+def wave_plan(pool: np.ndarray, budget: np.ndarray, select: str) -> tuple[list, list[int]]:
+    """(the waves fixed by the poses alone, the sizes of the selected waves after them): the
+    budget's ``plan``; 'active' keeps its single-pose waves and the first full one (the
+    ensemble's first data, inside out from rest) and selects the poses of the rest."""
+    groups = [budget[g] for g in plan(pool[budget])]
+    if select == "spread":
+        return groups, []
+    fixed = min(len(groups), SEED + 1)
+    return groups[:fixed], [len(g) for g in groups[fixed:]]
 
 
 def compared(key: str, every: int) -> bool:
@@ -83,20 +127,39 @@ def _dataset(scene, out, workers, scheduler, progress, limit, physics, chunk) ->
     d = out / scene.name
     path = d / "quasistatic.h5"
     model = model_of(physics, scene, out)
-    thetas = training_thetas(scene, model, d)
-    if limit is not None:
-        thetas = thetas[: int(limit)]
-    P = len(thetas)
+    pool, budget = pose_pool(scene, model, d, limit)
+    P = len(budget)
     if P == 0:
         raise SceneError(f"scene '{scene.name}': no training poses; set [poses] random > 0 or list "
                          f"[poses] motions")
-    groups = plan(thetas)
-    keys = sample_keys(scene, model, physics, thetas, groups)
-    content = manifest.content_hash(QUASISTATIC_SCHEMA, keys, *assemble.CODE)
+    fixed, sizes = wave_plan(pool, budget, scene.poses.select)
+    n_waves = len(fixed) + len(sizes)
     store = SampleStore(d / "quasistatic")
-    published = h5_attr(path, "scene_hash") == content
+    selector = Selector(scene, model, store, pool) if sizes else None
+    sk = SampleKeys(scene, model, physics)
+    keys: list = [None] * len(pool)
+    groups: list = []
+
+    def add(g):
+        groups.append(np.asarray(g, np.int64))
+        for i, k in zip(groups[-1], sk.wave(pool[groups[-1]])):
+            keys[i] = k
+
+    for g in fixed:
+        add(g)
+    while len(groups) < n_waves:                      # the selections a run before this one recorded
+        g = selector.recorded(sk.history, np.concatenate(groups), sizes[len(groups) - len(fixed)])
+        if g is None:
+            break
+        add(g)
+
+    def chosen():
+        return np.sort(np.concatenate(groups)) if groups else np.zeros(0, np.int64)
+
+    content = manifest.content_hash(QUASISTATIC_SCHEMA, [keys[i] for i in chosen()], *assemble.CODE)
+    published = len(groups) == n_waves and h5_attr(path, "scene_hash") == content
     damage = verify_h5(path) if published else None
-    if published and damage is None and all(store.has(k) for k in keys):
+    if published and damage is None and all(store.has(keys[i]) for i in chosen()):
         return StageReport(0, P, assemble.failed_count(path), time.perf_counter() - t0, path,
                            f"reused {P}/{P} samples, nothing to do ({path})")
 
@@ -105,30 +168,40 @@ def _dataset(scene, out, workers, scheduler, progress, limit, physics, chunk) ->
     record = {"inputs": inputs, "mesh_key": model.key, "code": code}
     changed = manifest.changes(manifest.read_json(manifest.inputs_path(d, "quasistatic")), record)
     solved, gradients = {}, {}
-    _load_solved(store, model, keys, thetas, range(P), solved, gradients)   # verifies every stored file
-    reused = sum(k in solved or store.has(k) == "failed" for k in keys)
+    _load_solved(store, model, keys, pool, chosen(), solved, gradients)   # verifies every stored file
     computed, failures = 0, []
-    if reused < P:
+    if len(groups) < n_waves or any(keys[i] not in solved and store.has(keys[i]) != "failed" for i in chosen()):
         serial = workers == 0 and not scheduler
         with (contextlib.nullcontext() if serial else client(workers, scheduler, out, "quasistatic")) as c:
             slots = 1 if serial else task_slots(c, workers, scheduler)
-            for w, g in enumerate(groups):
-                tasks = _wave_tasks(physics, scene, out, store, model, keys, thetas, groups[:w], g,
+            for w in range(n_waves):
+                if w == len(groups):       # the earlier waves are complete: the ensemble picks this one
+                    if not _complete(store, keys, groups, solved):
+                        break
+                    add(selector.select(sk.history, chosen(), keys, sizes[w - len(fixed)], progress,
+                                        f"{scene.name} quasistatic, wave {w + 1}/{n_waves}"))
+                    _load_solved(store, model, keys, pool, groups[-1], solved, gradients)
+                g = groups[w]
+                tasks = _wave_tasks(physics, scene, out, store, model, keys, pool, groups[:w], g,
                                     solved, gradients, chunk or chunk_size(len(g), slots))
                 if tasks is None:          # an earlier wave is incomplete: this one cannot be predicted
                     break
                 if not tasks:
                     continue
-                desc = f"{scene.name} quasistatic, wave {w + 1}/{len(groups)} ({len(g)} poses)"
+                desc = f"{scene.name} quasistatic, wave {w + 1}/{n_waves} ({len(g)} poses)"
                 if serial:
                     res, fails = run_serial(solve_chunk, tasks, progress, desc)
                 else:
                     res, fails = cluster.run(c, solve_chunk, tasks, retries=2, progress=progress, desc=desc)
                 failures += fails
                 computed += sum(s["status"] == "computed" for r in res if r for s in r)
-                _load_solved(store, model, keys, thetas, g, solved, gradients)
-    rep = assemble.quasistatic(scene, model, store, keys, thetas, content, code, path)
+                _load_solved(store, model, keys, pool, g, solved, gradients)
+    ids = chosen()
+    content = manifest.content_hash(QUASISTATIC_SCHEMA, [keys[i] for i in ids], *assemble.CODE)
+    rep = assemble.quasistatic(scene, model, store, [keys[i] for i in ids], pool[ids], content, code, path,
+                               ids=ids, unselected=P - len(ids), selection=selector.used if selector else None)
     missing = rep["missing"]
+    reused = sum(store.has(keys[i]) is not None for i in ids) - computed
     if not failures and not missing:
         manifest.write_inputs(manifest.inputs_path(d, "quasistatic"), record)
     msg = (f"{scene.name}: computed {computed}/{P} samples, reused {reused}"
@@ -142,6 +215,79 @@ def _dataset(scene, out, workers, scheduler, progress, limit, physics, chunk) ->
     return StageReport(computed, reused, rep["failed"], time.perf_counter() - t0, path, msg,
                        corrupted=len(store.corrupted), changes=tuple(changed),
                        task_failures=tuple(failures), missing=missing)
+
+
+def _complete(store, keys, groups, solved) -> bool:
+    """Whether every pose of ``groups`` is solved or recorded as failed."""
+    return all(keys[i] in solved or store.has(keys[i]) == "failed" for g in groups for i in g)
+
+
+class Selector:
+    """The poses of the selected waves ('active'): the candidates not taken yet where an
+    ensemble trained on the solved samples disagrees most (``qnn.active``, with the QNN
+    stage's PCA+MLP settings). Each choice is recorded in ``store.root/selection`` under a key
+    of what decides it (the history's sample keys, the pool, the wave size, the settings and
+    code), so a resumed run takes the poses an uninterrupted one took without training again."""
+
+    def __init__(self, scene, model, store: SampleStore, pool: np.ndarray):
+        from pipelines.learn.qnn_stage import QNNSettings
+        qs = QNNSettings()
+        self.scene, self.model, self.store, self.pool = scene, model, store, pool
+        self.pca, self.train = dict(qs.pca), dict(qs.train)
+        self.dir = store.root / "selection"
+        self.used: list[dict] = []            # the records of this run's selected waves, in order
+        qnn = sorted((Path(__file__).parents[2] / "qnn").glob("*.py"))
+        self.identity = manifest.key("active-selection", self.pca, self.train, active_members(),
+                                     hashlib.sha256(np.ascontiguousarray(pool, np.float64).tobytes()).hexdigest(),
+                                     [manifest.source_digest(f) for f in qnn + [Path(__file__)]])
+
+    def _path(self, history: list[str], k: int) -> Path:
+        return self.dir / f"{manifest.key(self.identity, history_digest(history), int(k))}.json"
+
+    def recorded(self, history: list[str], taken: np.ndarray, k: int) -> np.ndarray | None:
+        """The poses recorded for the wave after ``history`` (its sample keys; ``taken`` the
+        poses of those waves), or None when there is no record or it is not k new pool poses."""
+        rec = manifest.read_json(self._path(history, k))
+        try:
+            g = np.asarray(rec["poses"], np.int64)
+        except (TypeError, KeyError, ValueError):
+            return None
+        ok = g.shape == (k,) and len(np.unique(g)) == k and np.all((g >= 0) & (g < len(self.pool)))
+        if not ok or np.isin(g, taken).any():
+            return None
+        self.used.append(rec)
+        return g
+
+    def select(self, history: list[str], taken: np.ndarray, keys: list, k: int, progress: bool,
+               desc: str) -> np.ndarray:
+        """The k candidates to solve after ``history``, recorded before they are returned; the
+        ensemble trains in this process, one member after another on one thread."""
+        from qnn.active import disagreement, most_disputed
+        from qnn.config import TrainConfig
+        from pipelines.progress import steps
+        t0 = time.perf_counter()
+        cand = np.setdiff1d(np.arange(len(self.pool)), taken)
+        done = [int(i) for i in taken if self.store.has(keys[i]) == "done"]
+        if len(done) < 3:          # too little to train on: inside out from rest, as 'spread'
+            pick, s, how = cand[solve_order(self.pool[cand])[:k]], None, "inside out (fewer than 3 solved)"
+        else:
+            data = assemble.training_data(self.scene, self.model, self.store, [keys[i] for i in done], done)
+            desc = f"{desc}: choosing {k} of {len(cand)} candidates ({active_members()} QNNs on {data.n_poses} poses)"
+            with steps(1, desc, progress) as bar, cluster.one_thread():
+                s = disagreement(data, self.pool[cand], self.pca, TrainConfig.from_dict(self.train))
+                bar.update(1)
+            order = most_disputed(s, k)
+            pick, s, how = cand[order], s[order], "ensemble disagreement"
+        rec = {"poses": pick.tolist(), "criterion": how, "candidates": int(len(cand)), "trained_on": len(done),
+               "disagreement_mm": None if s is None else (1000.0 * s).tolist(), "seconds": time.perf_counter() - t0}
+        manifest.write_json(self._path(history, k), rec)
+        self.used.append(rec)
+        return pick
+
+
+def active_members() -> int:
+    from qnn.active import MEMBERS
+    return MEMBERS
 
 
 def _wave_tasks(physics, scene, out, store, model, keys, thetas, before, wave, solved, gradients, size):

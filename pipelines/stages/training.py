@@ -1,6 +1,7 @@
 """The scene's training poses, with the skinned-interpenetration filter and its kept draws."""
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -19,14 +20,17 @@ def pose_filter(scene, model):
     return lambda th: skin_penetration(model, th) <= limit
 
 
-def training_thetas(scene, model, d: Path) -> np.ndarray:
+def training_thetas(scene, model, d: Path, random: int | None = None) -> np.ndarray:
     """(P, b, 3) the scene's training poses (``poses.training_poses`` with ``pose_filter``;
+    ``random`` overrides the count of random draws, ``[poses] random``;
     with it, the frames of ``[poses] motions`` get the skinned-contact separation of the
     dynamics' motions, ``motion_check.separated``, and a frame it cannot separate is left out).
 
     With a pose filter the accepted draws are kept in ``d/poses.npz`` under a key of what
     decides them (the poses and contact tables, the mesh, the filter's and the pose sources' code), so a re-run
     does not skin and test the draws again."""
+    if random is not None:
+        scene = replace(scene, poses=replace(scene.poses, random=int(random)))
     accept = pose_filter(scene, model)
     if accept is None:
         return poses.training_poses(scene, model.skeleton)

@@ -40,7 +40,7 @@ if __name__ == "__main__":
                    progress=False, chunk=3)
 """
 # timings differ between any two runs; the digest and the median solve time are made of them
-TIMING = {"stats/seconds", "failed/stats/seconds"}
+TIMING = {"stats/seconds", "stats/sensitivity_seconds", "failed/stats/seconds", "selection/seconds"}
 
 
 def _arrays(path: Path) -> dict:
