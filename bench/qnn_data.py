@@ -1,22 +1,25 @@
 """QNN held-out error against the CPU-seconds of ground truth it was trained on.
 
-    python3 bench/qnn_data.py [--scene arm] [--out out] [--seeds 2] [--json]
+    python3 bench/qnn_data.py [--scene arm] [--out out] [--pool 200] [--seeds 2] [--workers 2] [--json]
 
-Reads ``OUT/<scene>/quasistatic.h5`` (real FEM samples with their sensitivity ``dd_local``;
-run ``make demo SCENE=<scene>`` or ``fleshforge dataset`` first) and its per-sample store (the
-solve and sensitivity seconds of every sample). A fixed test set (``--test`` poses, never
-trained on) and validation set are carved out by a seeded permutation; the rest, in that
-random order, is the pool. For each strategy the PCA+MLP decoder of the QNN stage is trained
+Needs two real FEM datasets of the scene with their sensitivities ``dd_local`` and the solve
+and sensitivity seconds of every sample (``stats/``): ``--pool`` + ``--test`` + ``--val``
+of the scene's random poses (``[poses] select = "spread"``), and the stage's active selection
+(``select = "active"``, the scene's own pose count), whose run gives what actively chosen poses
+really cost. ``OUT/<scene>`` is used where it holds one of them; the bench runs the dataset
+stage for the other(s) into ``--aux-out`` (reused when there). A fixed test set (``--test``
+poses, never trained on) and validation set are carved out by a seeded permutation; the rest,
+in that random order, is the pool. For each strategy the PCA+MLP decoder of the QNN stage is trained
 on the first m pool poses for a ladder of m:
 
 - ``random``: values only; its ground truth costs the poses' solves;
 - ``random_sobolev``: values and derivatives (``qnn.sobolev``, the stage's weight and
   directions); its ground truth costs the solves plus the sensitivities;
 - ``active`` / ``active_sobolev``: the same two fits, but past the first ladder step the pool
-  poses are taken where the current QNN is least trustworthy: an ensemble of ``ENSEMBLE``
-  networks (seeds) trained on the poses chosen so far predicts every remaining pool pose, and
-  the poses with the largest disagreement (mean over vertices of the ensemble's spread, mm)
-  come next (``most_disputed``). The ground truth of a chosen pose is read from the dataset,
+  poses are taken where the current QNN is least trustworthy, by the dataset stage's own
+  criterion (``qnn.active``: an ensemble trained on the poses chosen so far, values only for
+  ``active``, values and derivatives for ``active_sobolev`` as the stage does; the poses where
+  it disagrees most come next). The ground truth of a chosen pose is read from the dataset,
   as a solve would give it; deterministic for a given dataset.
 
 Error is the mean vertex distance (mm) of x_skin + R d_net to the FEM equilibrium on the test
@@ -24,8 +27,11 @@ poses (R the dataset's frames), the median over ``--seeds`` training seeds. The 
 error random sampling reaches with the whole pool; ``poses_to_target_*`` is the first m of the
 ladder (log-interpolated) where a strategy gets there, ``cpu_s_to_target_*`` its cost, and
 ``cost_ratio = cpu_s_to_target_best / cpu_s_to_target_random``. The active strategies select
-offline from the solved pool (the dataset stage still orders its waves by distance from rest:
-the JSON says so). Draws ``OUT/<scene>/qnn_data_efficiency.png``.
+from the solved pool (the stage selects from unsolved candidates drawn the same way), so their
+rows are charged as the stage's run is: the pool's costs of their picks times the active run's
+CPU-seconds per pose over the spread run's (the active run solves its extremes early, from a
+short history), plus the active run's selection seconds (``cost_note`` in the JSON). Draws
+``OUT/<scene>/qnn_data_efficiency.png``.
 """
 from __future__ import annotations
 
@@ -41,38 +47,67 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 
 from pipelines.learn import QNNSettings  # noqa: E402
-from pipelines.store import SampleStore  # noqa: E402
+from pipelines.store import h5_attr  # noqa: E402
+from qnn.active import MEMBERS, disagreement, most_disputed  # noqa: E402
 from qnn.config import PCAMLPConfig, TrainConfig  # noqa: E402
 from qnn.models import default_components  # noqa: E402
 from qnn.data import load_quasistatic  # noqa: E402
-from qnn.skin import rotation_features  # noqa: E402
-from qnn.train import Split, evaluate, predict, train  # noqa: E402
+from qnn.train import Split, evaluate, train  # noqa: E402
+from tetmesh.scene import PoseSpec  # noqa: E402
 
-LADDER = (20, 30, 45, 70, 100)
-ENSEMBLE = 3
-
-
-def sample_costs(d: Path, sample_id: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(solve seconds, sensitivity seconds) per published sample, from the per-sample store."""
-    by_id = {}
-    store = SampleStore(d / "quasistatic")
-    for key in store.stored_keys():
-        s = store.load(key)
-        if s is not None:
-            st = s["stats"]
-            by_id[int(st["sample_id"])] = (float(st["seconds"]), float(st.get("sensitivity_seconds", np.nan)))
-    missing = [int(i) for i in sample_id if int(i) not in by_id]
-    if missing:
-        raise SystemExit(f"{d}/quasistatic: no stored sample for ids {missing[:5]}...: rerun the dataset stage")
-    c = np.array([by_id[int(i)] for i in sample_id])
-    return c[:, 0], c[:, 1]
+LADDER = (20, 30, 45, 70, 100, 140)
 
 
-def most_disputed(predictions: np.ndarray, k: int) -> np.ndarray:
-    """Indices of the k candidates whose ensemble predictions (E, C, n, 3) disagree most: the
-    mean over vertices of the norm of the per-vertex standard deviation; ties by index."""
-    spread = np.linalg.norm(np.asarray(predictions, np.float64).std(axis=0), axis=-1).mean(axis=-1)
-    return np.argsort(-spread, kind="stable")[:k]
+def sample_costs(h5: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(solve seconds, sensitivity seconds) of every converged sample of the published ``h5``,
+    in the order ``load_quasistatic`` reads them."""
+    import h5py
+    with h5py.File(h5, "r") as f:
+        if "stats/sensitivity_seconds" not in f:
+            raise SystemExit(f"{h5} has no stats/sensitivity_seconds: rerun the dataset stage (it republishes "
+                             f"from the stored samples)")
+        ok = f["converged"][()].astype(bool)
+        return f["stats/seconds"][()][ok], f["stats/sensitivity_seconds"][()][ok]
+
+
+def selection_of(h5: Path) -> str | None:
+    """How the poses of the published dataset ``h5`` were chosen ('spread': the scene's random
+    poses; 'active'), or None when there is none (a file from before ``[poses] select`` is 'spread')."""
+    return (h5_attr(h5, "poses.select") or "spread") if Path(h5).exists() else None
+
+
+def dataset_dir(scene_name: str, select: str, out: Path, aux: Path, workers: int, random: int | None = None) -> Path:
+    """The directory of the scene's dataset solved with ``[poses] select = select`` and
+    ``random`` random poses (None: the scene's): ``out/<scene>`` when that is how it was
+    solved, else ``aux/<select>/<scene>``; the dataset stage runs there first (it reuses what is
+    stored, so the file is that of the current code)."""
+    from dataclasses import replace
+
+    from pipelines import stages
+    from tetmesh.scene import load
+    sc = load(scene_name)
+    poses = replace(sc.poses, select=select, random=sc.poses.random if random is None else int(random))
+    h5 = out / scene_name / "quasistatic.h5"
+    same = selection_of(h5) == select and (h5_attr(h5, "poses.random") or "") == str(poses.random)
+    root = out if same else aux / select
+    rep = stages.dataset(replace(sc, poses=poses), root, workers=workers)
+    print(f"{select} dataset: {rep.message}", flush=True)
+    if not rep.complete:
+        raise SystemExit(f"{rep.message}: rerun the bench to resume")
+    return root / scene_name
+
+
+def run_cost(d: Path) -> dict:
+    """What the dataset in ``d`` cost: its pose budget, the CPU-seconds of its solves (failed
+    ones too), of its sensitivities, and of each active selection [(poses trained on, s)]."""
+    import h5py
+    with h5py.File(d / "quasistatic.h5", "r") as f:
+        budget = int(f.attrs["poses_total"])
+        solve = float(f["stats/seconds"][()].sum() + f["failed/stats/seconds"][()].sum())
+        sel = list(zip(f["selection/trained_on"][()].tolist(), f["selection/seconds"][()].tolist())) \
+            if "selection" in f else []
+    sens = float(np.nansum(sample_costs(d / "quasistatic.h5")[1]))
+    return {"poses": budget, "solve_s": solve, "sensitivity_s": sens, "selections": sel}
 
 
 def first_reaching(ms, errs, target) -> float:
@@ -100,17 +135,33 @@ def main(argv=None) -> dict:
     ap.add_argument("--scene", default="arm")
     ap.add_argument("--out", type=Path, default=ROOT / "out")
     ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument("--pool", type=int, default=200, help="random poses the strategies draw from")
     ap.add_argument("--test", type=int, default=40)
     ap.add_argument("--val", type=int, default=20)
     ap.add_argument("--ladder", default=",".join(map(str, LADDER)),
                     help="training-pool sizes below the whole pool, comma-separated")
+    ap.add_argument("--aux-out", type=Path, default=None,
+                    help="where to solve the spread or active dataset that OUT does not hold "
+                         "(default OUT/qnn_data)")
+    ap.add_argument("--workers", type=int, default=2, help="workers of those dataset runs")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
-    d = a.out / a.scene
+    aux = a.aux_out or a.out / "qnn_data"
+    dirs = {"spread": dataset_dir(a.scene, "spread", a.out, aux, a.workers, a.pool + a.test + a.val),
+            "active": dataset_dir(a.scene, "active", a.out, aux, a.workers)}
+    d = dirs["spread"]
+    online = {k: run_cost(v) for k, v in dirs.items()}
+    # the active run's poses cost more to solve than the pool's (extremes early, from a short
+    # history): its cost per pose over the spread run's scales the pool's costs of its picks
+    per = {k: (c["solve_s"] / c["poses"], (c["solve_s"] + c["sensitivity_s"]) / c["poses"]) for k, c in online.items()}
+    factor = {False: per["active"][0] / per["spread"][0], True: per["active"][1] / per["spread"][1]}
+
+    def selection_s(m):
+        return sum(s for n, s in online["active"]["selections"] if n < m)
     data = load_quasistatic(d / "quasistatic.h5")
     if not data.has_sensitivity:
         raise SystemExit(f"{d / 'quasistatic.h5'} has no dd_local: rerun `fleshforge dataset --scene {a.scene}`")
-    solve_s, sens_s = sample_costs(d, data.sample_id)
+    solve_s, sens_s = sample_costs(d / "quasistatic.h5")
     P = data.n_poses
     perm = np.random.default_rng(12345).permutation(P)
     test, val, pool = np.sort(perm[:a.test]), np.sort(perm[a.test:a.test + a.val]), perm[a.test + a.val:]
@@ -137,10 +188,9 @@ def main(argv=None) -> dict:
             if active and m > len(order):
                 chosen = set(order)
                 rest = np.array([i for i in pool if i not in chosen])
-                nets = [fit(np.array(order), w, 100 + seed) for seed in range(ENSEMBLE)]
-                feats = rotation_features(data.theta[rest], nets[0].joint_index)    # one joint set for all
-                preds = np.stack([predict(r.model, feats) for r in nets])
-                order += list(rest[most_disputed(preds, m - len(order))])
+                s = disagreement(data.subset(np.array(order)), data.theta[rest], stage.pca,
+                                 TrainConfig.from_dict(dict(stage.train, sobolev_weight=w)))
+                order += list(rest[most_disputed(s, m - len(order))])
             elif not active:
                 order = list(pool[:m])
             e, secs = [], []
@@ -150,7 +200,10 @@ def main(argv=None) -> dict:
                 secs.append(time.perf_counter() - t0)
                 e.append(evaluate(r.model, data, r.joint_index, test).qnn.mean_mm)
             errs.append(float(np.median(e)))
-            rows.append({"strategy": name, "poses": m, "cpu_s": fixed[w > 0] + float(per_pose[order[:m]].sum()),
+            offline = fixed[w > 0] + float(per_pose[order[:m]].sum())
+            cpu = (fixed[w > 0] + factor[w > 0] * float(per_pose[order[:m]].sum()) + selection_s(m)) if active \
+                else offline
+            rows.append({"strategy": name, "poses": m, "cpu_s": cpu, "cpu_s_pool_costs": offline,
                          "test_mm": errs[-1], "test_mm_seeds": e, "train_s": float(np.median(secs))})
             print(f"{name:15s} {m:4d} poses  {rows[-1]['cpu_s']:8.0f} cpu-s  {errs[-1]:.3f} mm", flush=True)
         curves[name] = errs
@@ -160,20 +213,26 @@ def main(argv=None) -> dict:
     spent = {k: cost_on_ladder(reach[k], ladder, cum[k]) for k in reach}
     best = min(spent, key=spent.get)
     res = {"scene": a.scene, "dataset": str(d / "quasistatic.h5"), "fallback": None, "poses": int(P),
+           "stage_select_default": PoseSpec().select, "online": online,
+           "active_cost_factor": {"values": factor[False], "values_sensitivities": factor[True]},
+           "cost_note": "active rows: the pool's CPU-s of their picks times active_cost_factor (the stage's active "
+                        "run's CPU-s per pose, failed solves included, over the spread run's), plus the CPU-s of "
+                        "the active run's selections made before that many poses were solved",
            "test_poses": int(a.test), "val_poses": int(a.val), "pool": int(len(pool)), "seeds": a.seeds,
            "target_mm": target, "target_poses": int(len(pool)),
-           "target_note": f"random sampling's error with the whole pool ({len(pool)} poses; the dataset's "
-                          f"{P} less the fixed test and validation poses)",
+           "target_note": f"random sampling's error with the whole pool ({len(pool)} poses; the spread "
+                          f"dataset's {P} converged poses less the fixed test and validation poses)",
            "strategies": {"random": "values", "random_sobolev": f"values + derivatives, weight {w_sob}",
-                          "active": f"values; poses by the disagreement of {ENSEMBLE} networks, selected "
-                                    f"offline from the solved pool",
+                          "active": f"values; poses by the disagreement of {MEMBERS} networks "
+                                    f"(qnn.active, the dataset stage's criterion), selected from the "
+                                    f"solved pool",
                           "active_sobolev": "values + derivatives; poses as active"},
            "poses_to_target": reach, "cpu_s_to_target": spent,
            "solve_s_median": float(np.median(solve_s)), "sensitivity_s_median": float(np.nanmedian(sens_s)),
            "poses_to_target_random": reach["random"], "poses_to_target_best": reach[best], "best": best,
            "cpu_s_to_target_random": spent["random"], "cpu_s_to_target_best": spent[best], "rows": rows}
     res["cost_ratio"] = res["cpu_s_to_target_best"] / res["cpu_s_to_target_random"]
-    png = chart(rows, target, d / "qnn_data_efficiency.png", a.scene)
+    png = chart(rows, target, a.out / a.scene / "qnn_data_efficiency.png", a.scene)
     res["chart"] = str(png)
     print(f"\ntarget {target:.3f} mm (random, {len(pool)} poses): random {reach['random']:.0f} poses / "
           f"{res['cpu_s_to_target_random']:.0f} cpu-s, best ({best}) {reach[best]:.1f} poses / "

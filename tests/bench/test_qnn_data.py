@@ -1,7 +1,6 @@
 """bench/qnn_data.py's bookkeeping: where a strategy reaches the target and what its data cost."""
 import math
 
-import numpy as np
 from test_stability import _load_bench
 
 qd = _load_bench("qnn_data")
@@ -20,11 +19,11 @@ def test_cost_at_a_fractional_pose_count_follows_the_ladder_in_log_poses():
     assert qd.cost_on_ladder(math.inf, ladder, cost) == math.inf
 
 
-def test_most_disputed_takes_the_candidates_the_ensemble_disagrees_on():
-    rng = np.random.default_rng(0)
-    base = rng.normal(size=(6, 5, 3))                     # 6 candidates, 5 vertices
-    spread = np.array([0.0, 3.0, 0.5, 2.0, 0.0, 1.0])      # per-candidate disagreement
-    preds = np.stack([base + s * spread[:, None, None] for s in (-1.0, 0.0, 1.0)])   # std ∝ spread
-    assert list(qd.most_disputed(preds, 3)) == [1, 3, 5]
-    same = np.ones((3, 6, 5, 3))                           # no disagreement anywhere: lowest indices
-    assert list(qd.most_disputed(same, 2)) == [0, 1]
+def test_a_dataset_says_how_its_poses_were_chosen(tmp_path):
+    import h5py
+    for name, attrs, how in (("old", {}, "spread"), ("spread", {"poses.select": "spread"}, "spread"),
+                             ("active", {"poses.select": "active"}, "active")):
+        with h5py.File(tmp_path / f"{name}.h5", "w") as f:
+            f.attrs.update(attrs)
+        assert qd.selection_of(tmp_path / f"{name}.h5") == how
+    assert qd.selection_of(tmp_path / "missing.h5") is None
