@@ -55,15 +55,6 @@ class SampleKeys:
         return keys
 
 
-def sample_keys(scene, model, physics: Physics, thetas: np.ndarray, groups: list) -> list[str]:
-    """(P,) ``SampleKeys`` of the poses ``thetas`` solved in the waves ``groups``."""
-    sk, keys = SampleKeys(scene, model, physics), [None] * len(thetas)
-    for g in groups:
-        for i, k in zip(g, sk.wave(thetas[g])):
-            keys[i] = k
-    return keys
-
-
 def pose_pool(scene, model, d: Path, limit: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(pool (Q, b, 3), budget (B,) indices into it): the poses a wave may take and the ones a
     'spread' run solves (``[poses] select``). An 'active' pool holds ``candidates`` times the
