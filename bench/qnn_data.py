@@ -158,6 +158,7 @@ def main(argv=None) -> dict:
 
     def selection_s(m):
         return sum(s for n, s in online["active"]["selections"] if n < m)
+
     data = load_quasistatic(d / "quasistatic.h5")
     if not data.has_sensitivity:
         raise SystemExit(f"{d / 'quasistatic.h5'} has no dd_local: rerun `fleshforge dataset --scene {a.scene}`")

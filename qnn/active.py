@@ -12,11 +12,13 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+import torch
 
 from .config import PCAMLPConfig, TrainConfig
 from .data import QuasistaticData
 from .models import default_components
 from .skin import rotation_features
+from .train import Split, predict, train as fit
 
 #: decoders per ensemble: three seeds is the smallest spread that does not vanish with two
 #: nets that happen to agree
@@ -28,7 +30,6 @@ HOLD_OUT = 0.15
 def member_splits(n: int, members: int, seed: int = 0):
     """``members`` (train, val) index pairs over n poses: each holds out its own seeded
     ``HOLD_OUT`` share (at least one pose) for early stopping and trains on the rest."""
-    from .train import Split
     n_val = max(1, int(round(HOLD_OUT * n)))
     out = []
     for e in range(members):
@@ -47,9 +48,6 @@ def member_prediction(data: QuasistaticData, candidates: np.ndarray, pca: dict, 
         training poses); train : the members' ``TrainConfig``; its ``sobolev_weight`` applies
         where ``data`` carries sensitivities, else the values alone are fitted.
     """
-    import torch
-
-    from .train import predict, train as fit
     if data.n_poses < 3:
         raise ValueError(f"an ensemble needs at least 3 solved poses, got {data.n_poses}")
     w = train.sobolev_weight if data.has_sensitivity else 0.0

@@ -59,6 +59,12 @@ def surface_transforms(model):
     return lambda theta: model.skin_transforms(theta)[:, :n]
 
 
+def qnn_code() -> list[str]:
+    """Digests of the ``qnn`` package's modules: what a network trained from a dataset depends on
+    besides the data and the settings (a cache key of anything trained with it carries them)."""
+    return [manifest.source_digest(f) for f in sorted((Path(__file__).parents[2] / "qnn").glob("*.py"))]
+
+
 def qnn_dir(scene_name: str, out: Path) -> Path:
     return Path(out) / scene_name / "qnn"
 
@@ -86,9 +92,8 @@ def train_qnn(scene, out: Path, model=None, settings: QNNSettings = QNNSettings(
     src = Path(out) / scene.name / "quasistatic.h5"
     d = qnn_dir(scene.name, out)
     # the training code is in the key: a changed basis or loss trains again instead of reusing
-    code = [manifest.source_digest(f) for f in sorted((Path(__file__).parents[2] / "qnn").glob("*.py"))]
     key = manifest.key(manifest.LEARN_VERSION, CODE_VERSION, manifest.scene_hash(src), asdict(settings),
-                       code + [manifest.source_digest(Path(__file__))])
+                       qnn_code() + [manifest.source_digest(Path(__file__))])
     man = manifest.read_json(d / "manifest.json")
     if man and man.get("key") == key and (d / "qnn.pt").exists() and all(
             (d / f"{k}.pt").exists() for k in settings.kinds):

@@ -83,14 +83,14 @@ def quasistatic(scene, model, store: SampleStore, keys, thetas, content, code, p
     waves ('active', ``quasistatic.Selector``), written to /selection."""
     ids = list(range(len(keys))) if ids is None else [int(i) for i in ids]
     good, bad, missing = [], [], int(unselected)
-    for i, k in zip(ids, keys):
+    for i, k, th in zip(ids, keys, thetas):
         s = store.load(k)
         if s is not None:
             good.append((i, s))
             continue
         f = store.load(k, failed=True)
         if f is not None:
-            bad.append((i, f))
+            bad.append((i, dict(f, theta=th)))
         else:
             missing += 1
     b = model.skeleton.n_bones
@@ -117,8 +117,7 @@ def quasistatic(scene, model, store: SampleStore, keys, thetas, content, code, p
              "compared": (np.array(["other_converged" in s["stats"] for _, s in good], bool), bool),
              "other_energy": (stat(good, "other_energy", np.float64, np.nan), np.float64),
              "multi_equilibrium": (multi, bool)}
-    failed = {"theta": (np.stack([thetas[ids.index(i)] for i, _ in bad]) if bad else np.zeros((0, b, 3)),
-                        np.float64),
+    failed = {"theta": (_stack(bad, "theta", (b, 3), np.float64), np.float64),
               "sample_id": (np.array([i for i, _ in bad], np.int64), np.int64)}
     failed_stats = {"iterations": (stat(bad, "iterations", np.int64), np.int64),
                     "residual": (stat(bad, "residual", np.float64, np.nan), np.float64),

@@ -161,7 +161,7 @@ def _dataset(scene, out, workers, scheduler, progress, limit, physics, chunk) ->
     solved, gradients = {}, {}
     _load_solved(store, model, keys, pool, chosen(), solved, gradients)   # verifies every stored file
     computed, failures = 0, []
-    if len(groups) < n_waves or any(keys[i] not in solved and store.has(keys[i]) != "failed" for i in chosen()):
+    if len(groups) < n_waves or not _complete(store, keys, groups, solved):
         serial = workers == 0 and not scheduler
         with (contextlib.nullcontext() if serial else client(workers, scheduler, out, "quasistatic")) as c:
             slots = 1 if serial else task_slots(c, workers, scheduler)
@@ -208,9 +208,14 @@ def _dataset(scene, out, workers, scheduler, progress, limit, physics, chunk) ->
                        task_failures=tuple(failures), missing=missing)
 
 
+def _open(store, solved, key: str) -> bool:
+    """Whether the sample ``key`` is neither solved (loaded in ``solved``) nor recorded as failed."""
+    return key not in solved and store.has(key) != "failed"
+
+
 def _complete(store, keys, groups, solved) -> bool:
     """Whether every pose of ``groups`` is solved or recorded as failed."""
-    return all(keys[i] in solved or store.has(keys[i]) == "failed" for g in groups for i in g)
+    return not any(_open(store, solved, keys[i]) for g in groups for i in g)
 
 
 class Selector:
@@ -221,16 +226,16 @@ class Selector:
     code), so a resumed run takes the poses an uninterrupted one took without training again."""
 
     def __init__(self, scene, model, store: SampleStore, pool: np.ndarray):
-        from pipelines.learn.qnn_stage import QNNSettings
+        from pipelines.learn.qnn_stage import QNNSettings, qnn_code
+        from qnn.active import MEMBERS
         qs = QNNSettings()
         self.scene, self.model, self.store, self.pool = scene, model, store, pool
-        self.pca, self.train = dict(qs.pca), dict(qs.train)
+        self.pca, self.train, self.members = dict(qs.pca), dict(qs.train), MEMBERS
         self.dir = store.root / "selection"
         self.used: list[dict] = []            # the records of this run's selected waves, in order
-        qnn = sorted((Path(__file__).parents[2] / "qnn").glob("*.py"))
-        self.identity = manifest.key("active-selection", self.pca, self.train, active_members(),
+        self.identity = manifest.key("active-selection", self.pca, self.train, self.members,
                                      hashlib.sha256(np.ascontiguousarray(pool, np.float64).tobytes()).hexdigest(),
-                                     [manifest.source_digest(f) for f in qnn + [Path(__file__)]])
+                                     qnn_code() + [manifest.source_digest(Path(__file__))])
 
     def _path(self, history: list[str], k: int) -> Path:
         return self.dir / f"{manifest.key(self.identity, history_digest(history), int(k))}.json"
@@ -263,9 +268,9 @@ class Selector:
             pick, s, how = cand[solve_order(self.pool[cand])[:k]], None, "inside out (fewer than 3 solved)"
         else:
             data = assemble.training_data(self.scene, self.model, self.store, [keys[i] for i in done], done)
-            desc = f"{desc}: choosing {k} of {len(cand)} candidates ({active_members()} QNNs on {data.n_poses} poses)"
+            desc = f"{desc}: choosing {k} of {len(cand)} candidates ({self.members} QNNs on {data.n_poses} poses)"
             with steps(1, desc, progress) as bar, cluster.one_thread():
-                s = disagreement(data, self.pool[cand], self.pca, TrainConfig.from_dict(self.train))
+                s = disagreement(data, self.pool[cand], self.pca, TrainConfig.from_dict(self.train), self.members)
                 bar.update(1)
             order = most_disputed(s, k)
             pick, s, how = cand[order], s[order], "ensemble disagreement"
@@ -276,21 +281,16 @@ class Selector:
         return pick
 
 
-def active_members() -> int:
-    from qnn.active import MEMBERS
-    return MEMBERS
-
-
 def _wave_tasks(physics, scene, out, store, model, keys, thetas, before, wave, solved, gradients, size):
     """The tasks of one wave's missing poses, or None when a pose of an earlier wave is neither
     solved nor recorded as failed (its prediction would differ from an uninterrupted run's).
 
     The starts come from the solved samples of the waves ``before``, in key order, predicted
     for the whole wave (so a pose's start does not depend on which others are missing)."""
-    hist = {keys[i]: int(i) for g in before for i in g}           # key -> one pose of that key
-    if any(k not in solved and store.has(k) != "failed" for k in hist):
+    if not _complete(store, keys, before, solved):
         return None
-    todo = [int(i) for i in wave if keys[i] not in solved and store.has(keys[i]) != "failed"]
+    hist = {keys[i]: int(i) for g in before for i in g}           # key -> one pose of that key
+    todo = [int(i) for i in wave if _open(store, solved, keys[i])]
     if not todo:
         return []
     hk = sorted(k for k in hist if k in solved)
