@@ -1,18 +1,22 @@
 """QNN held-out error against the CPU-seconds of ground truth it was trained on.
 
-    python3 bench/qnn_data.py [--scene arm] [--out out] [--pool 200] [--seeds 2] [--workers 2] [--json]
+    python3 bench/qnn_data.py [--scene arm] [--out out] [--pool 200] [--seeds 5] [--workers 2] [--json]
 
-Needs two real FEM datasets of the scene with their sensitivities ``dd_local`` and the solve
-and sensitivity seconds of every sample (``stats/``): ``--pool`` + ``--test`` + ``--val``
-of the scene's random poses (``[poses] select = "spread"``), and the stage's active selection
-(``select = "active"``, the scene's own pose count), whose run gives what actively chosen poses
-really cost. ``OUT/<scene>`` is used where it holds one of them; the bench runs the dataset
-stage for the other(s) into ``--aux-out`` (reused when there). A fixed test set (``--test``
-poses, never trained on) and validation set are carved out by a seeded permutation; the rest,
-in that random order, is the pool. For each strategy the PCA+MLP decoder of the QNN stage is trained
-on the first m pool poses for a ladder of m:
+Needs real FEM datasets of the scene with the solve and sensitivity seconds of every sample
+(``stats/``): ``--pool`` + ``--test`` + ``--spare`` of the scene's random poses (``[poses]
+select = "spread"``) with their sensitivities ``dd_local``; the same poses solved without
+sensitivities (so without the warm starts they give), whose run gives what values alone cost;
+and the stage's active selection (``select = "active"``, the scene's own pose count), whose run
+gives what actively chosen poses really cost. ``OUT/<scene>`` is used where it holds the first
+or the last; the bench runs the dataset stage for the others into ``--aux-out`` (reused when
+there). A fixed test set (``--test`` poses, never trained on) is carved out by a seeded
+permutation; the next ``--pool`` poses, in that random order, are the pool. For each strategy
+the PCA+MLP decoder of the QNN stage is trained on m pool poses for a ladder of m, split by the
+seed into training and validation as the QNN stage splits a dataset (``val_share``): every
+pose a strategy validates on is ground truth it paid for.
 
-- ``random``: values only; its ground truth costs the poses' solves;
+- ``random``: values only; its ground truth costs the poses' solves and sensitivities, or the
+  values-only run's solves where those are cheaper;
 - ``random_sobolev``: values and derivatives (``qnn.sobolev``, the stage's weight and
   directions); its ground truth costs the solves plus the sensitivities;
 - ``active`` / ``active_sobolev``: the same two fits, but past the first ladder step the pool
@@ -23,14 +27,16 @@ on the first m pool poses for a ladder of m:
   as a solve would give it; deterministic for a given dataset.
 
 Error is the mean vertex distance (mm) of x_skin + R d_net to the FEM equilibrium on the test
-poses (R the dataset's frames), the median over ``--seeds`` training seeds. The target is the
+poses (R the dataset's frames), the median over ``--seeds`` seeds (of the training and of the
+validation split). The target is the
 error random sampling reaches with the whole pool; ``poses_to_target_*`` is the first m of the
 ladder (log-interpolated) where a strategy gets there, ``cpu_s_to_target_*`` its cost, and
 ``cost_ratio = cpu_s_to_target_best / cpu_s_to_target_random``. The active strategies select
 from the solved pool (the stage selects from unsolved candidates drawn the same way), so their
-rows are charged as the stage's run is: the pool's costs of their picks times the active run's
-CPU-seconds per pose over the spread run's (the active run solves its extremes early, from a
-short history), plus the active run's selection seconds (``cost_note`` in the JSON). Draws
+rows are charged as the stage's run is: the pool's costs (solves and sensitivities, as the
+stage computes both) of their picks times the active run's CPU-seconds per pose over the spread
+run's (the active run solves its extremes early, from a short history), plus the active run's
+selection seconds (``cost_note`` in the JSON). Draws
 ``OUT/<scene>/qnn_data_efficiency.png``.
 """
 from __future__ import annotations
@@ -76,22 +82,26 @@ def selection_of(h5: Path) -> str | None:
     return (h5_attr(h5, "poses.select") or "spread") if Path(h5).exists() else None
 
 
-def dataset_dir(scene_name: str, select: str, out: Path, aux: Path, workers: int, random: int | None = None) -> Path:
+def dataset_dir(scene_name: str, select: str, out: Path, aux: Path, workers: int, random: int | None = None,
+                values_only: bool = False) -> Path:
     """The directory of the scene's dataset solved with ``[poses] select = select`` and
     ``random`` random poses (None: the scene's): ``out/<scene>`` when that is how it was
     solved, else ``aux/<select>/<scene>``; the dataset stage runs there first (it reuses what is
-    stored, so the file is that of the current code)."""
+    stored, so the file is that of the current code). ``values_only``: solved without
+    sensitivities (so without their warm starts), always in ``aux/values/<scene>``."""
     from dataclasses import replace
 
     from pipelines import stages
+    from pipelines.tasks import Physics
     from tetmesh.scene import load
     sc = load(scene_name)
     poses = replace(sc.poses, select=select, random=sc.poses.random if random is None else int(random))
     h5 = out / scene_name / "quasistatic.h5"
     same = selection_of(h5) == select and (h5_attr(h5, "poses.random") or "") == str(poses.random)
-    root = out if same else aux / select
-    rep = stages.dataset(replace(sc, poses=poses), root, workers=workers)
-    print(f"{select} dataset: {rep.message}", flush=True)
+    root = aux / "values" if values_only else out if same else aux / select
+    rep = stages.dataset(replace(sc, poses=poses), root, workers=workers,
+                         physics=Physics(sensitivity="") if values_only else None)
+    print(f"{'values-only ' if values_only else ''}{select} dataset: {rep.message}", flush=True)
     if not rep.complete:
         raise SystemExit(f"{rep.message}: rerun the bench to resume")
     return root / scene_name
@@ -108,6 +118,22 @@ def run_cost(d: Path) -> dict:
             if "selection" in f else []
     sens = float(np.nansum(sample_costs(d / "quasistatic.h5")[1]))
     return {"poses": budget, "solve_s": solve, "sensitivity_s": sens, "selections": sel}
+
+
+def val_share(fractions) -> float:
+    """The share of a strategy's poses that validate (early stopping), as the QNN stage splits a
+    dataset: its validation fraction over its training and validation fractions."""
+    return fractions[1] / (fractions[0] + fractions[1])
+
+
+def own_split(idx: np.ndarray, seed: int, test: np.ndarray, fractions) -> Split:
+    """The poses ``idx`` of one strategy split by ``seed`` into training and validation
+    (``val_share``, at least 2), with the bench's fixed ``test``; the same set of poses, in any
+    order, splits the same."""
+    idx = np.sort(np.asarray(idx, np.int64))
+    n_val = max(2, int(round(val_share(fractions) * len(idx))))
+    p = np.random.default_rng(seed).permutation(len(idx))
+    return Split(np.sort(idx[p[n_val:]]), np.sort(idx[p[:n_val]]), test)
 
 
 def first_reaching(ms, errs, target) -> float:
@@ -134,10 +160,11 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", default="arm")
     ap.add_argument("--out", type=Path, default=ROOT / "out")
-    ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--pool", type=int, default=200, help="random poses the strategies draw from")
     ap.add_argument("--test", type=int, default=40)
-    ap.add_argument("--val", type=int, default=20)
+    ap.add_argument("--spare", type=int, default=20,
+                    help="random poses solved beyond pool and test, so that the pool is full when some fail")
     ap.add_argument("--ladder", default=",".join(map(str, LADDER)),
                     help="training-pool sizes below the whole pool, comma-separated")
     ap.add_argument("--aux-out", type=Path, default=None,
@@ -147,14 +174,22 @@ def main(argv=None) -> dict:
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     aux = a.aux_out or a.out / "qnn_data"
-    dirs = {"spread": dataset_dir(a.scene, "spread", a.out, aux, a.workers, a.pool + a.test + a.val),
+    n_spread = a.pool + a.test + a.spare
+    dirs = {"spread": dataset_dir(a.scene, "spread", a.out, aux, a.workers, n_spread),
+            "values": dataset_dir(a.scene, "spread", a.out, aux, a.workers, n_spread, values_only=True),
             "active": dataset_dir(a.scene, "active", a.out, aux, a.workers)}
     d = dirs["spread"]
     online = {k: run_cost(v) for k, v in dirs.items()}
-    # the active run's poses cost more to solve than the pool's (extremes early, from a short
-    # history): its cost per pose over the spread run's scales the pool's costs of its picks
     per = {k: (c["solve_s"] / c["poses"], (c["solve_s"] + c["sensitivity_s"]) / c["poses"]) for k, c in online.items()}
-    factor = {False: per["active"][0] / per["spread"][0], True: per["active"][1] / per["spread"][1]}
+    # the active run's poses cost more than the pool's (extremes early, from a short history):
+    # its CPU-s per pose over the spread run's scales the pool's costs of its picks
+    factor = per["active"][1] / per["spread"][1]
+    # values alone come from the spread run (its solves warm-started by the sensitivities it
+    # also pays for) or from a run without sensitivities (solves from value-only starts):
+    # random is charged the cheaper, as the values-only run's CPU-s per pose over the spread
+    # run's solves where that is the one
+    values_run = per["values"][0] < per["spread"][1]
+    values_factor = per["values"][0] / per["spread"][0]
 
     def selection_s(m):
         return sum(s for n, s in online["active"]["selections"] if n < m)
@@ -163,9 +198,10 @@ def main(argv=None) -> dict:
     if not data.has_sensitivity:
         raise SystemExit(f"{d / 'quasistatic.h5'} has no dd_local: rerun `fleshforge dataset --scene {a.scene}`")
     solve_s, sens_s = sample_costs(d / "quasistatic.h5")
+    both_s = solve_s + np.nan_to_num(sens_s)
     P = data.n_poses
     perm = np.random.default_rng(12345).permutation(P)
-    test, val, pool = np.sort(perm[:a.test]), np.sort(perm[a.test:a.test + a.val]), perm[a.test + a.val:]
+    test, pool = np.sort(perm[:a.test]), perm[a.test:a.test + a.pool]
     ladder = [m for m in sorted(int(x) for x in a.ladder.split(",") if x) if m < len(pool)] + [len(pool)]
     stage = QNNSettings()
     base = TrainConfig.from_dict(dict(stage.train, progress=False))
@@ -174,15 +210,15 @@ def main(argv=None) -> dict:
                   "active_sobolev": (w_sob, True)}
 
     def fit(idx, w, seed):
-        modes = default_components(len(idx), data.dd_local.shape[1] if w > 0 else 0)    # as the stage
+        split = own_split(idx, seed, test, base.fractions)
+        modes = default_components(len(split.train), data.dd_local.shape[1] if w > 0 else 0)    # as the stage
         cfg = PCAMLPConfig.from_dict(dict(stage.pca, components=modes))
         return train(data, "pca", cfg, TrainConfig.from_dict(dict(base.to_dict(), seed=seed, sobolev_weight=w)),
-                     Split(np.sort(idx), val, test))
+                     split)
 
-    fixed = {False: float(solve_s[val].sum()), True: float(solve_s[val].sum() + sens_s[val].sum())}
     rows, curves, cum = [], {}, {}
     for name, (w, active) in strategies.items():
-        per_pose = solve_s + (sens_s if w > 0 else 0.0)
+        per_pose = values_factor * solve_s if (name == "random" and values_run) else both_s
         order = list(pool[:ladder[0]])                     # every strategy starts from the same random poses
         errs = []
         for m in ladder:
@@ -201,9 +237,8 @@ def main(argv=None) -> dict:
                 secs.append(time.perf_counter() - t0)
                 e.append(evaluate(r.model, data, r.joint_index, test).qnn.mean_mm)
             errs.append(float(np.median(e)))
-            offline = fixed[w > 0] + float(per_pose[order[:m]].sum())
-            cpu = (fixed[w > 0] + factor[w > 0] * float(per_pose[order[:m]].sum()) + selection_s(m)) if active \
-                else offline
+            offline = float(per_pose[order[:m]].sum())
+            cpu = (factor * offline + selection_s(m)) if active else offline
             rows.append({"strategy": name, "poses": m, "cpu_s": cpu, "cpu_s_pool_costs": offline,
                          "test_mm": errs[-1], "test_mm_seeds": e, "train_s": float(np.median(secs))})
             print(f"{name:15s} {m:4d} poses  {rows[-1]['cpu_s']:8.0f} cpu-s  {errs[-1]:.3f} mm", flush=True)
@@ -215,14 +250,20 @@ def main(argv=None) -> dict:
     best = min(spent, key=spent.get)
     res = {"scene": a.scene, "dataset": str(d / "quasistatic.h5"), "fallback": None, "poses": int(P),
            "stage_select_default": PoseSpec().select, "online": online,
-           "active_cost_factor": {"values": factor[False], "values_sensitivities": factor[True]},
-           "cost_note": "active rows: the pool's CPU-s of their picks times active_cost_factor (the stage's active "
-                        "run's CPU-s per pose, failed solves included, over the spread run's), plus the CPU-s of "
-                        "the active run's selections made before that many poses were solved",
-           "test_poses": int(a.test), "val_poses": int(a.val), "pool": int(len(pool)), "seeds": a.seeds,
+           "active_cost_factor": factor, "values_only_factor": values_factor,
+           "random_charged": "values-only run" if values_run else "solves + sensitivities",
+           "cost_note": "every row: the CPU-s of its poses' solves and sensitivities (the stage computes both), "
+                        "its validation poses among them; random's values are charged the values-only run's "
+                        "solves instead where those are cheaper (values_only_factor: its CPU-s per pose over "
+                        "the spread run's solves); active rows: the pool's CPU-s of their picks times "
+                        "active_cost_factor (the stage's active run's CPU-s per pose, failed solves included, "
+                        "over the spread run's), plus the CPU-s of the active run's selections made before "
+                        "that many poses were solved",
+           "test_poses": int(a.test), "val_share": val_share(base.fractions), "pool": int(len(pool)),
+           "seeds": a.seeds,
            "target_mm": target, "target_poses": int(len(pool)),
-           "target_note": f"random sampling's error with the whole pool ({len(pool)} poses; the spread "
-                          f"dataset's {P} converged poses less the fixed test and validation poses)",
+           "target_note": f"random sampling's error with the whole pool ({len(pool)} poses, "
+                          f"{val_share(base.fractions):.3g} of them validating)",
            "strategies": {"random": "values", "random_sobolev": f"values + derivatives, weight {w_sob}",
                           "active": f"values; poses by the disagreement of {MEMBERS} networks "
                                     f"(qnn.active, the dataset stage's criterion), selected from the "
@@ -247,6 +288,7 @@ def chart(rows, target, path: Path, scene: str) -> Path:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullFormatter, ScalarFormatter
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     for name, label in (("random", "random poses"), ("random_sobolev", "random + Sobolev"),
                         ("active", "active"), ("active_sobolev", "active + Sobolev")):
@@ -258,11 +300,19 @@ def chart(rows, target, path: Path, scene: str) -> Path:
     ax.axhline(target, color="0.5", ls="--", lw=0.8, label="target (random, whole pool)")
     ax.set_xscale("log")
     ax.set_yscale("log")
-    ax.set_xlabel("CPU-seconds of ground truth (solves + sensitivities used)")
+    for axis in (ax.xaxis, ax.yaxis):          # plain numbers: the log axes' powers of ten overlap
+        axis.set_major_formatter(ScalarFormatter())
+        axis.set_minor_formatter(NullFormatter())
+    ax.set_xticks([t for t in (10, 20, 50, 100, 200, 500, 1000, 2000, 5000)
+                   if min(x["cpu_s"] for x in rows) / 2 <= t <= 2 * max(x["cpu_s"] for x in rows)])
+    ax.set_yticks([t for t in (0.1, 0.2, 0.3, 0.5, 1, 2, 3, 5, 10)
+                   if min(x["test_mm"] for x in rows) / 2 <= t <= 2 * max(x["test_mm"] for x in rows)])
+    ax.set_xlabel("CPU-seconds of ground truth (solves + sensitivities; random: the cheaper of those "
+                  "and values-only solves)", fontsize=8)
     ax.set_ylabel("held-out mean vertex error [mm]")
     ax.set_title(f"{scene}: QNN error against the cost of its data (labels: poses)")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend()
+    ax.legend(loc="lower left", fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)

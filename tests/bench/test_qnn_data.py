@@ -27,3 +27,18 @@ def test_a_dataset_says_how_its_poses_were_chosen(tmp_path):
             f.attrs.update(attrs)
         assert qd.selection_of(tmp_path / f"{name}.h5") == how
     assert qd.selection_of(tmp_path / "missing.h5") is None
+
+
+def test_a_strategy_validates_on_its_own_poses_as_the_qnn_stage_splits():
+    import numpy as np
+    fractions = (0.8, 0.1, 0.1)
+    assert math.isclose(qd.val_share(fractions), 1 / 9)
+    idx, test = np.arange(100, 190), np.arange(10)
+    s = qd.own_split(idx, 3, test, fractions)
+    assert len(s.val) == 10 and len(s.train) == 80
+    assert sorted(np.concatenate([s.train, s.val]).tolist()) == idx.tolist()     # every pose, once
+    assert s.test is test
+    again, other = qd.own_split(idx, 3, test, fractions), qd.own_split(idx, 4, test, fractions)
+    assert np.array_equal(again.val, s.val) and not np.array_equal(other.val, s.val)
+    assert np.array_equal(qd.own_split(idx[::-1], 3, test, fractions).val, s.val)      # a set, not a sequence
+    assert len(qd.own_split(idx[:5], 0, test, fractions).val) == 2               # early stopping needs two
