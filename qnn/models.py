@@ -117,6 +117,27 @@ def default_components(poses: int, angles: int = 0) -> int:
     return int(max(1, min(32, poses * (1 + angles) // 3)))
 
 
+def leading_modes(A: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The min(k, rows, cols) largest singular values of ``A`` (M, D), largest first, and their
+    right singular vectors (k, D), each signed so that its largest entry is positive.
+
+    Only the k leading triplets are needed: past a few hundred rows they come from a Lanczos
+    solve to machine precision (``scipy.sparse.linalg.svds``, seeded start), at a fraction of a
+    full SVD's cost; small or nearly square-k problems take the full SVD."""
+    A = np.asarray(A, np.float64)
+    k = int(min(k, *A.shape))
+    if 4 * k >= min(A.shape) or A.size <= 2_000_000:
+        _, s, Vt = np.linalg.svd(A, full_matrices=False)
+        s, Vt = s[:k], Vt[:k]
+    else:
+        from scipy.sparse.linalg import svds
+        _, s, Vt = svds(A, k=k, v0=np.random.default_rng(0).standard_normal(min(A.shape)))
+        order = np.argsort(s)[::-1]
+        s, Vt = s[order], Vt[order]
+    sign = np.sign(Vt[np.arange(len(Vt)), np.argmax(np.abs(Vt), axis=1)])
+    return s, Vt * np.where(sign == 0, 1.0, sign)[:, None]
+
+
 def pca_basis(y: np.ndarray, k: int, tangents: np.ndarray | None = None) -> dict:
     """PCA of normalised training targets y (N, n, 3) by SVD.
 
@@ -134,8 +155,8 @@ def pca_basis(y: np.ndarray, k: int, tangents: np.ndarray | None = None) -> dict
     A = Yc
     if tangents is not None and len(tangents):
         A = np.vstack([Yc, np.asarray(tangents, np.float64).reshape(len(tangents), -1)])
-    _, s, Vt = np.linalg.svd(A, full_matrices=False)
-    k = min(k, len(s))
+    s, Vt = leading_modes(A, k)
+    k = len(s)
     captured, var = ((Yc @ Vt[:k].T) ** 2).sum(), (Yc ** 2).sum()
     return {"basis": torch.as_tensor(Vt[:k], dtype=torch.float32),
             "scale": torch.as_tensor(np.maximum(s[:k], 1e-12) / np.sqrt(len(A)), dtype=torch.float32),

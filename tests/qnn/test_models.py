@@ -5,7 +5,7 @@ from torch import nn
 
 from qnn import uvmap
 from qnn.config import CNNConfig, PCAMLPConfig
-from qnn.models import UVReadback, build_model, pca_basis
+from qnn.models import UVReadback, build_model, leading_modes, pca_basis
 from qnn.synthetic import bar_surface
 
 
@@ -62,6 +62,27 @@ def test_pca_basis_captures_low_rank_data_exactly():
     assert p["explained"] > 1 - 1e-9
     Y = y.reshape(50, -1) - p["mean"].double().numpy()
     assert np.allclose((Y @ B[:3].T) @ B[:3], Y, atol=1e-4)
+
+
+def test_leading_modes_by_lanczos_are_the_full_svds_to_round_off():
+    """Past the full-SVD size the k leading triplets come from svds: the same singular values and
+    vectors as numpy's full SVD (signed the same way), the same on every call."""
+    rng = np.random.default_rng(2)
+    M, D, k = 700, 3000, 32                            # 2.1e6 entries, 4k < M: the Lanczos path
+    U, _ = np.linalg.qr(rng.normal(size=(M, 80)))
+    V, _ = np.linalg.qr(rng.normal(size=(D, 80)))
+    A = (U * np.geomspace(10.0, 1e-3, 80)) @ V.T + 1e-6 * rng.normal(size=(M, D))
+    s, Vt = leading_modes(A, k)
+    _, s_full, Vt_full = np.linalg.svd(A, full_matrices=False)
+    assert s.shape == (k,) and np.all(np.diff(s) <= 0)
+    assert np.allclose(s, s_full[:k], rtol=1e-10)
+    flip = np.sign(Vt_full[np.arange(k), np.argmax(np.abs(Vt_full[:k]), axis=1)])
+    assert np.allclose(Vt, Vt_full[:k] * flip[:, None], atol=1e-8)
+    assert np.all(Vt[np.arange(k), np.argmax(np.abs(Vt), axis=1)] > 0)
+    again = leading_modes(A, k)
+    assert np.array_equal(again[0], s) and np.array_equal(again[1], Vt)
+    small_s, small_Vt = leading_modes(A[:50, :200], 80)          # the full SVD, at most min(M, D) modes
+    assert small_s.shape == (50,) and np.allclose(small_Vt @ small_Vt.T, np.eye(50), atol=1e-10)
 
 
 def test_pca_basis_with_tangents_spans_from_three_poses_what_values_alone_cannot():
