@@ -58,7 +58,7 @@ from qnn.active import MEMBERS, disagreement, most_disputed  # noqa: E402
 from qnn.config import PCAMLPConfig, TrainConfig  # noqa: E402
 from qnn.models import default_components  # noqa: E402
 from qnn.data import load_quasistatic  # noqa: E402
-from qnn.train import Split, evaluate, train  # noqa: E402
+from qnn.train import Split, evaluate, holdout_split, train  # noqa: E402
 from tetmesh.scene import PoseSpec  # noqa: E402
 
 LADDER = (20, 30, 45, 70, 100, 140)
@@ -131,9 +131,8 @@ def own_split(idx: np.ndarray, seed: int, test: np.ndarray, fractions) -> Split:
     (``val_share``, at least 2), with the bench's fixed ``test``; the same set of poses, in any
     order, splits the same."""
     idx = np.sort(np.asarray(idx, np.int64))
-    n_val = max(2, int(round(val_share(fractions) * len(idx))))
-    p = np.random.default_rng(seed).permutation(len(idx))
-    return Split(np.sort(idx[p[n_val:]]), np.sort(idx[p[:n_val]]), test)
+    s = holdout_split(len(idx), max(2, int(round(val_share(fractions) * len(idx)))), seed)
+    return Split(idx[s.train], idx[s.val], test)
 
 
 def first_reaching(ms, errs, target) -> float:
@@ -223,8 +222,7 @@ def main(argv=None) -> dict:
         errs = []
         for m in ladder:
             if active and m > len(order):
-                chosen = set(order)
-                rest = np.array([i for i in pool if i not in chosen])
+                rest = pool[~np.isin(pool, order)]                  # in pool order
                 s = disagreement(data.subset(np.array(order)), data.theta[rest], stage.pca,
                                  TrainConfig.from_dict(dict(stage.train, sobolev_weight=w)))
                 order += list(rest[most_disputed(s, m - len(order))])

@@ -18,7 +18,7 @@ from .config import PCAMLPConfig, TrainConfig
 from .data import QuasistaticData
 from .models import default_components
 from .skin import rotation_features
-from .train import Split, predict, train as fit
+from .train import holdout_split, predict, train as fit
 
 #: decoders per ensemble: three seeds is the smallest spread that does not vanish with two
 #: nets that happen to agree
@@ -31,11 +31,7 @@ def member_splits(n: int, members: int, seed: int = 0):
     """``members`` (train, val) index pairs over n poses: each holds out its own seeded
     ``HOLD_OUT`` share (at least one pose) for early stopping and trains on the rest."""
     n_val = max(1, int(round(HOLD_OUT * n)))
-    out = []
-    for e in range(members):
-        perm = np.random.default_rng(seed + e).permutation(n)
-        out.append(Split(np.sort(perm[n_val:]), np.sort(perm[:n_val]), np.zeros(0, np.int64)))
-    return out
+    return [holdout_split(n, n_val, seed + e) for e in range(members)]
 
 
 def member_prediction(data: QuasistaticData, candidates: np.ndarray, pca: dict, train: TrainConfig,

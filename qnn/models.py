@@ -156,10 +156,9 @@ def pca_basis(y: np.ndarray, k: int, tangents: np.ndarray | None = None) -> dict
     if tangents is not None and len(tangents):
         A = np.vstack([Yc, np.asarray(tangents, np.float64).reshape(len(tangents), -1)])
     s, Vt = leading_modes(A, k)
-    k = len(s)
-    captured, var = ((Yc @ Vt[:k].T) ** 2).sum(), (Yc ** 2).sum()
-    return {"basis": torch.as_tensor(Vt[:k], dtype=torch.float32),
-            "scale": torch.as_tensor(np.maximum(s[:k], 1e-12) / np.sqrt(len(A)), dtype=torch.float32),
+    captured, var = ((Yc @ Vt.T) ** 2).sum(), (Yc ** 2).sum()
+    return {"basis": torch.as_tensor(Vt, dtype=torch.float32),
+            "scale": torch.as_tensor(np.maximum(s, 1e-12) / np.sqrt(len(A)), dtype=torch.float32),
             "mean": torch.as_tensor(mean, dtype=torch.float32),
             "explained": float(captured / max(var, 1e-300))}
 

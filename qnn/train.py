@@ -35,6 +35,13 @@ class Split:
     test: np.ndarray
 
 
+def holdout_split(n: int, n_val: int, seed: int) -> Split:
+    """Positions 0..n-1 split by a seeded permutation: its first ``n_val`` validate, the rest
+    train (sorted each; no test part). The one rule of the ensemble's and the bench's splits."""
+    perm = np.random.default_rng(seed).permutation(n)
+    return Split(np.sort(perm[n_val:]), np.sort(perm[:n_val]), np.zeros(0, np.int64))
+
+
 def pose_split(P: int, fractions=(0.8, 0.1, 0.1), seed: int = 0) -> Split:
     """Random split of P poses by the given fractions (each part non-empty)."""
     if P < 3:
