@@ -172,6 +172,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--workers", type=int, default=2, help="workers of those dataset runs")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
+    for name, low in (("seeds", 1), ("pool", 3), ("test", 1), ("spare", 0), ("workers", 0)):
+        if getattr(a, name) < low:
+            ap.error(f"--{name} must be >= {low}, got {getattr(a, name)}")
     aux = a.aux_out or a.out / "qnn_data"
     n_spread = a.pool + a.test + a.spare
     dirs = {"spread": dataset_dir(a.scene, "spread", a.out, aux, a.workers, n_spread),

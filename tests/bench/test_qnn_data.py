@@ -42,3 +42,11 @@ def test_a_strategy_validates_on_its_own_poses_as_the_qnn_stage_splits():
     assert np.array_equal(again.val, s.val) and not np.array_equal(other.val, s.val)
     assert np.array_equal(qd.own_split(idx[::-1], 3, test, fractions).val, s.val)      # a set, not a sequence
     assert len(qd.own_split(idx[:5], 0, test, fractions).val) == 2               # early stopping needs two
+
+
+def test_bad_counts_are_named_before_any_dataset_is_solved(capsys):
+    import pytest
+    for args in (["--seeds", "0"], ["--pool", "2"], ["--spare", "-1"]):
+        with pytest.raises(SystemExit):
+            qd.main(args)
+        assert f"{args[0]} must be >=" in capsys.readouterr().err
