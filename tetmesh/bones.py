@@ -4,7 +4,8 @@ Each bone segment is split into ``pieces`` sub-segments; a piece's radius is
 ``radius_scale`` x the smallest distance from the piece to the surface, so the
 proxy tapers with the limb and stays inside the flesh (``radius_scale < 1``).
 Pieces outside the surface (a bone poking out of a region cut) are dropped.
-Interior nodes inside a capsule are pinned to its bone.
+Interior nodes inside a capsule are pinned to its bone; with a core depth, so are the
+interior nodes deeper than it below the flesh surface (``core_nodes``).
 """
 from __future__ import annotations
 
@@ -110,3 +111,19 @@ def pinned_nodes(mesh: TetMesh, caps: Capsules, chunk: int = 4096) -> tuple[np.n
         nodes.append(lo + np.flatnonzero(hit))
         bone.append(caps.bone[best[hit]])
     return np.concatenate(nodes).astype(np.int64), np.concatenate(bone).astype(np.int64)
+
+
+def core_nodes(mesh: TetMesh, flesh_faces: np.ndarray, depth: float) -> np.ndarray:
+    """(q,) int64 interior nodes farther than ``depth`` (m) from the flesh surface, sorted.
+
+    ``flesh_faces`` (k, 3): the surface triangles that are flesh (a region's caps left out,
+    so a node beside a cut is as deep as the flesh over it says, not as near as the cut)."""
+    import trimesh
+    if not (np.isfinite(depth) and depth > 0):
+        raise ValueError(f"core depth {depth} must be > 0 m")
+    F = np.asarray(flesh_faces, np.int64).reshape(-1, 3)
+    if len(F) == 0:
+        raise ValueError("no flesh faces: every surface triangle is a cap")
+    flesh = trimesh.Trimesh(mesh.X[:mesh.n_surface], F, process=False)
+    _, dist, _ = trimesh.proximity.closest_point(flesh, mesh.X[mesh.n_surface:])
+    return (mesh.n_surface + np.flatnonzero(dist > depth)).astype(np.int64)

@@ -191,14 +191,23 @@ def _contact_faces(scene: Scene, mesh: TetMesh, W: np.ndarray, cap: np.ndarray, 
     return tuple(pairs)
 
 
-def _pins(scene: Scene, character, surf, mesh: TetMesh):
-    from tetmesh.bones import capsules, pinned_nodes
+def _pins(scene: Scene, character, surf, mesh: TetMesh, W: np.ndarray):
+    """Pinned interior nodes and their bones: inside a bone capsule, or (``[pins] core_depth``)
+    deeper than the core depth below the flesh, pinned to the bone weighting it most."""
+    from tetmesh.bones import capsules, core_nodes, pinned_nodes
     names = character.skeleton.names
     bones = scene.pins.bones or scene.region.bones
     if not bones:  # every bone that carries surface weight
         bones = tuple(n for n, w in zip(names, surf.W.max(axis=0)) if w > 0.5)
     caps = capsules(character.skeleton, surf.V, surf.F, bones, scene.pins.radius_scale)
-    return pinned_nodes(mesh, caps)
+    nodes, bone = pinned_nodes(mesh, caps)
+    if scene.pins.core_depth > 0:
+        cap = np.asarray(surf.cap, bool)
+        deep = np.setdiff1d(core_nodes(mesh, mesh.F[~cap[mesh.F].all(axis=1)], scene.pins.core_depth), nodes)
+        order = np.argsort(np.r_[nodes, deep], kind="stable")
+        nodes = np.r_[nodes, deep][order]
+        bone = np.r_[bone, W[deep].argmax(axis=1)][order].astype(np.int64)
+    return nodes, bone
 
 
 def build(scene, out: Path = Path("out"), verbose: bool = True) -> SceneModel:
@@ -212,7 +221,7 @@ def build(scene, out: Path = Path("out"), verbose: bool = True) -> SceneModel:
         print(f"[weights] {W.shape[1]} bones in {ws.seconds:.2f} s ({ws.solver}); "
               f"min weight {ws.min_weight_raw:.3g} before clamping, {ws.min_weight:.3g} after; "
               f"max |sum-1| = {ws.max_sum_err:.2e}")
-    pinned, pbone = _pins(scene, character, surf, mesh)
+    pinned, pbone = _pins(scene, character, surf, mesh, W)
     n = mesh.n_nodes
     cap = np.zeros(mesh.n_surface, bool)
     cap[:] = surf.cap
@@ -228,7 +237,8 @@ def build(scene, out: Path = Path("out"), verbose: bool = True) -> SceneModel:
     contact = _contact_faces(scene, mesh, W, np.r_[cap, np.zeros(n - mesh.n_surface, bool)],
                              character.skeleton.names)
     if verbose:
-        print(f"[pins] {len(pinned)} interior nodes on bones ({scene.pins.mode}), "
+        core = f", {scene.pins.core_depth:g} m core included" if scene.pins.core_depth > 0 else ""
+        print(f"[pins] {len(pinned)} interior nodes on bones ({scene.pins.mode}{core}), "
               f"{int(cap.sum())} cap nodes kinematic; {len(contact)} contact pair(s)")
     key = scene_key(scene)
     arrays = dict(X=mesh.X, T=mesh.T, F=mesh.F, n_surface=mesh.n_surface, W=W, kinematic=kinematic,

@@ -120,16 +120,24 @@ class MaterialSpec:
 class PinSpec:
     """Bone proxies: capsules along ``bones`` (empty = every bone of the region)
     of radius ``radius_scale`` x the local flesh thickness; interior nodes inside
-    follow their skinned positions as Dirichlet nodes or via penalty springs."""
+    follow their skinned positions as Dirichlet nodes or via penalty springs.
+
+    ``core_depth`` (m, 0 = off): interior nodes deeper than this below the flesh surface (the
+    region's surface without its caps) follow too: the skeleton's volume (ribcage, pelvis,
+    long bones) that capsules around bone segments do not fill, so that a thick region is
+    flesh over a skeleton rather than one soft mass held at its caps."""
     mode: str = "dirichlet"
     bones: tuple[str, ...] = ()
     radius_scale: float = 0.5
     stiffness: float = 1.0e6
+    core_depth: float = 0.0
 
     def _validate(self):
         yield self.mode in ("dirichlet", "spring"), "mode must be 'dirichlet' or 'spring'"
         yield 0.0 < self.radius_scale < 1.0, "radius_scale must be in (0, 1)"
         yield self.stiffness > 0, "stiffness must be > 0"
+        yield math.isfinite(self.core_depth) and self.core_depth >= 0, \
+            "core_depth must be >= 0 (m below the flesh surface; 0 turns the rigid core off)"
 
 
 @dataclass(frozen=True)

@@ -73,3 +73,35 @@ def test_procedural_bar_pins_both_bones():
     axis = (c.skeleton.tails[1] - c.skeleton.heads[0]) / np.linalg.norm(c.skeleton.tails[1] - c.skeleton.heads[0])
     t = (mesh.X[nodes] - elbow) @ axis
     assert np.all(t[bone == 0] < 0.01) and np.all(t[bone == 1] > -0.01)
+
+
+@pytest.fixture(scope="module")
+def cube():
+    """The unit cube [-0.5, 0.5]^3 meshed with interior nodes."""
+    s = trimesh.creation.box((1.0, 1.0, 1.0)).subdivide().subdivide().subdivide()
+    return tetrahedralize(s.vertices, s.faces, TetgenSettings(max_volume=1e-3, check_intersections=False))
+
+
+def test_core_nodes_are_the_nodes_deeper_than_the_depth(cube):
+    from tetmesh.bones import core_nodes
+    P = cube.X[cube.n_surface:]
+    depth = 0.5 - np.abs(P).max(axis=1)                       # distance to the nearest cube face
+    assert (depth > 0.2).sum() >= 5 and (depth < 0.2).sum() >= 5
+    got = core_nodes(cube, cube.F, 0.2)
+    np.testing.assert_array_equal(got, cube.n_surface + np.flatnonzero(depth > 0.2))
+
+
+def test_a_cap_is_not_flesh_so_nodes_beside_it_can_be_deep(cube):
+    from tetmesh.bones import core_nodes
+    top = (cube.X[cube.F][:, :, 2] > 0.5 - 1e-9).all(axis=1)  # the top face: a region's cut
+    P = cube.X[cube.n_surface:]
+    depth = np.minimum(0.5 - np.abs(P[:, :2]).max(axis=1), P[:, 2] + 0.5)
+    got = core_nodes(cube, cube.F[~top], 0.2)
+    np.testing.assert_array_equal(got, cube.n_surface + np.flatnonzero(depth > 0.2))
+    near_top = cube.n_surface + np.flatnonzero((P[:, 2] > 0.35) & (depth > 0.2))
+    assert len(near_top) and np.isin(near_top, got).all()     # within 0.15 of the cut, yet deep
+    assert not np.isin(near_top, core_nodes(cube, cube.F, 0.2)).any()
+    with pytest.raises(ValueError, match="must be > 0"):
+        core_nodes(cube, cube.F, 0.0)
+    with pytest.raises(ValueError, match="every surface triangle is a cap"):
+        core_nodes(cube, cube.F[:0], 0.1)

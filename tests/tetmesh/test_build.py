@@ -61,3 +61,21 @@ def test_unknown_bone_is_named(tmp_path):
     with pytest.raises(SceneError, match="no_such_bone"):
         build.scene_model(s, tmp_path, verbose=False)
     assert not (tmp_path / "badbar" / "model.npz").exists()
+
+
+def test_a_rigid_core_pins_the_deep_nodes_to_the_bone_weighting_them_most(bar_model, tmp_path):
+    from tetmesh.bones import core_nodes
+    m, _ = bar_model
+    s = scene.load("bar")
+    depth = 0.6 * m.mesh.X[:m.mesh.n_surface, 1].max()           # 0.6 of the bar's radius
+    cored = build.scene_model(dataclasses.replace(s, pins=dataclasses.replace(s.pins, core_depth=depth)),
+                              tmp_path, verbose=False)
+    assert cored.key != m.key
+    deep = core_nodes(cored.mesh, cored.mesh.F, depth)
+    assert len(deep) > 0 and cored.kinematic[deep].all()
+    assert cored.kinematic.sum() > m.kinematic.sum()
+    capsule = deep[cored.pinned_bone[deep] != cored.W[deep].argmax(axis=1)]
+    r = np.linalg.norm(cored.mesh.X[capsule][:, 1:], axis=1)      # those differ only inside a capsule
+    assert np.all(r < 0.5 * m.mesh.X[:m.mesh.n_surface, 1].max())
+    with pytest.raises(SceneError, match="core_depth"):
+        scene.parse({"name": "b", "character": {"source": "procedural", "shape": "bar"}, "pins": {"core_depth": -0.01}})
