@@ -121,9 +121,9 @@ def leading_modes(A: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """The min(k, rows, cols) largest singular values of ``A`` (M, D), largest first, and their
     right singular vectors (k, D), each signed so that its largest entry is positive.
 
-    Only the k leading triplets are needed: past a few hundred rows they come from a Lanczos
-    solve to machine precision (``scipy.sparse.linalg.svds``, seeded start), at a fraction of a
-    full SVD's cost; small or nearly square-k problems take the full SVD."""
+    Only the k leading triplets are needed: past 2e6 entries, with 4k below the smaller
+    dimension, they come from a Lanczos solve to machine precision (``scipy.sparse.linalg.svds``,
+    seeded start) at a fraction of a full SVD's cost; smaller problems take the full SVD."""
     A = np.asarray(A, np.float64)
     k = int(min(k, *A.shape))
     if 4 * k >= min(A.shape) or A.size <= 2_000_000:

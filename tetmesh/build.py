@@ -201,13 +201,15 @@ def _pins(scene: Scene, character, surf, mesh: TetMesh, W: np.ndarray):
         bones = tuple(n for n, w in zip(names, surf.W.max(axis=0)) if w > 0.5)
     caps = capsules(character.skeleton, surf.V, surf.F, bones, scene.pins.radius_scale)
     nodes, bone = pinned_nodes(mesh, caps)
-    if scene.pins.core_depth > 0:
-        cap = np.asarray(surf.cap, bool)
-        deep = np.setdiff1d(core_nodes(mesh, mesh.F[~cap[mesh.F].all(axis=1)], scene.pins.core_depth), nodes)
-        order = np.argsort(np.r_[nodes, deep], kind="stable")
-        nodes = np.r_[nodes, deep][order]
-        bone = np.r_[bone, W[deep].argmax(axis=1)][order].astype(np.int64)
-    return nodes, bone
+    if scene.pins.core_depth <= 0:
+        return nodes, bone
+    cap = np.asarray(surf.cap, bool)
+    deep = core_nodes(mesh, mesh.F[~cap[mesh.F].all(axis=1)], scene.pins.core_depth)
+    bone_of = np.full(mesh.n_nodes, -1, np.int64)
+    bone_of[deep] = W[deep].argmax(axis=1)
+    bone_of[nodes] = bone                      # a capsule's bone wins over the weights'
+    nodes = np.flatnonzero(bone_of >= 0)
+    return nodes, bone_of[nodes]
 
 
 def build(scene, out: Path = Path("out"), verbose: bool = True) -> SceneModel:
