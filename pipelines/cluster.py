@@ -24,7 +24,13 @@ from typing import Callable, Iterable, Iterator
 from pipelines.progress import steps
 
 THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
-              "NUMBA_NUM_THREADS": "1", "MALLOC_TRIM_THRESHOLD_": "65536"}
+              "NUMBA_NUM_THREADS": "1"}
+# glibc reads these when a worker's process starts (Dask's nanny sets them before it spawns one).
+# Dask's default trim threshold (64 KiB) also fixes the mmap threshold at 128 KiB and trims a freed
+# array off the heap's top, so the Hessian-sized arrays of every Newton iteration were mapped and
+# page-faulted in afresh; below 64 MiB they now stay on the heap, which keeps at most 64 MiB free
+HEAP_KEEP = 64 << 20
+HEAP_ENV = {"MALLOC_TRIM_THRESHOLD_": str(HEAP_KEEP), "MALLOC_MMAP_THRESHOLD_": str(HEAP_KEEP)}
 
 
 @dataclass(frozen=True)
@@ -96,9 +102,12 @@ def client(workers: int = 2, scheduler: str | None = None, quiet: bool = True):
         return
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}; pass --workers 1 or more")
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                           dashboard_address=":0", env=dict(THREAD_ENV),
-                           silence_logs=logging.ERROR if quiet else logging.WARNING)
+    import dask
+    spawn = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}), **HEAP_ENV)
+    with dask.config.set({"distributed.nanny.pre-spawn-environ": spawn}):   # read by each nanny
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                               dashboard_address=":0", env=dict(THREAD_ENV),
+                               silence_logs=logging.ERROR if quiet else logging.WARNING)
     c = Client(cluster)
     try:
         yield c

@@ -218,6 +218,21 @@ def thread_env(_=None) -> str:
     return os.environ.get("OMP_NUM_THREADS", "")
 
 
+def page_faults(_=None) -> int:
+    """In a worker: minor page faults of allocating, filling and freeing a 4 MiB array 20 times
+    (about 20,000 where each allocation is a fresh mmap, a few hundred where the heap reuses it)."""
+    import resource
+
+    import numpy as np
+    np.ones(1 << 19)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(20):
+        a = np.ones(1 << 19)
+        b = np.ones(1000)
+        del a, b
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+
+
 def mkl_sequential(_=None) -> bool:
     """In a worker: does fem.linear run MKL on its sequential layer (one thread)?"""
     from fem.linear import one_thread

@@ -18,11 +18,18 @@ def test_workers_are_single_threaded(client):
     assert len(client.scheduler_info()["workers"]) == 2
 
 
+def test_workers_reuse_heap_memory(client):
+    # with Dask's default trim threshold a worker maps or re-faults every large array afresh
+    # (Newton iterations run about 1.4x slower); THREAD_ENV's thresholds keep them on the heap
+    assert max(client.run(fakes.page_faults).values()) < 4000
+
+
 def test_task_survives_a_crashed_worker(client, tmp_path):
     marker = tmp_path / "crash.marker"
     results, failures = cluster.run(client, fakes.crash_once, [str(marker)], retries=2, progress=False)
     assert marker.read_text() == "crashed"      # the first attempt did kill its worker
     assert results == [42] and failures == []
+    assert max(client.run(fakes.page_faults).values()) < 4000   # the restarted worker's heap too
 
 
 def test_raising_task_is_retried(client, tmp_path):
