@@ -73,7 +73,7 @@ def wave_starts(thetas: np.ndarray, hist_thetas: np.ndarray, hist_D: np.ndarray,
         prediction's inputs and the nearest-neighbour distance. Default the angles the history's
         sensitivities cover (the sampled ones), or every angle when it has none.
     max_gradient_poses : the history poses whose gradients enter the fit (as pseudo-points):
-        at most this many, those nearest the wave's poses (each pose adds 2k points to a dense
+        at most this many of those that have one, the nearest to the wave's poses (each adds 2k points to a dense
         RBF system; every pose enters with its value).
 
     Returns
@@ -93,7 +93,8 @@ def wave_starts(thetas: np.ndarray, hist_thetas: np.ndarray, hist_D: np.ndarray,
         a, b = a[:, columns], b[:, columns]
     from scipy.spatial.distance import cdist
     dist = cdist(a, b)                                                        # (q, h)
-    rows = np.sort(np.argsort(dist.min(axis=0), kind="stable")[:max_gradient_poses])
+    has = np.flatnonzero([g is not None for g in hist_gradients])
+    rows = np.sort(has[np.argsort(dist.min(axis=0)[has], kind="stable")[:max_gradient_poses]])
     pred = DisplacementPredictor(hist_thetas, hist_D, gradients=list(hist_gradients), columns=columns,
                                  gradient_rows=rows).predict(thetas)
     if pred is not None:
@@ -150,8 +151,8 @@ class DisplacementPredictor:
         through a handful of poses in many angles predicts worse than plain skinning.
     gradients : optional, one item per pose: None or (J (k, N, 3), columns (k,)) with
         J[c] = dD/dθ.ravel()[columns[c]] (``pipelines.samples.displacement_sensitivity``).
-        When every pose has them, the fit is gradient-enhanced: each pose adds Taylor
-        pseudo-points D ± ``step`` J[c] at θ ± ``step`` along each angle, and the RBF runs on
+        When any pose has them, the fit is gradient-enhanced: each pose with a gradient adds
+        Taylor pseudo-points D ± ``step`` J[c] at θ ± ``step`` along each angle, and the RBF runs on
         the coordinates of D in an orthonormal basis of the history (the displacements, plus
         the gradients while that is at most ``GRADIENT_BASIS`` vectors), with a linear tail:
         the gradients give early waves a prediction at all and later ones a closer start.
@@ -161,7 +162,7 @@ class DisplacementPredictor:
         scene's sampled angles: frames of a motion also move joints the random poses hold
         fixed, and a fit over angles only a few history poses vary extrapolates by metres.
     gradient_rows : optional indices of the poses whose gradients add pseudo-points (default
-        all); every pose adds its value.
+        all that have one); every pose adds its value.
     """
     GRADIENT_BASIS = 256
 
@@ -176,11 +177,14 @@ class DisplacementPredictor:
             self.columns = np.intersect1d(self.columns, np.asarray(columns, np.int64))
         self.interp = None
         self._basis = None
+        # a pose whose sensitivity was not computed (an indefinite Hessian) enters with its value
+        rows = np.arange(self.n) if gradient_rows is None else np.asarray(gradient_rows, np.int64)
+        if gradients is not None and len(gradients) == self.n:
+            rows = np.array([i for i in rows if gradients[i] is not None], np.int64)
         self.gradient_enhanced = bool(self.n and gradients is not None and len(gradients) == self.n
-                                      and all(g is not None for g in gradients))
+                                      and len(rows))
         if self.gradient_enhanced:
-            self._fit_with_gradients(flat, np.asarray(D, np.float64), gradients, step,
-                                     np.arange(self.n) if gradient_rows is None else np.asarray(gradient_rows))
+            self._fit_with_gradients(flat, np.asarray(D, np.float64), gradients, step, rows)
         elif self.n and len(self.columns) and self.n >= min_per_dim * len(self.columns) + 1:
             from scipy.interpolate import RBFInterpolator
             D = np.asarray(D, np.float64)
@@ -195,6 +199,7 @@ class DisplacementPredictor:
     def _fit_with_gradients(self, flat, D, gradients, step, rows):
         from scipy.interpolate import RBFInterpolator
         n = self.n
+        gradients = [gradients[i] for i in rows]
         # the angles with gradient data vary through the pseudo-points even when the poses agree
         self.columns = np.union1d(self.columns, np.concatenate([np.asarray(g[1]) for g in gradients]))
         pos = {int(c): j for j, c in enumerate(self.columns)}
@@ -208,8 +213,6 @@ class DisplacementPredictor:
                                  f"({len(cols)}, {', '.join(map(str, D.shape[1:]))}): the stored sample's "
                                  "sensitivity is of another mesh; delete the stage's samples to recompute")
             Js.append(J.reshape(len(cols), -1))
-        Js = [Js[i] for i in rows]
-        gradients = [gradients[i] for i in rows]
         vectors = [Dh - mu] + (Js if n + sum(len(J) for J in Js) <= self.GRADIENT_BASIS else [])
         Q = np.linalg.qr(np.concatenate(vectors).T)[0]          # (3N, r) orthonormal
         cD = (Dh - mu) @ Q

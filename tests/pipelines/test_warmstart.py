@@ -106,10 +106,13 @@ def test_gradient_enhanced_predictor_is_exact_on_linear_fields_and_better_on_smo
         pr = DisplacementPredictor(th[:24], D[:24], min_per_dim=1, gradients=grads).predict(th[30:])
         err[ge] = float(np.sqrt(((pr - D[30:]) ** 2).mean()))
     assert err[True] < 0.7 * err[False], err
-    # one pose without a gradient: the plain fit
-    grads = [(J[i], cols) for i in range(12)]
+    # a pose without a gradient enters with its value; the others' gradients still count
+    grads = [(J[i], cols) for i in range(24)]
     grads[3] = None
-    assert not DisplacementPredictor(th[:12], D[:12], min_per_dim=1, gradients=grads).gradient_enhanced
+    one = DisplacementPredictor(th[:24], D[:24], min_per_dim=1, gradients=grads)
+    miss = float(np.sqrt(((one.predict(th[30:]) - D[30:]) ** 2).mean()))
+    assert one.gradient_enhanced and miss < 0.7 * err[False] and abs(miss - err[True]) < 0.2 * err[True], (miss, err)
+    assert not DisplacementPredictor(th[:12], D[:12], min_per_dim=1, gradients=[None] * 12).gradient_enhanced
     # a gradient of another mesh (stale store) is an error that names the fix
     bad = [(J[i][:, :-1], cols) for i in range(12)]
     with pytest.raises(ValueError, match="another mesh"):
