@@ -221,7 +221,7 @@ def polar_rotation_derivative(A: np.ndarray, dA: np.ndarray, R: np.ndarray | Non
     G = np.trace(S, axis1=1, axis2=2)[:, None, None] * np.eye(3) - S     # (N, 3, 3)
     M = np.einsum("nji,cnjk->cnik", R, np.asarray(dA, np.float64)[..., :3, :3])
     axial = np.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]], -1)
-    return np.linalg.solve(G[None], axial[..., None])[..., 0]
+    return np.einsum("nij,cnj->cni", np.linalg.inv(G), axial)     # one inverse per node, not per direction
 
 
 
