@@ -342,8 +342,14 @@ class ContactSurface:
             reach = np.sqrt(((tri - centre[:, None]) ** 2).sum(2).max())
             tree = cKDTree(centre)
             kk = min(k, len(faces))
-            _, j = tree.query(x[verts], kk)
-            j = j.reshape(len(verts), kk)
+            # a vertex with no centre within depth + reach has no triangle within depth: skipped
+            dc, j = tree.query(x[verts], kk, distance_upper_bound=depth + reach)
+            dc, j = dc.reshape(len(verts), kk), j.reshape(len(verts), kk)
+            near = np.isfinite(dc[:, 0])
+            verts, j = verts[near], j[near]
+            j = np.where(j < len(faces), j, j[:, :1])       # centres beyond the bound: the nearest again
+            if not len(verts):
+                continue
             t = x[self.F[faces[j.ravel()]]]
             s = point_triangle_distance(np.repeat(x[verts], kk, axis=0), t[:, 0], t[:, 1], t[:, 2])
             bound = np.minimum(np.sqrt(s.reshape(len(verts), kk).min(1)), depth)
