@@ -179,10 +179,9 @@ class DisplacementPredictor:
         self._basis = None
         # a pose whose sensitivity was not computed (an indefinite Hessian) enters with its value
         rows = np.arange(self.n) if gradient_rows is None else np.asarray(gradient_rows, np.int64)
-        if gradients is not None and len(gradients) == self.n:
-            rows = np.array([i for i in rows if gradients[i] is not None], np.int64)
-        self.gradient_enhanced = bool(self.n and gradients is not None and len(gradients) == self.n
-                                      and len(rows))
+        usable = gradients is not None and len(gradients) == self.n
+        rows = rows[np.array([gradients[i] is not None for i in rows], bool)] if usable else rows[:0]
+        self.gradient_enhanced = bool(self.n and len(rows))
         if self.gradient_enhanced:
             self._fit_with_gradients(flat, np.asarray(D, np.float64), gradients, step, rows)
         elif self.n and len(self.columns) and self.n >= min_per_dim * len(self.columns) + 1:

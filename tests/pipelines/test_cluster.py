@@ -19,8 +19,8 @@ def test_workers_are_single_threaded(client):
 
 
 def test_workers_reuse_heap_memory(client):
-    # with Dask's default trim threshold a worker maps or re-faults every large array afresh
-    # (Newton iterations run about 1.4x slower); THREAD_ENV's thresholds keep them on the heap
+    # with Dask's default trim threshold a worker maps or re-faults every large array afresh;
+    # HEAP_ENV's thresholds, set before the worker's process starts, keep them on the heap
     assert max(client.run(fakes.page_faults).values()) < 4000
 
 
