@@ -344,12 +344,14 @@ def qs_motion_error(region: Scene, out: Path, model, frames: int = 10, physics=N
 
 
 def whole_body_cost(models: dict, comp, per_region: dict, theta: np.ndarray, fps: float, work: Path,
-                    repeats: int = 7) -> dict:
+                    repeats: int = 15) -> dict:
     """Measured ms per frame, one core, of the whole character as an engine runs it
     (``pipelines.runtime.BodyRuntime``: every vertex skinned, each region's QNN in ONNX and its
     springs on the rows it weighs, composed) on the frames ``theta`` (N, b, 3) of a motion at ``fps``, and
-    of the skinning alone. The QNNs are exported (checked against torch) into ``work``."""
-    from pipelines.report.costs import median_ms
+    of the skinning alone, taking turns over ``repeats`` rounds (``interleaved_ms``): medians, the
+    spread of the rounds, and the median per-round ratio of the two. The QNNs are exported
+    (checked against torch) into ``work``."""
+    from pipelines.report.costs import interleaved_ms
     from pipelines.runtime import BodyRuntime, RegionRuntime
     from qnn.export import export_onnx
     from qnn.onnxrt import onnx_d_local, onnx_session
@@ -362,9 +364,20 @@ def whole_body_cost(models: dict, comp, per_region: dict, theta: np.ndarray, fps
     frames = itertools.cycle(theta)
     for _ in range(3):                  # past the springs' start: a frame out per frame in
         rt.push(next(frames))
-    return {"skinning_ms": median_ms(lambda: rt.skin(next(frames)), repeats=repeats),
-            "total_ms": median_ms(lambda: rt.push(next(frames)), repeats=repeats),
+    t = interleaved_ms({"skinning": lambda: rt.skin(next(frames)), "total": lambda: rt.push(next(frames))},
+                       repeats=repeats)
+    return {"skinning_ms": float(np.median(t["skinning"])), "total_ms": float(np.median(t["total"])),
+            "total_ms_range": [float(t["total"].min()), float(t["total"].max())],
+            "total_per_skinning": float(np.median(t["total"] / t["skinning"])), "rounds": repeats,
             "vertices": int(comp.n), "simulated_vertices": int(len(rt.simulated)), "qnn_runtime": "onnxruntime"}
+
+
+def _spread(cost: dict) -> str:
+    """' from a to b ms, c× the skinning' of a runtime measurement that has them, else ''."""
+    if "total_ms_range" not in cost:
+        return ""
+    lo, hi = cost["total_ms_range"]
+    return f" from {lo:.3g} to {hi:.3g} ms, {cost['total_per_skinning']:.2f}× the skinning measured in turn with it"
 
 
 def _pictures(models: dict, comp, err: dict, per_region: dict, pics: Path) -> dict:
@@ -442,7 +455,8 @@ backward Euler composed over the simulated vertices:
 skinning <b>{r['lbs_err_mm']:.3f} mm</b>, skinning + QNN <b>{r['qnn_err_mm']:.3f} mm</b>,
 + springs <b>{r['springs_err_mm']:.3f} mm</b> (springs gain {r['springs_gain']:.2f}).
 Runtime {r['runtime_ms_per_frame']:.3g} ms a frame for all {r['surface_vertices']} vertices on one core (skinning
-{r['cost_ms_per_frame']['skinning_ms']:.3g} ms; the QNNs in onnxruntime, springs and composition the rest),
+{r['cost_ms_per_frame']['skinning_ms']:.3g} ms; the QNNs in onnxruntime, springs and composition the rest;
+the median of {r['cost_ms_per_frame'].get('rounds', 7)} rounds{_spread(r['cost_ms_per_frame'])}),
 against {r['sim_s_per_frame']:.3g} s a frame simulated. The regions disagree by at most
 {r['overlap_err_mm']:.3g} mm where they overlap ({h.escape(r['overlap_pair'] or 'no overlap')}).
 On held-out quasistatic poses the QNN is at {cell(r['qnn_heldout_err_mm'])} mm (skinning

@@ -166,11 +166,16 @@ class BodyRuntime:
     returns the frame two before (None for the first), and ``flush()`` the last one;
     the frames equal ``comp.compose`` of each region's springs trajectory
     (``springs.runtime.run``) to round-off.
+
+    The regions' weighed rows are stacked into one array (an overlapped vertex once per
+    region holding it), so a frame is one skinning product, one polar decomposition, one
+    rotation of the QNNs' displacements, one spring update and one blend.
     """
 
     def __init__(self, skeleton, V, W, comp, regions, fps: float):
         import scipy.sparse as sp
         from springs.runtime import FrameStepper
+        from tetmesh.skinning import FrameSkinner
         if len(regions) != len(comp.rows):
             raise ValueError(f"{len(regions)} region runtimes for a composition of {len(comp.rows)} regions")
         self.skeleton, self.V, self.W = skeleton, np.asarray(V, np.float64), sp.csr_matrix(W)
@@ -181,11 +186,16 @@ class BodyRuntime:
         targets = [t[k] for t, k in zip(comp.target, keep)]
         self.simulated = np.unique(np.concatenate(targets)) if targets else np.zeros(0, np.int64)
         self.pos = [np.searchsorted(self.simulated, t) for t in targets]
-        alpha = np.concatenate([w[k] / den[t] for w, k, t in zip(comp.weight, keep, targets)])
-        cols = np.arange(len(alpha))
-        self.blend = sp.csr_matrix((alpha, (np.concatenate(self.pos), cols)), shape=(len(self.simulated), len(alpha)))
-        self.steppers = [FrameStepper(np.asarray(g.ks)[r], np.asarray(g.kd)[r], self.dt)
-                         for g, r in zip(self.regions, self.rows)]
+        self.stacked = np.concatenate(self.pos) if self.pos else np.zeros(0, np.int64)   # into simulated
+        self.spans = np.cumsum([0] + [len(r) for r in self.rows])
+        alpha = np.concatenate([w[k] / den[t] for w, k, t in zip(comp.weight, keep, targets)]) if targets \
+            else np.zeros(0)
+        self.blend = sp.csr_matrix((alpha, (self.stacked, np.arange(len(alpha)))),
+                                   shape=(len(self.simulated), len(alpha)))
+        self._skinner = FrameSkinner(self.V, self.W, self.simulated)
+        cat = (lambda name: np.concatenate([np.asarray(getattr(g, name))[r] for g, r in zip(self.regions, self.rows)])
+               if self.regions else np.zeros(0))
+        self.stepper = FrameStepper(cat("ks"), cat("kd"), self.dt)
         self.reset()
 
     def reset(self) -> None:
@@ -193,25 +203,22 @@ class BodyRuntime:
         self._hist, self._state = [], None
 
     def skin(self, theta) -> tuple[np.ndarray, np.ndarray]:
-        """Blended transforms (n, 3, 4) and skinned positions (n, 3) of every vertex, pose theta (b, 3)."""
-        from qnn.skin import skinned_positions
+        """Skinned positions (n, 3) of every vertex and the blended transforms (k, 3, 4) of the
+        simulated ones, pose theta (b, 3)."""
         from tetmesh.rig import forward_kinematics
-        from tetmesh.skinning import lbs_transforms
-        A = lbs_transforms(self.W, forward_kinematics(self.skeleton, np.asarray(theta, np.float64)[None]))
-        return A[0], skinned_positions(A, self.V)[0]
+        return self._skinner(forward_kinematics(self.skeleton, np.asarray(theta, np.float64)[None])[0])
 
-    def pose(self, theta) -> tuple[np.ndarray, list]:
-        """Skinned positions (n, 3) of every vertex and, per region, skinning + QNN
-        positions (k_r, 3) of its weighed rows, for one pose theta (b, 3)."""
-        from qnn.skin import rotation_features, world_displacements
-        A, x = self.skin(theta)
-        R, xu = polar_rotations(A[self.simulated]), x[self.simulated]
-        th = np.asarray(theta, np.float64)[None]
-        nets = []
-        for g, rows, pos in zip(self.regions, self.rows, self.pos):
-            d = np.asarray(g.d_local(rotation_features(th, g.joint_index))[0], np.float64)[rows]
-            nets.append(xu[pos] + world_displacements(R[pos][None], d[None])[0])
-        return x, nets
+    def pose(self, theta) -> tuple[np.ndarray, np.ndarray]:
+        """Skinned positions (n, 3) of every vertex and the regions' weighed rows stacked,
+        skinning + QNN (m, 3), for one pose theta (b, 3)."""
+        from tetmesh.rig import euler_xyz
+        x, A = self.skin(theta)
+        R = polar_rotations(A)[self.stacked]
+        E = euler_xyz(np.asarray(theta, np.float64))            # the QNNs' input rotations
+        d = np.concatenate([np.asarray(g.d_local(E[g.joint_index].reshape(1, -1).astype(np.float32))[0],
+                                       np.float64)[rows] for g, rows in zip(self.regions, self.rows)]) \
+            if self.regions else np.zeros((0, 3))
+        return x, x[self.simulated[self.stacked]] + np.einsum("nij,nj->ni", R, d)
 
     def push(self, theta) -> np.ndarray | None:
         """Take the next frame's pose; return the whole surface (n, 3) two frames before it."""
@@ -220,7 +227,7 @@ class BodyRuntime:
         if len(h) == 1:
             return None
         if len(h) == 2:                  # the springs start on the QNN, at its first difference
-            self._state = [(a.copy(), (b - a) / self.dt) for a, b in zip(h[0][1], h[1][1])]
+            self._state = (h[0][1].copy(), (h[1][1] - h[0][1]) / self.dt)
             return self._emit(h[0])
         if len(h) == 3:                  # the first interval: a ghost sample before frame 0
             return self._advance(_ghost(h[0], h[1]), h[0], h[1], h[2][1])
@@ -241,16 +248,15 @@ class BodyRuntime:
     def _advance(self, w0, w1, w2, w3) -> np.ndarray:
         """Springs one interval on the window (w0, w1, w2, w3): w1, w2 (skin, nets) samples,
         w0, w3 nets; the frame of w2."""
-        for st, (x, v), a, b, c, d in zip(self.steppers, self._state, w0, w1[1], w2[1], w3):
-            st.advance(x, v, a, b, c, d)
+        x, v = self._state
+        self.stepper.advance(x, v, w0, w1[1], w2[1], w3)
         return self._emit(w2)
 
     def _emit(self, sample) -> np.ndarray:
         x = sample[0]
-        xu = x[self.simulated]
         out = x.copy()
-        if self.pos:
-            out[self.simulated] += self.blend @ np.concatenate([s - xu[p] for (s, _), p in zip(self._state, self.pos)])
+        if len(self.stacked):
+            out[self.simulated] += self.blend @ (self._state[0] - x[self.simulated[self.stacked]])
         return out
 
     def play(self, theta) -> np.ndarray:
@@ -267,9 +273,9 @@ class BodyRuntime:
         return np.stack(out)
 
 
-def _ghost(a, b) -> list:
-    """Per region, the sample mirrored past ``a`` from ``b`` (2 a − b) of two (skin, nets) samples."""
-    return [2.0 * x - y for x, y in zip(a[1], b[1])]
+def _ghost(a, b) -> np.ndarray:
+    """The stacked rows mirrored past ``a`` from ``b`` (2 a − b) of two (skin, nets) samples."""
+    return 2.0 * a[1] - b[1]
 
 
 def polar_rotations(M) -> np.ndarray:

@@ -75,6 +75,59 @@ def lbs(V, W, G) -> np.ndarray:
     return np.einsum("pnij,nj->pni", A[..., :3], V) + A[..., 3]
 
 
+_FRAME_KERNEL = []
+
+
+def _frame_kernel():
+    import numba
+
+    @numba.njit(cache=True)
+    def frame(indptr, indices, data, V, G, slot, x, A):   # per vertex: a = Σ w_j G_j, x = a [v; 1]
+        a = np.empty(12)                                   # once: no allocation per vertex
+        for i in range(V.shape[0]):
+            a[:] = 0.0
+            for p in range(indptr[i], indptr[i + 1]):
+                j, w = indices[p], data[p]
+                for c in range(12):
+                    a[c] += w * G[j, c]
+            for r in range(3):
+                x[i, r] = a[4 * r] * V[i, 0] + a[4 * r + 1] * V[i, 1] + a[4 * r + 2] * V[i, 2] + a[4 * r + 3]
+            if slot[i] >= 0:
+                for c in range(12):
+                    A[slot[i], c] = a[c]
+    return frame
+
+
+class FrameSkinner:
+    """One pose at a time, in one compiled pass over the weights: the skinned positions of
+    every vertex and the blended transforms of ``rows`` only (what a runtime needs per frame).
+
+    V : (n, 3) rest positions; W : (n, b) weights (dense or sparse); rows : (k,) vertex indices.
+    ``__call__(G)`` with G (b, 4, 4) -> x (n, 3), A (k, 3, 4); equal to ``lbs`` and
+    ``lbs_transforms`` up to the order of the sums.
+    """
+
+    def __init__(self, V, W, rows):
+        W = sp.csr_matrix(_weights(W), dtype=np.float64)
+        self.V = np.ascontiguousarray(V, np.float64)
+        if self.V.shape != (W.shape[0], 3):
+            raise ValueError(f"V must be (n, 3) = ({W.shape[0]}, 3) to match W, got {self.V.shape}")
+        self.W, self.rows = W, np.asarray(rows, np.int64)
+        self.slot = np.full(W.shape[0], -1, np.int64)
+        self.slot[self.rows] = np.arange(len(self.rows))
+        if not _FRAME_KERNEL:
+            _FRAME_KERNEL.append(_frame_kernel())
+
+    def __call__(self, G) -> tuple[np.ndarray, np.ndarray]:
+        G = np.asarray(G, np.float64)
+        if G.shape != (self.W.shape[1], 4, 4):
+            raise ValueError(f"G must be ({self.W.shape[1]}, 4, 4) bone transforms of one pose, got {G.shape}")
+        x, A = np.empty((len(self.V), 3)), np.empty((len(self.rows), 12))
+        _FRAME_KERNEL[0](self.W.indptr, self.W.indices, self.W.data, self.V,
+                         np.ascontiguousarray(G[:, :3, :]).reshape(-1, 12), self.slot, x, A)
+        return x, A.reshape(-1, 3, 4)
+
+
 def _quat_mul(a, b):
     """Hamilton product of (…, 4) quaternions stored (w, x, y, z)."""
     aw, av = a[..., :1], a[..., 1:]
@@ -248,28 +301,30 @@ def _polar_kernel():
     @numba.njit(cache=True)
     def polar(M, out, tol, max_iters):   # per matrix: R <- (R + R^-T) / 2, R^-T = cofactor / det
         ok = True
-        for k in range(M.shape[0]):
-            R = M[k].copy()
-            C = np.empty((3, 3))
+        for k in range(M.shape[0]):      # scalars only: no allocation per matrix
+            a, b, c = M[k, 0, 0], M[k, 0, 1], M[k, 0, 2]
+            d, e, f = M[k, 1, 0], M[k, 1, 1], M[k, 1, 2]
+            g, h, i = M[k, 2, 0], M[k, 2, 1], M[k, 2, 2]
             for _ in range(max_iters):
-                for i in range(3):
-                    p, q = (i + 1) % 3, (i + 2) % 3
-                    for j in range(3):
-                        u, v = (j + 1) % 3, (j + 2) % 3
-                        C[i, j] = R[p, u] * R[q, v] - R[p, v] * R[q, u]
-                det = R[0, 0] * C[0, 0] + R[0, 1] * C[0, 1] + R[0, 2] * C[0, 2]
+                ca, cb, cc = e * i - f * h, f * g - d * i, d * h - e * g
+                cd, ce, cf = c * h - b * i, a * i - c * g, b * g - a * h
+                cg, ch, ci = b * f - c * e, c * d - a * f, a * e - b * d
+                det = a * ca + b * cb + c * cc
                 if det <= 0.0:
                     ok = False
                     break
-                change = 0.0
-                for i in range(3):
-                    for j in range(3):
-                        r = 0.5 * (R[i, j] + C[i, j] / det)
-                        change = max(change, abs(r - R[i, j]))
-                        R[i, j] = r
+                s = 0.5 / det
+                na, nb, nc = 0.5 * a + s * ca, 0.5 * b + s * cb, 0.5 * c + s * cc
+                nd, ne, nf = 0.5 * d + s * cd, 0.5 * e + s * ce, 0.5 * f + s * cf
+                ng, nh, ni = 0.5 * g + s * cg, 0.5 * h + s * ch, 0.5 * i + s * ci
+                change = max(abs(na - a), abs(nb - b), abs(nc - c), abs(nd - d), abs(ne - e),
+                             abs(nf - f), abs(ng - g), abs(nh - h), abs(ni - i))
+                a, b, c, d, e, f, g, h, i = na, nb, nc, nd, ne, nf, ng, nh, ni
                 if change < tol:
                     break
-            out[k] = R
+            out[k, 0, 0], out[k, 0, 1], out[k, 0, 2] = a, b, c
+            out[k, 1, 0], out[k, 1, 1], out[k, 1, 2] = d, e, f
+            out[k, 2, 0], out[k, 2, 1], out[k, 2, 2] = g, h, i
         return ok
     return polar
 

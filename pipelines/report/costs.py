@@ -19,6 +19,22 @@ def median_ms(fn, repeats: int = 7, inner: int = 10) -> float:
     return 1000.0 * float(np.median(ts))
 
 
+def interleaved_ms(fns: dict, repeats: int = 15, inner: int = 20) -> dict:
+    """Per name, the mean wall time (ms) of ``inner`` calls of each ``fns[name]`` in each of
+    ``repeats`` rounds, the functions taking turns within a round: on a machine whose speed
+    drifts, a round's times share its state, so their ratio is steadier than either."""
+    for fn in fns.values():
+        fn()                  # warm up (numba compile, caches)
+    ts = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            t = time.perf_counter()
+            for _ in range(inner):
+                fn()
+            ts[k].append(1000.0 * (time.perf_counter() - t) / inner)
+    return {k: np.array(v) for k, v in ts.items()}
+
+
 @contextlib.contextmanager
 def one_torch_thread():
     """Torch on one thread inside (one core per character at runtime), the caller's count after."""

@@ -128,3 +128,23 @@ def test_a_scene_chart_is_found_under_its_scene_and_named_when_missing(tmp_path)
     found = row(charts.stage_charts(tmp_path / "out", dest, "arm"))
     assert (dest / found["file"]).read_bytes() == b"png"
     assert row(charts.stage_charts(tmp_path / "out", dest, "blob"))["file"] is None   # another scene's is not
+
+
+def test_interleaved_timings_take_turns_within_each_round():
+    import time
+    from pipelines.report.costs import interleaved_ms
+    calls = []
+
+    def fast():
+        calls.append("f")
+
+    def slow():
+        calls.append("s")
+        t = time.perf_counter()
+        while time.perf_counter() - t < 2e-4:
+            pass
+
+    t = interleaved_ms({"fast": fast, "slow": slow}, repeats=4, inner=3)
+    assert calls == ["f", "s"] + (["f"] * 3 + ["s"] * 3) * 4        # a warm-up call each, then turns
+    assert t["fast"].shape == t["slow"].shape == (4,)
+    assert np.all(t["slow"] >= 0.2)           # each slow call waits 0.2 ms at least

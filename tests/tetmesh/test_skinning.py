@@ -58,6 +58,22 @@ def test_lbs_dense_and_sparse_agree_and_match_the_blended_transforms(body):
     assert np.abs(x - body.V).max() > 0.05
 
 
+def test_the_frame_skinner_matches_lbs_and_the_transforms_of_its_rows(body):
+    s = body.skeleton
+    G = rig.forward_kinematics(s, rig.random_poses(s, 2, amplitude=0.5, seed=3))
+    rows = np.array([7, 1234, 5, 9000])                  # any order, a subset
+    fs = skinning.FrameSkinner(body.V, body.W, rows)
+    for p in range(2):
+        x, A = fs(G[p])
+        assert np.abs(x - skinning.lbs(body.V, body.W, G[p:p + 1])[0]).max() < 1e-13
+        assert np.abs(A - skinning.lbs_transforms(body.W, G[p:p + 1])[0][rows]).max() < 1e-14
+    assert np.abs(x - body.V).max() > 0.05
+    with pytest.raises(ValueError, match=r"one pose"):
+        fs(G)
+    with pytest.raises(ValueError, match=r"V must be"):
+        skinning.FrameSkinner(body.V[:-1], body.W, rows)
+
+
 def test_lbs_and_dqs_agree_on_single_bone_vertices(body):
     s = body.skeleton
     th = rig.random_poses(s, 4, amplitude=0.8, seed=2)
