@@ -101,6 +101,51 @@ def sobolev_loss(model: QNNModel, X: torch.Tensor, dX: torch.Tensor, dY: torch.T
     return torch.mean((d.reshape(target.shape) - target) ** 2)
 
 
+@dataclass(frozen=True, eq=False)
+class CoefficientTargets:
+    """``SobolevTargets`` of a PCA decoder in its coefficient space (its basis rows are
+    orthonormal): dX (P, k, in) as there, dC (P, k, c) = dY basisᵀ, and perp (P, k, k) float64
+    the Gram matrix of what the basis misses, dY − dC basis. For a derivative d = dc basis,
+    |v·dY − d|² = |v·dC − dc|² + vᵀ perp v exactly, so a step touches c numbers a direction,
+    not the n*3 of the surface; ``size`` is n*3 (the mean's denominator)."""
+    dX: torch.Tensor
+    dC: torch.Tensor
+    perp: torch.Tensor
+    size: int
+
+
+def coefficient_targets(sob: SobolevTargets, basis: torch.Tensor, chunk: int = 32) -> CoefficientTargets:
+    """``sob`` projected onto the rows of ``basis`` (c, n*3), in chunks of poses."""
+    B = basis.double()
+    P, k = sob.dY.shape[:2]
+    dC, perp = torch.zeros(P, k, B.shape[0], dtype=torch.float64), torch.zeros(P, k, k, dtype=torch.float64)
+    for s in range(0, P, chunk):
+        y = sob.dY[s:s + chunk].reshape(-1, k, B.shape[1]).double()
+        c = y @ B.T
+        r = y - c @ B
+        dC[s:s + chunk], perp[s:s + chunk] = c, r @ r.transpose(1, 2)
+    return CoefficientTargets(sob.dX, dC.float(), perp, int(B.shape[1]))
+
+
+def sobolev_loss_coefficients(model: QNNModel, X: torch.Tensor, dX: torch.Tensor, dC: torch.Tensor,
+                              perp: torch.Tensor, size: int, V: torch.Tensor):
+    """``sobolev_loss`` of a PCA+MLP ``model`` from ``CoefficientTargets`` rows: the same value
+    (to rounding) and gradient, without forming the surface-sized derivatives.
+    X : (B, in), dX : (B, k, in), dC : (B, k, c), perp : (B, k, k), V : (B, m, k)."""
+    B, m = V.shape[:2]
+    dec = model.decoder
+    T = torch.einsum("bmk,bki->bmi", V, dX).reshape(B * m, -1)
+    target = torch.einsum("bmk,bkc->bmc", V, dC)
+    was = model.training
+    model.eval()
+    try:
+        _, dc = jvp(lambda x: dec.mlp(x) * dec.scale, (X.repeat_interleave(m, 0),), (T,))
+    finally:
+        model.train(was)
+    missed = torch.einsum("bmk,bkl,bml->", V.double(), perp, V.double())
+    return (torch.sum((dc.reshape(target.shape) - target) ** 2) + missed.to(dc.dtype)) / (B * m * size)
+
+
 def sensitivity_error(model: QNNModel, data: QuasistaticData, joint_index: np.ndarray, idx: np.ndarray,
                       batch: int = 64) -> float:
     """RMS (m/rad) of the network's d d_local / dθ against ``dd_local`` over the poses ``idx``

@@ -23,7 +23,8 @@ from .config import CNNConfig, PCAMLPConfig, TrainConfig
 from .data import DatasetError, QuasistaticData
 from .models import QNNModel, build_model, pca_basis
 from .skin import local_frames, rotation_features, world_displacements
-from .sobolev import directions, sobolev_loss, sobolev_targets, tangent_samples
+from .sobolev import (coefficient_targets, directions, sobolev_loss, sobolev_loss_coefficients, sobolev_targets,
+                      tangent_samples)
 from .uvmap import uv_samples
 
 
@@ -129,6 +130,8 @@ def train(data: QuasistaticData, kind: str, model_config, train_config: TrainCon
     points = uv_samples(data.F, data.face_uv, data.uv, data.n_vertices) if kind == "cnn" else None
     model = build_model(kind, X.shape[1], model_config, points=points, n=data.n_vertices,
                         mean=mean, std=std, pca=pca)
+    # a PCA decoder fits the derivatives in its coefficient space: the same loss, c numbers a direction
+    coef = coefficient_targets(sob, model.decoder.basis) if sob is not None and kind == "pca" else None
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
     gen_dir = torch.Generator().manual_seed(cfg.seed + 1)     # the batch order does not depend on it
@@ -150,7 +153,8 @@ def train(data: QuasistaticData, kind: str, model_config, train_config: TrainCon
                 s = idx[torch.as_tensor(sob.has[idx.numpy()])]
                 if len(s):
                     V = directions(len(s), sob.dX.shape[1], cfg.sobolev_directions, gen_dir)
-                    term = sobolev_loss(model, X[s], sob.dX[s], sob.dY[s], V)
+                    term = (sobolev_loss(model, X[s], sob.dX[s], sob.dY[s], V) if coef is None else
+                            sobolev_loss_coefficients(model, X[s], coef.dX[s], coef.dC[s], coef.perp[s], coef.size, V))
                     loss = value + cfg.sobolev_weight * term
                     tot_s += float(term.detach()) * len(idx)
             opt.zero_grad(set_to_none=True)

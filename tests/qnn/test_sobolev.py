@@ -10,7 +10,8 @@ from qnn.config import ConfigError, TrainConfig
 from qnn.data import DatasetError, load_quasistatic
 from qnn.models import build_model, pca_basis
 from qnn.skin import rotation_feature_derivatives
-from qnn.sobolev import directions, normalised_jvp, sensitivity_error, sobolev_loss, sobolev_targets
+from qnn.sobolev import (coefficient_targets, directions, normalised_jvp, sensitivity_error, sobolev_loss,
+                         sobolev_loss_coefficients, sobolev_targets)
 from qnn.synthetic import bar_dataset
 from qnn.train import Split, evaluate, train
 from qnn.uvmap import uv_samples
@@ -31,12 +32,12 @@ def _features(theta, jidx):
     return _euler(theta[:, jidx]).reshape(len(theta), -1)
 
 
-def _model(kind, data, seed=0):
+def _model(kind, data, seed=0, modes=12):
     torch.manual_seed(seed)
     y = data.d_local.astype(np.float64)
     mean, std = y.mean((0, 1)), y.std((0, 1))
     if kind == "pca":
-        m = build_model("pca", 18, SMALL_PCA, mean=mean, std=std, pca=pca_basis((y - mean) / std, 12))
+        m = build_model("pca", 18, SMALL_PCA, mean=mean, std=std, pca=pca_basis((y - mean) / std, modes))
     else:
         pts = uv_samples(data.F, data.face_uv, data.uv, data.n_vertices)
         m = build_model("cnn", 18, SMALL_CNN, points=pts, n=data.n_vertices, mean=mean, std=std)
@@ -73,6 +74,27 @@ def test_the_term_vanishes_for_the_map_that_made_the_targets_and_not_for_another
     other = _model(kind, data, seed=1)
     wrong = float(sobolev_loss(other, X, sob.dX.double(), sob.dY.double(), V))
     assert scale > 1e-9 and exact < 1e-10 * scale and wrong > 1e-3 * scale
+
+
+def test_the_coefficient_space_term_is_the_surface_term_with_its_gradient(sens_data):
+    # the dataset's own sensitivities: partly outside a 2-mode basis, so the missed part counts
+    data = sens_data.subset(np.arange(16))
+    jidx = np.array([0, 1])
+    model = _model("pca", data, modes=2)
+    sob = sobolev_targets(data, jidx, model.std.reshape(3).numpy())
+    coef = coefficient_targets(sob, model.decoder.basis)
+    X = _features(torch.as_tensor(data.theta), jidx)
+    V = directions(len(X), 6, 2, torch.Generator().manual_seed(0), torch.float64)
+    params = [p for p in model.parameters() if p.requires_grad]
+    full = sobolev_loss(model, X, sob.dX.double(), sob.dY.double(), V)
+    fast = sobolev_loss_coefficients(model, X, coef.dX.double(), coef.dC.double(), coef.perp, coef.size, V)
+    g_full, g_fast = torch.autograd.grad(full, params), torch.autograd.grad(fast, params)
+    missed = float(torch.einsum("bmk,bkl,bml->", V, coef.perp, V)) / (V.shape[0] * V.shape[1] * coef.size)
+    assert 0.01 * float(full) < missed < float(full)
+    assert float(fast) == pytest.approx(float(full), rel=1e-6)      # dC is stored in float32
+    for a, b in zip(g_full, g_fast):
+        assert torch.allclose(a, b, rtol=1e-5, atol=1e-7 * float(torch.abs(a).max()))
+    assert max(float(torch.abs(a).max()) for a in g_full) > 0
 
 
 @pytest.mark.parametrize("kind", ["pca", "cnn"])
