@@ -287,7 +287,12 @@ def no_workers_message(c, pending: int, total: int) -> str:
             f"rerun to resume")
 
 
-def chunks(n: int, size: int) -> Iterator[slice]:
-    """Consecutive slices of ``range(n)`` of at most ``size``."""
-    for s in range(0, n, size):
-        yield slice(s, min(n, s + size))
+def chunks(n: int, size: int, slots: int | None = None) -> Iterator[slice]:
+    """Consecutive slices of ``range(n)`` of at most ``size``; with ``slots`` (the tasks that run
+    at once) also of at most 1/(2 slots) of what is left, so the last tasks shrink to one item
+    and no slot waits long on another's last task (guided self-scheduling)."""
+    s = 0
+    while s < n:
+        k = size if slots is None else min(size, -(-(n - s) // (2 * max(int(slots), 1))))
+        yield slice(s, min(n, s + max(int(k), 1)))
+        s += max(int(k), 1)

@@ -174,7 +174,8 @@ def _dataset(scene, out, workers, scheduler, progress, limit, physics, chunk) ->
                     _load_solved(store, model, keys, pool, groups[-1], solved, gradients)
                 g = groups[w]
                 tasks = _wave_tasks(physics, scene, out, store, model, keys, pool, groups[:w], g,
-                                    solved, gradients, chunk or chunk_size(len(g), slots))
+                                    solved, gradients, chunk or chunk_size(len(g), slots),
+                                    None if chunk else slots)
                 if tasks is None:          # an earlier wave is incomplete: this one cannot be predicted
                     break
                 if not tasks:
@@ -281,9 +282,11 @@ class Selector:
         return pick
 
 
-def _wave_tasks(physics, scene, out, store, model, keys, thetas, before, wave, solved, gradients, size):
+def _wave_tasks(physics, scene, out, store, model, keys, thetas, before, wave, solved, gradients, size,
+                slots=None):
     """The tasks of one wave's missing poses, or None when a pose of an earlier wave is neither
     solved nor recorded as failed (its prediction would differ from an uninterrupted run's).
+    Tasks of ``size`` poses, shrinking at the wave's end when ``slots`` is given (``cluster.chunks``).
 
     The starts come from the solved samples of the waves ``before``, in key order, predicted
     for the whole wave (so a pose's start does not depend on which others are missing)."""
@@ -300,7 +303,7 @@ def _wave_tasks(physics, scene, out, store, model, keys, thetas, before, wave, s
     pos = {int(i): j for j, i in enumerate(wave)}
     every = scene.poses.compare_every
     tasks = []
-    for s in cluster.chunks(len(todo), size):
+    for s in cluster.chunks(len(todo), size, slots):
         idx = todo[s]
         tasks.append(PoseChunk(physics, scene, str(out), str(store.root), tuple(keys[i] for i in idx),
                                tuple(idx), thetas[idx], tuple(starts[pos[i]] for i in idx),

@@ -1,5 +1,6 @@
 import os
 
+import numpy as np
 import pytest
 
 import pipeline_fakes as fakes
@@ -42,6 +43,17 @@ def test_raising_task_is_retried(client, tmp_path):
 def test_chunks_cover_range_once():
     s = list(cluster.chunks(10, 4))
     assert [(c.start, c.stop) for c in s] == [(0, 4), (4, 8), (8, 10)]
+
+
+def test_guided_chunks_cover_the_range_once_and_shrink_to_one_at_the_end():
+    for n, size, slots in ((310, 16, 2), (115, 16, 2), (7, 4, 3), (1, 16, 2)):
+        s = list(cluster.chunks(n, size, slots))
+        assert [c.start for c in s] == [0] + [c.stop for c in s[:-1]] and s[-1].stop == n
+        sizes = [c.stop - c.start for c in s]
+        left = n - np.array([c.start for c in s])
+        assert max(sizes) <= size and np.all(np.array(sizes) <= np.ceil(left / (2 * slots)))
+        assert sizes == sorted(sizes, reverse=True) and sizes[-1] == 1
+    assert [c.stop - c.start for c in cluster.chunks(310, 16, 2)][:16] == [16] * 16     # the bulk is unchanged
 
 
 def test_preflight_names_a_worker_that_does_not_see_the_output(tmp_path):
