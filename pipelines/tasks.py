@@ -101,6 +101,23 @@ def start_from_displacement(model, theta: np.ndarray, d_local: np.ndarray) -> np
     return xs + np.einsum("nij,nj->ni", R, np.asarray(d_local, np.float64))
 
 
+# --- the training poses' skinned contact ----------------------------------
+
+@dataclass(frozen=True, eq=False)
+class PenetrationChunk:
+    """Poses ``thetas (c, b, 3)`` whose skinned interpenetration one task measures."""
+    physics: Physics
+    scene: object
+    out: str
+    thetas: np.ndarray
+
+
+def penetration_chunk(task: PenetrationChunk) -> np.ndarray:
+    """(c,) ``model_physics.skin_penetration`` of the chunk's poses on this worker's model."""
+    from pipelines.model_physics import skin_penetration
+    return skin_penetration(model_of(task.physics, task.scene, task.out), task.thetas)
+
+
 # --- quasistatic chunks ----------------------------------------------------
 
 @dataclass(frozen=True, eq=False)

@@ -25,7 +25,8 @@ from pipelines import cluster, manifest
 from pipelines.stages.common import StageReport, changes_note, client, run_serial, task_slots
 from pipelines.stages.training import training_thetas
 from pipelines.store import QUASISTATIC_SCHEMA, SampleStore, claim_output, h5_attr, stage_lock, verify_h5
-from pipelines.tasks import Physics, PoseChunk, default_physics, local_displacement, model_of, solve_chunk
+from pipelines.tasks import (PenetrationChunk, Physics, PoseChunk, default_physics, local_displacement, model_of,
+                             penetration_chunk, solve_chunk)
 from pipelines.warmstart import SEED, history_digest, plan, solve_order, wave_starts
 from tetmesh.scene import SceneError
 
@@ -55,18 +56,19 @@ class SampleKeys:
         return keys
 
 
-def pose_pool(scene, model, d: Path, limit: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+def pose_pool(scene, model, d: Path, limit: int | None = None, depths=None) -> tuple[np.ndarray, np.ndarray]:
     """(pool (Q, b, 3), budget (B,) indices into it): the poses a wave may take and the ones a
     'spread' run solves (``[poses] select``). An 'active' pool holds ``candidates`` times the
     random draws (prefix-stable: the first ``random`` are the spread run's) and the motions'
-    frames; it solves as many poses as the budget. ``limit`` keeps the first budget poses."""
+    frames; it solves as many poses as the budget. ``limit`` keeps the first budget poses;
+    ``depths`` measures the pose filter's skinned contact (``training_thetas``)."""
     p = scene.poses
     if p.select == "spread":
-        pool = training_thetas(scene, model, d)
+        pool = training_thetas(scene, model, d, depths=depths)
         budget = np.arange(len(pool))
     else:
         drawn = p.random * p.candidates
-        pool = training_thetas(scene, model, d, random=drawn)
+        pool = training_thetas(scene, model, d, random=drawn, depths=depths)
         budget = np.r_[np.arange(p.random), np.arange(drawn, len(pool))].astype(np.int64)
     return pool, budget if limit is None else budget[: int(limit)]
 
@@ -113,12 +115,55 @@ def dataset(scene, out: Path, workers: int = 2, scheduler: str | None = None, pr
                         physics or default_physics(), chunk)
 
 
+class _Workers:
+    """The stage's Dask client, started on first use (a run with nothing to compute starts
+    none) and closed with ``stack``; ``workers == 0`` without a scheduler runs in this process."""
+
+    def __init__(self, stack: contextlib.ExitStack, workers: int, scheduler, out: Path):
+        self.stack, self.workers, self.scheduler, self.out = stack, workers, scheduler, out
+        self.serial = workers == 0 and not scheduler
+        self._client = None
+
+    def client(self):
+        if self._client is None and not self.serial:
+            self._client = self.stack.enter_context(client(self.workers, self.scheduler, self.out, "quasistatic"))
+        return self._client
+
+    def slots(self) -> int:
+        return 1 if self.serial else task_slots(self.client(), self.workers, self.scheduler)
+
+    def run(self, fn, tasks, progress: bool, desc: str):
+        if self.serial:
+            return run_serial(fn, tasks, progress, desc)
+        return cluster.run(self.client(), fn, tasks, retries=2, progress=progress, desc=desc)
+
+
+def _depths(physics, scene, out, workers: _Workers, progress: bool):
+    """``pose_filter``'s skinned interpenetration of a batch of draws, measured by the workers
+    in chunks (each pose on its own: the same numbers as in this process)."""
+    def depths(thetas):
+        tasks = [PenetrationChunk(physics, scene, str(out), thetas[s])
+                 for s in cluster.chunks(len(thetas), 32, workers.slots())]
+        res, fails = workers.run(penetration_chunk, tasks, progress,
+                                 f"{scene.name} training poses: skinned contact of {len(thetas)} draws")
+        if fails:
+            raise RuntimeError(f"{scene.name}: measuring the skinned contact of the training draws failed "
+                               f"after retries ({fails[0].error}); fix the cause and rerun")
+        return np.concatenate(res) if res else np.zeros(0)
+    return depths
+
+
 def _dataset(scene, out, workers, scheduler, progress, limit, physics, chunk) -> StageReport:
+    with contextlib.ExitStack() as stack:
+        return _solve(scene, out, _Workers(stack, workers, scheduler, out), progress, limit, physics, chunk)
+
+
+def _solve(scene, out, workers: _Workers, progress, limit, physics, chunk) -> StageReport:
     t0 = time.perf_counter()
     d = out / scene.name
     path = d / "quasistatic.h5"
     model = model_of(physics, scene, out)
-    pool, budget = pose_pool(scene, model, d, limit)
+    pool, budget = pose_pool(scene, model, d, limit, _depths(physics, scene, out, workers, progress))
     P = len(budget)
     if P == 0:
         raise SceneError(f"scene '{scene.name}': no training poses; set [poses] random > 0 or list "
@@ -162,32 +207,27 @@ def _dataset(scene, out, workers, scheduler, progress, limit, physics, chunk) ->
     _load_solved(store, model, keys, pool, chosen(), solved, gradients)   # verifies every stored file
     computed, failures = 0, []
     if len(groups) < n_waves or not _complete(store, keys, groups, solved):
-        serial = workers == 0 and not scheduler
-        with (contextlib.nullcontext() if serial else client(workers, scheduler, out, "quasistatic")) as c:
-            slots = 1 if serial else task_slots(c, workers, scheduler)
-            for w in range(n_waves):
-                if w == len(groups):       # the earlier waves are complete: the ensemble picks this one
-                    if not _complete(store, keys, groups, solved):
-                        break
-                    add(selector.select(sk.history, chosen(), keys, sizes[w - len(fixed)], progress,
-                                        f"{scene.name} quasistatic, wave {w + 1}/{n_waves}"))
-                    _load_solved(store, model, keys, pool, groups[-1], solved, gradients)
-                g = groups[w]
-                tasks = _wave_tasks(physics, scene, out, store, model, keys, pool, groups[:w], g,
-                                    solved, gradients, chunk or chunk_size(len(g), slots),
-                                    None if chunk else slots)
-                if tasks is None:          # an earlier wave is incomplete: this one cannot be predicted
+        slots = workers.slots()
+        for w in range(n_waves):
+            if w == len(groups):       # the earlier waves are complete: the ensemble picks this one
+                if not _complete(store, keys, groups, solved):
                     break
-                if not tasks:
-                    continue
-                desc = f"{scene.name} quasistatic, wave {w + 1}/{n_waves} ({len(g)} poses)"
-                if serial:
-                    res, fails = run_serial(solve_chunk, tasks, progress, desc)
-                else:
-                    res, fails = cluster.run(c, solve_chunk, tasks, retries=2, progress=progress, desc=desc)
-                failures += fails
-                computed += sum(s["status"] == "computed" for r in res if r for s in r)
-                _load_solved(store, model, keys, pool, g, solved, gradients)
+                add(selector.select(sk.history, chosen(), keys, sizes[w - len(fixed)], progress,
+                                    f"{scene.name} quasistatic, wave {w + 1}/{n_waves}"))
+                _load_solved(store, model, keys, pool, groups[-1], solved, gradients)
+            g = groups[w]
+            tasks = _wave_tasks(physics, scene, out, store, model, keys, pool, groups[:w], g,
+                                solved, gradients, chunk or chunk_size(len(g), slots),
+                                None if chunk else slots)
+            if tasks is None:          # an earlier wave is incomplete: this one cannot be predicted
+                break
+            if not tasks:
+                continue
+            desc = f"{scene.name} quasistatic, wave {w + 1}/{n_waves} ({len(g)} poses)"
+            res, fails = workers.run(solve_chunk, tasks, progress, desc)
+            failures += fails
+            computed += sum(s["status"] == "computed" for r in res if r for s in r)
+            _load_solved(store, model, keys, pool, g, solved, gradients)
     ids = chosen()
     content = manifest.content_hash(QUASISTATIC_SCHEMA, [keys[i] for i in ids], *assemble.CODE)
     rep = assemble.quasistatic(scene, model, store, [keys[i] for i in ids], pool[ids], content, code, path,

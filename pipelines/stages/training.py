@@ -10,19 +10,24 @@ from pipelines import keyframes, manifest, motion, motion_check, poses, walkcycl
 from pipelines.store import atomic_savez
 
 
-def pose_filter(scene, model):
+def pose_filter(scene, model, depths=None):
     """The ``accept`` test of ``poses.training_poses`` for a scene: skinned interpenetration
-    at most ``[poses] max_skin_penetration`` (None when the scene sets none or has no contact)."""
+    at most ``[poses] max_skin_penetration`` (None when the scene sets none or has no contact).
+    ``depths``: optional ``(m, b, 3) -> (m,)`` computing ``model_physics.skin_penetration``
+    elsewhere (the stage's workers); the same numbers, pose by pose."""
     limit = scene.poses.max_skin_penetration
     if not limit or not len(getattr(model, "contact_faces", ())):
         return None
     from pipelines.model_physics import skin_penetration
-    return lambda th: skin_penetration(model, th) <= limit
+
+    def accept(th):
+        return (skin_penetration(model, th) if depths is None else depths(th)) <= limit
+    return accept
 
 
-def training_thetas(scene, model, d: Path, random: int | None = None) -> np.ndarray:
+def training_thetas(scene, model, d: Path, random: int | None = None, depths=None) -> np.ndarray:
     """(P, b, 3) the scene's training poses (``poses.training_poses`` with ``pose_filter``;
-    ``random`` overrides the count of random draws, ``[poses] random``;
+    ``random`` overrides the count of random draws, ``[poses] random``; ``depths`` as ``pose_filter``'s;
     with it, the frames of ``[poses] motions`` get the skinned-contact separation of the
     dynamics' motions, ``motion_check.separated``, and a frame it cannot separate is left out).
 
@@ -31,7 +36,7 @@ def training_thetas(scene, model, d: Path, random: int | None = None) -> np.ndar
     does not skin and test the draws again."""
     if random is not None:
         scene = replace(scene, poses=replace(scene.poses, random=int(random)))
-    accept = pose_filter(scene, model)
+    accept = pose_filter(scene, model, depths)
     if accept is None:
         return poses.training_poses(scene, model.skeleton)
     key = manifest.sample_key(manifest.inputs_digest({"poses": scene.digest("poses", "contact")}), model.key,

@@ -75,6 +75,25 @@ def test_training_frames_of_a_motion_are_the_separated_frames_the_dynamics_simul
     np.testing.assert_array_equal(frames, motion_check.separated(model, sc, raw)[0].theta)
 
 
+def test_the_stage_workers_filter_the_training_draws_as_this_process_does(arm, tmp_path):
+    import contextlib
+    import dataclasses
+    from pipelines.stages.quasistatic import _depths, _Workers
+    from pipelines.stages.training import training_thetas
+    from pipelines.tasks import default_physics
+    scene, model, out = arm
+    sc = dataclasses.replace(scene, poses=dataclasses.replace(scene.poses, random=40, amplitude=1.0))
+    here = training_thetas(sc, model, tmp_path / "here")
+    with contextlib.ExitStack() as stack:
+        workers = _Workers(stack, 2, None, out)
+        there = training_thetas(sc, model, tmp_path / "there", depths=_depths(default_physics(), sc, out, workers,
+                                                                            progress=False))
+        assert workers._client is not None                       # the draws went to the workers
+    np.testing.assert_array_equal(here, there)
+    drawn = poses.random_poses(model.skeleton, 40, sc.poses.joints, 1.0, sc.poses.seed)
+    assert not np.array_equal(here[:40], drawn)                  # the filter rejected some draws
+
+
 def test_training_frames_no_rotation_separates_are_left_out(arm, tmp_path, monkeypatch):
     import dataclasses
     from pipelines.stages.training import training_thetas

@@ -213,7 +213,7 @@ def test_filtered_training_poses_are_kept_and_redrawn_only_when_their_inputs_cha
     def accept(th):
         calls.append(len(th))
         return th[:, 1, 2] > 0.0
-    monkeypatch.setattr(stages.training, "pose_filter", lambda scene, model: accept)
+    monkeypatch.setattr(stages.training, "pose_filter", lambda scene, model, depths=None: accept)
     a = stages.training_thetas(sc, model, tmp_path)
     assert len(calls) >= 1 and (a[:, 1, 2] > 0).all() and a.shape == (6, 2, 3)
     n = len(calls)
