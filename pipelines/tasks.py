@@ -71,10 +71,15 @@ def model_of(physics: Physics, scene, out) -> object:
 # --- frames and warm starts ------------------------------------------------
 
 def skin_frames(model, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Skinned positions (N, 3) and local frames R (N, 3, 3) of every node at pose ``theta (b, 3)``."""
+    """Skinned positions (N, 3) and local frames R (N, 3, 3) of every node at pose ``theta (b, 3)``:
+    the polar rotations by Newton's iteration, by SVD for a pose where a blended transform has
+    none that way (det <= 0); the two agree to round-off."""
     T = model.skin_transforms(np.asarray(theta, np.float64)[None])[0]
     x_skin = np.einsum("nij,nj->ni", T[:, :, :3], model.mesh.X) + T[:, :, 3]
-    return x_skin, polar_rotations(T[:, :, :3])
+    try:
+        return x_skin, polar_rotations(T[:, :, :3], method="newton")
+    except ValueError:
+        return x_skin, polar_rotations(T[:, :, :3])
 
 
 def warm_start(model, theta: np.ndarray, prev_theta: np.ndarray, prev_x: np.ndarray) -> np.ndarray:

@@ -244,7 +244,7 @@ def polar_rotations(A: np.ndarray, method: str = "svd", tol: float = 1e-13, max_
     method : 'svd' (any A; R = U V^T with the last singular vector flipped where det < 0) or
         'newton' (Higham's iteration R <- (R + R^-T) / 2 in a compiled per-matrix loop, for
         near-rotations such as blended skinning transforms: a few iterations, no batched SVD;
-        ``ValueError`` for det <= 0).
+        ``ValueError`` for det <= 0 or no convergence in ``max_iters``).
     """
     M = np.asarray(A, np.float64)[..., :3, :3]
     if method == "newton":
@@ -322,6 +322,8 @@ def _polar_kernel():
                 a, b, c, d, e, f, g, h, i = na, nb, nc, nd, ne, nf, ng, nh, ni
                 if change < tol:
                     break
+            else:
+                ok = False                   # no convergence in max_iters (a near-singular blend)
             out[k, 0, 0], out[k, 0, 1], out[k, 0, 2] = a, b, c
             out[k, 1, 0], out[k, 1, 1], out[k, 1, 2] = d, e, f
             out[k, 2, 0], out[k, 2, 1], out[k, 2, 2] = g, h, i
@@ -335,6 +337,7 @@ def _polar_newton(M: np.ndarray, tol: float, max_iters: int) -> np.ndarray:
     flat = np.ascontiguousarray(M.reshape(-1, 3, 3))
     out = np.empty_like(flat)
     if not _POLAR_KERNEL[0](flat, out, tol, max_iters):
-        raise ValueError("polar_rotations: a transform with det <= 0 has no rotation factor; "
-                         "check the skinning weights")
+        raise ValueError("polar_rotations: a transform with det <= 0 has no rotation factor (or its "
+                         f"Newton iteration did not converge in {max_iters} steps); check the skinning "
+                         "weights, or use method='svd'")
     return out.reshape(M.shape)

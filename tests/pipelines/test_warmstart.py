@@ -179,3 +179,18 @@ def test_starts_use_the_sampled_angles_when_motion_frames_move_others():
     few, _ = wave_starts(th[test], th[hist], D[hist], grads, max_gradient_poses=8)
     err8 = np.abs(np.stack(few) - D[test]).max(axis=(1, 2))
     assert np.all(err8 < 0.5 * skin) and not np.allclose(np.stack(few), np.stack(starts), atol=1e-6)
+
+
+def test_skin_frames_are_the_polar_rotations_and_fall_back_to_the_svd_for_a_reflecting_blend(fake):
+    from types import SimpleNamespace as NS
+    from tetmesh.skinning import polar_rotations
+    th = _poses(1, 4)[0]
+    T = fake.skin_transforms(th[None])[0]
+    xs, R = skin_frames(fake, th)
+    assert np.abs(R - polar_rotations(T[:, :, :3])).max() < 1e-12 and np.abs(R - np.eye(3)).max() > 1e-3
+    flipped = T.copy()
+    flipped[0, :, :3] = np.diag([1.0, 1.0, -1.0])          # det < 0: no rotation by Newton's iteration
+    odd = NS(skin_transforms=lambda t: flipped[None], mesh=fake.mesh)
+    _, R2 = skin_frames(odd, th)
+    np.testing.assert_array_equal(R2, polar_rotations(flipped[:, :, :3]))
+    assert np.linalg.det(R2[0]) == pytest.approx(1.0)

@@ -186,6 +186,8 @@ def test_polar_rotations_newton_matches_svd_and_refuses_reflections():
     assert np.abs(S - np.swapaxes(S, -1, -2)).max() < 1e-10          # A = R S, S symmetric
     with pytest.raises(ValueError, match="det <= 0"):
         polar_rotations(np.diag([1.0, 1.0, -1.0])[None], method="newton")
+    with pytest.raises(ValueError, match="did not converge in 2 steps"):   # a near-singular blend
+        polar_rotations(np.diag([1.0, 1.0, 1e-6])[None], method="newton", max_iters=2)
     with pytest.raises(ValueError, match="'svd' or 'newton'"):
         polar_rotations(M, method="qr")
 
