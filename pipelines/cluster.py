@@ -293,6 +293,6 @@ def chunks(n: int, size: int, slots: int | None = None) -> Iterator[slice]:
     and no slot waits long on another's last task (guided self-scheduling)."""
     s = 0
     while s < n:
-        k = size if slots is None else min(size, -(-(n - s) // (2 * max(int(slots), 1))))
-        yield slice(s, min(n, s + max(int(k), 1)))
-        s += max(int(k), 1)
+        k = max(1, int(size if slots is None else min(size, -(-(n - s) // (2 * max(int(slots), 1))))))
+        yield slice(s, min(n, s + k))
+        s += k

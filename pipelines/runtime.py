@@ -185,17 +185,18 @@ class BodyRuntime:
         self.rows = [r[k] for r, k in zip(comp.rows, keep)]
         targets = [t[k] for t, k in zip(comp.target, keep)]
         self.simulated = np.unique(np.concatenate(targets)) if targets else np.zeros(0, np.int64)
-        self.pos = [np.searchsorted(self.simulated, t) for t in targets]
-        self.stacked = np.concatenate(self.pos) if self.pos else np.zeros(0, np.int64)   # into simulated
-        self.spans = np.cumsum([0] + [len(r) for r in self.rows])
+        pos = [np.searchsorted(self.simulated, t) for t in targets]
+        self.stacked = np.concatenate(pos) if pos else np.zeros(0, np.int64)   # into simulated
+        self._stacked_vertex = self.simulated[self.stacked]                     # into the surface
         alpha = np.concatenate([w[k] / den[t] for w, k, t in zip(comp.weight, keep, targets)]) if targets \
             else np.zeros(0)
         self.blend = sp.csr_matrix((alpha, (self.stacked, np.arange(len(alpha)))),
                                    shape=(len(self.simulated), len(alpha)))
         self._skinner = FrameSkinner(self.V, self.W, self.simulated)
-        cat = (lambda name: np.concatenate([np.asarray(getattr(g, name))[r] for g, r in zip(self.regions, self.rows)])
-               if self.regions else np.zeros(0))
-        self.stepper = FrameStepper(cat("ks"), cat("kd"), self.dt)
+        def stacked(name):      # a spring parameter over the stacked rows
+            return (np.concatenate([np.asarray(getattr(g, name))[r] for g, r in zip(self.regions, self.rows)])
+                    if self.regions else np.zeros(0))
+        self.stepper = FrameStepper(stacked("ks"), stacked("kd"), self.dt)
         self.reset()
 
     def reset(self) -> None:
@@ -211,14 +212,14 @@ class BodyRuntime:
     def pose(self, theta) -> tuple[np.ndarray, np.ndarray]:
         """Skinned positions (n, 3) of every vertex and the regions' weighed rows stacked,
         skinning + QNN (m, 3), for one pose theta (b, 3)."""
+        from qnn.skin import flat_features
         from tetmesh.rig import euler_xyz
         x, A = self.skin(theta)
         R = polar_rotations(A)[self.stacked]
-        E = euler_xyz(np.asarray(theta, np.float64))            # the QNNs' input rotations
-        d = np.concatenate([np.asarray(g.d_local(E[g.joint_index].reshape(1, -1).astype(np.float32))[0],
-                                       np.float64)[rows] for g, rows in zip(self.regions, self.rows)]) \
-            if self.regions else np.zeros((0, 3))
-        return x, x[self.simulated[self.stacked]] + np.einsum("nij,nj->ni", R, d)
+        E = euler_xyz(np.asarray(theta, np.float64))[None]       # every joint's rotation, once a frame
+        d = np.concatenate([np.asarray(g.d_local(flat_features(E[:, g.joint_index]))[0], np.float64)[rows]
+                            for g, rows in zip(self.regions, self.rows)]) if self.regions else np.zeros((0, 3))
+        return x, x[self._stacked_vertex] + np.einsum("nij,nj->ni", R, d)
 
     def push(self, theta) -> np.ndarray | None:
         """Take the next frame's pose; return the whole surface (n, 3) two frames before it."""
@@ -256,7 +257,7 @@ class BodyRuntime:
         x = sample[0]
         out = x.copy()
         if len(self.stacked):
-            out[self.simulated] += self.blend @ (self._state[0] - x[self.simulated[self.stacked]])
+            out[self.simulated] += self.blend @ (self._state[0] - x[self._stacked_vertex])
         return out
 
     def play(self, theta) -> np.ndarray:

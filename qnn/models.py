@@ -105,9 +105,12 @@ class PCADecoder(nn.Module):
         self.register_buffer("mean", mean.float())
         self.n = basis.shape[1] // 3
 
+    def coefficients(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, in) -> (B, k) PCA coefficients."""
+        return self.mlp(x) * self.scale
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        coef = self.mlp(x) * self.scale
-        return (self.mean + coef @ self.basis).reshape(-1, self.n, 3)
+        return (self.mean + self.coefficients(x) @ self.basis).reshape(-1, self.n, 3)
 
 
 def default_components(poses: int, angles: int = 0) -> int:

@@ -28,7 +28,11 @@ def rotation_features(theta: np.ndarray, joint_index: np.ndarray) -> np.ndarray:
 
     theta : (P, b, 3) Euler XYZ, joint_index : (J,) int -> (P, J*9) float32
     """
-    R = euler_matrices(np.asarray(theta)[:, joint_index])
+    return flat_features(euler_matrices(np.asarray(theta)[:, joint_index]))
+
+
+def flat_features(R: np.ndarray) -> np.ndarray:
+    """The network input of the joints' rotations R (P, J, 3, 3): (P, J*9) float32."""
     return R.reshape(len(R), -1).astype(np.float32)
 
 

@@ -92,13 +92,19 @@ def sobolev_loss(model: QNNModel, X: torch.Tensor, dX: torch.Tensor, dY: torch.T
     B, m = V.shape[:2]
     T = torch.einsum("bmk,bki->bmi", V, dX).reshape(B * m, -1)
     target = torch.einsum("bmk,bknc->bmnc", V, dY)
+    d = _deployed(model, lambda: normalised_jvp(model, X.repeat_interleave(m, 0), T)[1])
+    return torch.mean((d.reshape(target.shape) - target) ** 2)
+
+
+def _deployed(model: QNNModel, fn):
+    """``fn()`` with ``model`` in eval mode, then its mode back: the deployed map's derivative
+    (batch statistics would couple the poses)."""
     was = model.training
-    model.eval()             # the deployed map's derivative: batch statistics would couple the poses
+    model.eval()
     try:
-        _, d = normalised_jvp(model, X.repeat_interleave(m, 0), T)
+        return fn()
     finally:
         model.train(was)
-    return torch.mean((d.reshape(target.shape) - target) ** 2)
 
 
 @dataclass(frozen=True, eq=False)
@@ -136,12 +142,7 @@ def sobolev_loss_coefficients(model: QNNModel, X: torch.Tensor, dX: torch.Tensor
     dec = model.decoder
     T = torch.einsum("bmk,bki->bmi", V, dX).reshape(B * m, -1)
     target = torch.einsum("bmk,bkc->bmc", V, dC)
-    was = model.training
-    model.eval()
-    try:
-        _, dc = jvp(lambda x: dec.mlp(x) * dec.scale, (X.repeat_interleave(m, 0),), (T,))
-    finally:
-        model.train(was)
+    dc = _deployed(model, lambda: jvp(dec.coefficients, (X.repeat_interleave(m, 0),), (T,))[1])
     missed = torch.einsum("bmk,bkl,bml->", V.double(), perp, V.double())
     return (torch.sum((dc.reshape(target.shape) - target) ** 2) + missed.to(dc.dtype)) / (B * m * size)
 

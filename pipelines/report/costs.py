@@ -9,14 +9,7 @@ import numpy as np
 
 def median_ms(fn, repeats: int = 7, inner: int = 10) -> float:
     """Median over ``repeats`` of the mean wall time of ``inner`` calls of ``fn``, ms."""
-    fn()  # warm up (numba compile, caches)
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        for _ in range(inner):
-            fn()
-        ts.append((time.perf_counter() - t) / inner)
-    return 1000.0 * float(np.median(ts))
+    return float(np.median(interleaved_ms({"fn": fn}, repeats, inner)["fn"]))
 
 
 def interleaved_ms(fns: dict, repeats: int = 15, inner: int = 20) -> dict:
