@@ -73,18 +73,21 @@ def check_steps(model, scene, motion: Motion) -> None:
             "[dynamics] fps, start it after the jump, or raise [dynamics] max_frame_step")
 
 
-def separated(model, scene, motion: Motion, refuse: bool = True) -> tuple[Motion, Correction | None]:
+def separated(model, scene, motion: Motion, refuse: bool = True, depths=None) -> tuple[Motion, Correction | None]:
     """``motion`` with every frame's skinned contact parts at most ``[poses]
     max_skin_penetration`` apart-inside, by the smallest ramped rotation of each pair's
     moving side (module docstring); None when no frame needed it. MotionCheckError
     naming the frames no rotation within the joint limits separates; with ``refuse`` False
-    those frames are left as they are (the training poses then drop them)."""
+    those frames are left as they are (the training poses then drop them). ``depths``:
+    ``(m, b, 3) -> (m,)`` skinned interpenetration of a batch of poses, each on its own
+    (default ``model_physics.skin_penetration``; the dataset stage passes its workers')."""
     from pipelines.model_physics import skin_penetration
     limit = scene.poses.max_skin_penetration
     if not limit or not len(getattr(model, "contact_faces", ())):
         return motion, None
+    depths = depths or (lambda th: skin_penetration(model, th))
     theta = np.asarray(motion.theta, np.float64)
-    pen = skin_penetration(model, theta)
+    pen = depths(theta)
     bad = np.flatnonzero(pen > limit)
     if not len(bad):
         return motion, None
@@ -92,13 +95,11 @@ def separated(model, scene, motion: Motion, refuse: bool = True) -> tuple[Motion
     movers, others = _moving_bones(skel, scene.contact.pairs)
     axes = np.zeros((len(theta), len(movers), 3))     # per frame and bone, in the parent's frame
     angle = np.zeros(len(theta))
-    refused = []
     for f in bad:
         axes[f] = _away_axes(model, skel, theta[f], movers, others)
-        a = _smallest_angle(model, skel, theta[f], movers, axes[f], limit)
-        if a is None:
-            refused.append(int(f))
-        angle[f] = a or 0.0
+    smallest = _smallest_angles(skel, theta[bad], movers, axes[bad], limit, depths)
+    refused = [int(f) for f, a in zip(bad, smallest) if a is None]
+    angle[bad] = [a or 0.0 for a in smallest]
     if refused and refuse:
         raise MotionCheckError(
             f"motion {motion.name!r}: skinning drives the contact parts more than {1000 * limit:g} mm "
@@ -113,7 +114,7 @@ def separated(model, scene, motion: Motion, refuse: bool = True) -> tuple[Motion
         on = np.flatnonzero(ramp > 0)
         for f in on:
             out[f] = _rotated(skel, theta[f], movers, axes[src[f]], ramp[f])
-        after = skin_penetration(model, out)
+        after = depths(out)
         still = np.setdiff1d(np.flatnonzero(after > limit * (1 + 1e-6)), refused)
         if not len(still):
             break
@@ -189,18 +190,22 @@ def _rotated(skel, theta: np.ndarray, movers, axes: np.ndarray, angle: float) ->
     return clamp_to_limits(skel, th[None])[0]
 
 
-def _smallest_angle(model, skel, theta, movers, axes, limit) -> float | None:
-    """Smallest of GRID angles from 0 to MAX_ANGLE from which every larger one leaves at most
-    ``limit`` skinned interpenetration; None when MAX_ANGLE does not. The measured depth is
-    not monotone in the angle (a vertex leaves and re-enters the contact band), so a
-    bisection may stop at a lone passing angle between failing ones."""
-    from pipelines.model_physics import skin_penetration
+def _smallest_angles(skel, thetas, movers, axes, limit, depths) -> list:
+    """Per pose of ``thetas (q, b, 3)`` (``axes (q, k, 3)`` its movers' axes): the smallest of
+    GRID angles from 0 to MAX_ANGLE from which every larger one leaves at most ``limit``
+    skinned interpenetration, None when MAX_ANGLE does not; every pose's grid in one batch of
+    ``depths``. The measured depth is not monotone in the angle (a vertex leaves and re-enters
+    the contact band), so a bisection may stop at a lone passing angle between failing ones."""
     grid = np.linspace(0.0, MAX_ANGLE, GRID + 1)
-    fails = np.flatnonzero(skin_penetration(model, np.stack(
-        [_rotated(skel, theta, movers, axes, a) for a in grid])) > limit)
-    if not len(fails):
-        return 0.0
-    return None if fails[-1] == GRID else float(grid[fails[-1] + 1])
+    if not len(thetas):
+        return []
+    batch = np.stack([_rotated(skel, th, movers, ax, a) for th, ax in zip(thetas, axes) for a in grid])
+    fails = np.asarray(depths(batch)).reshape(len(thetas), GRID + 1) > limit
+    out = []
+    for row in fails:
+        last = np.flatnonzero(row)
+        out.append(0.0 if not len(last) else None if last[-1] == GRID else float(grid[last[-1] + 1]))
+    return out
 
 
 def _ramped(angle: np.ndarray, w: int) -> tuple[np.ndarray, np.ndarray]:

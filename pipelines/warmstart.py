@@ -38,8 +38,10 @@ SEED = 8
 # predicted from a longer history
 WAVE_GROWTH = 1.5
 # history poses whose gradients enter a wave's fit, the nearest to the wave: each adds 2k
-# pseudo-points to a dense RBF system, whose solve grows with the cube of its size
-MAX_GRADIENT_POSES = 128
+# pseudo-points to a dense RBF system, whose solve grows with the cube of its size and runs
+# in the client while the workers wait; past a few hundred solved poses the values carry
+# the fit (README, "Warm starts")
+MAX_GRADIENT_POSES = 32
 
 
 def plan(thetas: np.ndarray) -> list[np.ndarray]:

@@ -53,7 +53,8 @@ def training_thetas(scene, model, d: Path, random: int | None = None, depths=Non
         except (OSError, ValueError, KeyError, EOFError):
             pass                                  # unreadable: recompute and overwrite
     thetas = poses.training_poses(scene, model.skeleton, accept=accept,
-                                  adjust=lambda m: motion_check.separated(model, scene, m, refuse=False)[0])
+                                  adjust=lambda m: motion_check.separated(model, scene, m, refuse=False,
+                                                                           depths=depths)[0])
     Path(d).mkdir(parents=True, exist_ok=True)
     atomic_savez(path, theta=thetas, key=np.array(key))
     return thetas

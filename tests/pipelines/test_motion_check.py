@@ -193,15 +193,32 @@ def test_a_segment_is_the_same_on_one_and_two_threads(arm, tmp_path):
 
 def test_the_correction_angle_is_one_past_which_every_larger_angle_separates(monkeypatch):
     # a depth that leaves the contact band at a lone angle and comes back: not the answer
-    import pipelines.model_physics as mp
     monkeypatch.setattr(motion_check, "_rotated", lambda skel, th, movers, axes, a: np.full((1, 3), a))
     lone = motion_check.MAX_ANGLE / 2                         # where a bisection looks first
-    depth = lambda a: np.where(np.isclose(a, lone) | (a > 0.9), 0.0, 0.05)
-    monkeypatch.setattr(mp, "skin_penetration", lambda model, th: depth(np.asarray(th)[:, 0, 0]))
-    a = motion_check._smallest_angle(None, None, np.zeros((1, 3)), [0], np.zeros((1, 3)), 0.01)
+    depth = lambda th: np.where(np.isclose(th[:, 0, 0], lone) | (th[:, 0, 0] > 0.9), 0.0, 0.05)
+    a, = motion_check._smallest_angles(None, np.zeros((1, 1, 3)), [0], np.zeros((1, 1, 3)), 0.01, depth)
     assert 0.9 < a <= 0.9 + motion_check.MAX_ANGLE / motion_check.GRID
-    monkeypatch.setattr(mp, "skin_penetration", lambda model, th: np.full(len(th), 0.05))
-    assert motion_check._smallest_angle(None, None, np.zeros((1, 3)), [0], np.zeros((1, 3)), 0.01) is None
+    inside = lambda th: np.full(len(th), 0.05)
+    assert motion_check._smallest_angles(None, np.zeros((2, 1, 3)), [0], np.zeros((2, 1, 3)), 0.01, inside) == [None, None]
+
+
+def test_the_separation_measures_every_frame_grid_in_one_batch_and_equals_the_default(arm):
+    # the frames' angle grids go out together (the dataset stage sends a batch to its workers):
+    # the calls do not grow with the frames to correct, and the numbers are skin_penetration's
+    scene, model, _ = arm
+    raw = poses.motion(JACKS, model.skeleton, fps=scene.dynamics.fps, seconds=None, joints=scene.poses.joints)
+    calls = []
+
+    def depths(th):
+        calls.append(len(th))
+        return skin_penetration(model, th)
+    got, corr = motion_check.separated(model, scene, raw, depths=depths)
+    want, corr0 = motion_check.separated(model, scene, raw)
+    np.testing.assert_array_equal(got.theta, want.theta)
+    assert corr == corr0 and len(corr.frames) > 2
+    bad = int((skin_penetration(model, raw.theta) > scene.poses.max_skin_penetration).sum())
+    assert bad > 2 and calls[1] == bad * (motion_check.GRID + 1)
+    assert len(calls) <= 2 + motion_check.REPAIRS + 1
 
 
 def test_a_stored_motion_check_is_read_back_and_redone_when_its_limits_change(arm, tmp_path, monkeypatch):

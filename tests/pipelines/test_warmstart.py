@@ -164,21 +164,24 @@ def test_starts_use_the_sampled_angles_when_motion_frames_move_others():
     hist = np.r_[0:40, 40:60:3]
     test = np.setdiff1d(np.arange(40, 60), hist)
     grads = [(J[i], cols) for i in hist]
-    starts, src = wave_starts(th[test], th[hist], D[hist], grads)
+    starts, src = wave_starts(th[test], th[hist], D[hist], grads, max_gradient_poses=len(hist))
     err = np.abs(np.stack(starts) - D[test]).max(axis=(1, 2))
     skin = np.abs(D[test]).max(axis=(1, 2))
     assert src == ["predicted"] * len(test) and np.all(err < 0.3 * skin), (err, skin)
     # over every varying angle (what the stage did before) the same history extrapolates badly
     every = DisplacementPredictor(th[hist], D[hist], gradients=grads).predict(th[test])
     assert np.abs(every - D[test]).max(axis=(1, 2)).max() > skin.max()        # worse than no start
-    # the explicit columns give the same fit (every history pose's gradients: fewer than the cap)
-    assert len(hist) <= MAX_GRADIENT_POSES
+    # the explicit columns give the same fit (every history pose's gradients)
     same = DisplacementPredictor(th[hist], D[hist], gradients=grads, columns=cols).predict(th[test])
     assert np.allclose(same, np.stack(starts), atol=1e-6)
     # the gradients of only the 8 history poses nearest the wave: still far closer than the skin
     few, _ = wave_starts(th[test], th[hist], D[hist], grads, max_gradient_poses=8)
     err8 = np.abs(np.stack(few) - D[test]).max(axis=(1, 2))
     assert np.all(err8 < 0.5 * skin) and not np.allclose(np.stack(few), np.stack(starts), atol=1e-6)
+    # the default takes the MAX_GRADIENT_POSES nearest, fewer than this history's
+    assert MAX_GRADIENT_POSES < len(hist)
+    capped, _ = wave_starts(th[test], th[hist], D[hist], grads)
+    assert np.all(np.abs(np.stack(capped) - D[test]).max(axis=(1, 2)) < 0.3 * skin)
 
 
 def test_skin_frames_are_the_polar_rotations_and_fall_back_to_the_svd_for_a_reflecting_blend(fake):
