@@ -1,5 +1,5 @@
-"""Backward-Euler dynamics with self-contact on a scene's motion: cost and accuracy of the
-solver's settings, plus the stability chart.
+"""Backward-Euler (and BDF2) dynamics with self-contact on a scene's motion: cost and accuracy of
+the solver's settings, plus the stability chart.
 
     python3 bench/dynamics.py [--scene arm] [--motion NAME] [--start K] [--frames N]
                               [--model-out DIR] [--out DIR] [--settings] [--quick]
@@ -10,8 +10,11 @@ Motion: the scene's dynamics motion (default its train motion: the CMU jumping j
 ``pipelines.motion_check.checked_motion``), simulated by the stage's own segment simulator
 (``pipelines.samples.simulate_segment``). Frames 0..K-1 are a lead-in simulated once with the
 'fast' preset; from that state both presets run frames K..K+N-1, interleaved frame by frame
-in this one process (so machine load hits both alike), and a reference runs the same frames
-at 4x the sub-steps and the presets' Newton tolerance 1e-5: tighter, where the arm meets
+in this one process (so machine load hits both alike), with 'fast' by BDF2 beside them (the
+``_bdf2`` keys), and a reference runs the same frames at 4x the sub-steps and the presets'
+Newton tolerance 1e-5, once by backward Euler (every error is against it) and once by BDF2 (how
+far the two references are apart, ``reference_gap_mm``, says how far 4x is from converged).
+Tighter tolerances: where the arm meets
 the torso the solve can end beside a near-saddle of the contact step (the exact Hessian there
 is indefinite, projected Newton slides slowly along the soft direction and stops as a
 round-off stall), while the tolerance moves the trajectory
@@ -19,8 +22,8 @@ far less than the sub-steps do (``--settings`` charts both). Without the scene m
 built model in ``--model-out``) a procedural bar swung at its free end stands in, labelled
 ``"fallback": "procedural bar"`` in the JSON.
 
-``--settings`` also sweeps the exposed settings (Newton tolerance; the sub-step rule) over the
-same frames and draws cost against error (``OUT/fem/dynamics_settings.png``).
+``--settings`` also sweeps the exposed settings (Newton tolerance; the sub-step rule; the
+integrator) over the same frames and draws cost against error (``OUT/fem/dynamics_settings.png``).
 ``--stability`` draws ``OUT/fem/stability_dynamics.png``: energy of symplectic Euler below / above
 its step limit (w h = 1.9 / 2.1) and of backward Euler at w h = 2.1 and 20 on a small bar.
 
@@ -29,7 +32,8 @@ JSON keys: frame_s (median s per frame, 'fast'), frame_s_before (the same for 'm
 solver before issue 17), speedup, max_penetration (deepest vertex inside the other part over
 the window / mean edge), ref_err_mm (mean surface-vertex distance to the reference over the
 window's frames), newton_iters_median, ee_pairs (most edge-edge pairs in contact at a frame),
-contact ("named pairs", or "whole surface" with ``--whole-surface``), plus details (``_before`` twins, per-frame lists,
+contact ("named pairs", or "whole surface" with ``--whole-surface``), frame_s_bdf2 / ref_err_mm_bdf2 /
+newton_iters_median_bdf2 / max_penetration_bdf2 ('fast' by BDF2), plus details (``_before`` twins, per-frame lists,
 fast_vs_main_mm, the reference's cost, load averages).
 """
 from __future__ import annotations
@@ -186,9 +190,10 @@ class BarCase:
         v0 = (self.XS[f - 1] - self.XS[f - 2]) * self.fps if guided and f >= 2 else None
         t0 = time.perf_counter()
         tr = simulate(self.psi, self.mass, x, self.kin, frames, settings, contact, v0=v,
-                      mean_edge=self.mean_edge, guess_frames=guide, guess_v0=v0)
+                      mean_edge=self.mean_edge, guess_frames=guide, guess_v0=v0, previous=state.get("previous"))
         st = tr.stats[1:]
-        return ({"x": tr.positions[-1], "v": tr.velocities[-1]},
+        return ({"x": tr.positions[-1], "v": tr.velocities[-1],
+                 "previous": tr.previous if settings.integrator == "bdf2" else None},
                 dict(seconds=time.perf_counter() - t0, iterations=sum(s.newton_iterations for s in st),
                      substeps=sum(s.substeps for s in st), penetration=st[-1].max_penetration,
                      ee_pairs=st[-1].contact_ee_pairs, x=tr.positions[-1]))
@@ -229,19 +234,19 @@ def mean_error_mm(run: dict, ref: dict) -> float:
     return float(1e3 * np.mean([np.linalg.norm(a - b, axis=1).mean() for a, b in zip(run["x"], ref["x"])]))
 
 
-def reference_run(fps_substeps: int, tol: float = REF_TOL) -> tuple:
+def reference_run(fps_substeps: int, tol: float = REF_TOL, integrator: str = "backward_euler") -> tuple:
     newton = replace(PRESETS["fast"][0], tol=tol, max_iters=80)
-    return ("fast", REF_SUBSTEPS * fps_substeps, {"newton": newton})
+    return ("fast", REF_SUBSTEPS * fps_substeps, {"newton": newton, "integrator": integrator})
 
 
 def summary(case, res: dict, ref: dict, ref_seconds: float, start: int, frames: int) -> dict:
-    fast, main = res["fast"], res["main"]
+    fast, main, bdf2 = res["fast"], res["main"], res["bdf2"]
 
     def stats(r):
         return dict(frame_s=float(np.median(r["seconds"])), newton_iters_median=float(np.median(r["iterations"])),
                     max_penetration=float(max(r["penetration"]) / case.mean_edge),
                     ref_err_mm=mean_error_mm(r, ref))
-    a, b = stats(fast), stats(main)
+    a, b, c = stats(fast), stats(main), stats(bdf2)
     return dict(frame_s=a["frame_s"], frame_s_before=b["frame_s"], speedup=b["frame_s"] / a["frame_s"],
                 max_penetration=a["max_penetration"], ref_err_mm=a["ref_err_mm"],
                 ee_pairs=int(max(fast["ee_pairs"], default=0)), ee_pairs_before=int(max(main["ee_pairs"], default=0)),
@@ -249,10 +254,11 @@ def summary(case, res: dict, ref: dict, ref_seconds: float, start: int, frames: 
                 newton_iters_median=a["newton_iters_median"],
                 newton_iters_median_before=b["newton_iters_median"], max_penetration_before=b["max_penetration"],
                 ref_err_mm_before=b["ref_err_mm"], fast_vs_main_mm=mean_error_mm(fast, main),
+                **{k + "_bdf2": c[k] for k in ("frame_s", "ref_err_mm", "newton_iters_median", "max_penetration")},
                 window={"start": start, "frames": frames}, scene_motion=case.motion, tets=case.tets,
                 nodes=case.nodes, mean_edge_m=case.mean_edge, fallback=case.fallback,
                 reference={"substeps_per_frame": REF_SUBSTEPS * case.substeps, "newton_tol": REF_TOL,
-                           "frame_s": ref_seconds},
+                           "integrator": "backward_euler", "frame_s": ref_seconds},
                 per_frame={k: {q: [float(v) for v in r[q]] for q in ("seconds", "iterations", "substeps")}
                            for k, r in res.items()})
 
@@ -264,12 +270,15 @@ def settings_runs(substeps: int) -> dict:
     rule (fixed counts, or split when the kinematic motion passes 2 mean edges a step) and the
     contact barrier's activation distance d_hat (``[contact] dhat``, default 1 % of the mean
     edge: a wider barrier sees a contact coming sooner, so fewer CCD-truncated Newton steps,
-    and holds the surfaces up to d_hat apart)."""
+    and holds the surfaces up to d_hat apart); the integrator (``[dynamics] integrator``: BDF2,
+    second order, against backward Euler, every other row)."""
     base = PRESETS["fast"][0]
     runs = {f"tol {t:g}": ("fast", None, {"newton": replace(base, tol=t)}) for t in (1e-3, 1e-4, 1e-5, 1e-7)}
     runs["1 step, no split"] = ("fast", substeps, {"motion_fraction": 1e9})
     runs["2 steps"] = ("fast", 2 * substeps, {})
     runs["4 steps, tol 1e-3"] = ("fast", 4 * substeps, {"newton": replace(base, tol=1e-3)})
+    runs["BDF2"] = ("fast", None, {"integrator": "bdf2"})
+    runs["BDF2, 2 steps"] = ("fast", 2 * substeps, {"integrator": "bdf2"})
     for k in DHAT_EDGES:
         runs[f"d_hat {100 * k:g} % edge"] = ("fast", None, {"dhat_edges": k})
     return runs
@@ -293,9 +302,10 @@ def settings_chart(rows, path: Path, case):
     fig, ax = plt.subplots(figsize=(7.5, 4.5))
     n_tol = n_dh = 0
     for r in rows:
-        tol, dh = r["setting"].startswith("tol"), r["setting"].startswith("d_hat")
+        tol, dh, bdf = (r["setting"].startswith(p) for p in ("tol", "d_hat", "BDF2"))
         e = max(r["ref_err_mm"], floor)
-        ax.plot(e, r["frame_s"], "o" if tol else "^" if dh else "s", color="C0" if tol else "C2" if dh else "C3")
+        ax.plot(e, r["frame_s"], "o" if tol else "^" if dh else "D" if bdf else "s",
+                color="C0" if tol else "C2" if dh else "C4" if bdf else "C3")
         label = (r["setting"] + (f" (< {floor:g} mm)" if r["ref_err_mm"] < floor else "")
                  + (f" (stopped after {r['frames']} frames)" if r["failed"] else ""))
         # the tolerances land on one error: their labels go left, stacked, with leader lines
@@ -313,6 +323,7 @@ def settings_chart(rows, path: Path, case):
     ax.plot([], [], "o", color="C0", label="Newton tolerance (default sub-step rule)")
     ax.plot([], [], "s", color="C3", label="sub-step rule (tolerance 1e-5 unless named)")
     ax.plot([], [], "^", color="C2", label="contact activation distance d_hat (default 1 % edge)")
+    ax.plot([], [], "D", color="C4", label="BDF2 (every other point: backward Euler)")
     ax.set_xlabel(f"mean surface-vertex error vs reference ({REF_SUBSTEPS}x sub-steps, tol {REF_TOL:g}) [mm]")
     ax.set_ylim(0, 1.15 * max(r["frame_s"] for r in rows))
     ax.set_ylabel("cost [s / frame, median, one thread]")
@@ -416,10 +427,14 @@ def _main(argv=None):
     t0 = time.perf_counter()
     state0 = case.lead_in(start)
     lead_s = time.perf_counter() - t0
-    res = run_window(case, state0, frames, {"main": ("main", None, {}), "fast": ("fast", None, {})})
+    res = run_window(case, state0, frames, {"main": ("main", None, {}), "fast": ("fast", None, {}),
+                                            "bdf2": ("fast", None, {"integrator": "bdf2"})})
     t1 = time.perf_counter()
-    ref = run_window(case, state0, frames, {"ref": reference_run(case.substeps)})["ref"]
+    refs = run_window(case, state0, frames, {"ref": reference_run(case.substeps),
+                                             "ref_bdf2": reference_run(case.substeps, integrator="bdf2")})
+    ref = refs["ref"]
     out = summary(case, res, ref, float(np.median(ref["seconds"])), start, n)
+    out["reference_gap_mm"] = mean_error_mm(refs["ref_bdf2"], ref)
     out.update(lead_in_s=lead_s, reference_wall_s=time.perf_counter() - t1)
     if a.settings:
         chart = Path(a.out) / "fem" / "dynamics_settings.png"
@@ -438,8 +453,10 @@ def _main(argv=None):
             ("max_penetration / edge fast / main", f"{out['max_penetration']:.4f} / {out['max_penetration_before']:.4f}"),
             ("edge-edge pairs (most at a frame) fast / main", f"{out['ee_pairs']} / {out['ee_pairs_before']}"),
             ("ref_err_mm fast / main", f"{out['ref_err_mm']:.3f} / {out['ref_err_mm_before']:.3f}"),
+            ("fast by BDF2: s/frame, ref_err_mm", f"{out['frame_s_bdf2']:.3f}, {out['ref_err_mm_bdf2']:.3f}"),
             ("fast vs main (mm)", f"{out['fast_vs_main_mm']:.4f}"),
             ("reference s/frame", f"{out['reference']['frame_s']:.2f}"),
+            ("reference by BDF2 vs by backward Euler (mm)", f"{out['reference_gap_mm']:.3f}"),
             ("load average (1 min) start / end", f"{load0:.2f} / {out['loadavg_1min'][1]:.2f}")]
     for k, v in rows:
         print(f"{k:36s} {v}")

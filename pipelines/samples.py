@@ -206,7 +206,7 @@ def _skin_differences(model, theta: np.ndarray, cols: np.ndarray, eps: float):
 def simulate_segment(model, thetas: np.ndarray, fps: float, state: dict | None = None,
                      root_translation: np.ndarray | None = None, preset: str = "fast",
                      substeps: int | None = None, **overrides):
-    """Backward-Euler frames of one motion segment.
+    """Backward-Euler (or BDF2, ``[dynamics] integrator``) frames of one motion segment.
 
     Parameters
     ----------
@@ -216,7 +216,8 @@ def simulate_segment(model, thetas: np.ndarray, fps: float, state: dict | None =
     state : {"x": (N, 3), "v": (N, 3)} at the frame before the segment, or None
         to start at the quasistatic equilibrium of frame 0, at rest; optional "lead_theta"
         (L, b, 3) and "lead_root" (L, 3): the L <= 2 frames before the segment, whose skin
-        guides the first frames' warm starts (``DynamicsSettings.predictor``).
+        guides the first frames' warm starts (``DynamicsSettings.predictor``); with BDF2 also
+        "x_prev", "v_prev", "h_prev": the step before (``fem.dynamics.simulate``'s ``previous``).
     root_translation : (F, 3) float64 world translation per frame, or None.
     preset : ``fem.dynamics.DynamicsSettings.preset`` name: 'fast', or 'main' (the solver
         before issue 17, for benchmarks).
@@ -228,7 +229,7 @@ def simulate_segment(model, thetas: np.ndarray, fps: float, state: dict | None =
     X : (F, N, 3) float64 positions (NaN after a frame that failed).
     stats : dict of (F,) lists: iterations, residual, seconds, converged, substeps,
         contact_pairs, max_penetration, contact_ee_pairs (the edge-edge pairs among them).
-    state : {"x", "v"} after the last frame.
+    state : {"x", "v"} after the last frame (with BDF2 also the step before it).
     """
     from fem.dynamics import DynamicsSettings, MotionError, simulate
     from fem.newton import NewtonError
@@ -246,7 +247,7 @@ def simulate_segment(model, thetas: np.ndarray, fps: float, state: dict | None =
     kin = np.flatnonzero(model.kinematic)
     sub = int(substeps or dyn.substeps)
     settings = DynamicsSettings.preset(preset, 1.0 / (fps * sub), **{"gravity": (0.0, 0.0, -float(dyn.gravity)),
-                                                                    **overrides})
+                                                                    "integrator": dyn.integrator, **overrides})
     X = np.full((F, N, 3), np.nan)
     st = {k: [] for k in ("iterations", "residual", "seconds", "converged", "substeps", "contact_pairs",
                           "max_penetration", "contact_ee_pairs")}
@@ -267,8 +268,10 @@ def simulate_segment(model, thetas: np.ndarray, fps: float, state: dict | None =
         if not s0["converged"]:
             return X, _pad(st, F), {"x": x, "v": v}
         start = 1
+        prev = None
     else:
         x, v = np.array(state["x"], np.float64), np.array(state["v"], np.float64)
+        prev = (state["x_prev"], state["v_prev"], float(state["h_prev"])) if "x_prev" in state else None
     for f in range(start, F):
         t0 = time.perf_counter()
         a = np.linspace(0.0, 1.0, sub + 1)[:, None, None]
@@ -280,18 +283,22 @@ def simulate_segment(model, thetas: np.ndarray, fps: float, state: dict | None =
         try:
             traj = simulate(internal_potential(ph, XS[f], model.spring_nodes), ph.mass, x, kin, frames, settings,
                             contact=ph.contact, v0=v, mean_edge=ph.mean_edge, guess_frames=guide,
-                            guess_v0=guide_v0)
+                            guess_v0=guide_v0, previous=prev)
         except (MotionError, NewtonError) as e:
             record(0, time.perf_counter() - t0, False)
             st.setdefault("message", []).append(f"frame {f}: {e}")
             break
         x, v = traj.positions[-1], traj.velocities[-1]
+        prev = traj.previous if settings.integrator == "bdf2" else None
         X[f] = x
         fs = traj.stats[1:]
         record(int(sum(s.newton_iterations for s in fs)), time.perf_counter() - t0, True,
                int(sum(s.substeps for s in fs)), int(fs[-1].contact_pairs), float(fs[-1].max_penetration),
                int(fs[-1].contact_ee_pairs))
-    return X, _pad(st, F), {"x": x, "v": v}
+    out = {"x": x, "v": v}
+    if prev is not None:
+        out.update(x_prev=prev[0], v_prev=prev[1], h_prev=np.float64(prev[2]))
+    return X, _pad(st, F), out
 
 
 def _pad(st: dict, F: int) -> dict:

@@ -243,6 +243,10 @@ class Segment:
     lead_root: np.ndarray | None = None    # (L, 3)
 
 
+# what a segment hands the next: positions, velocities and, with BDF2, the step before them
+STATE = ("x", "v", "x_prev", "v_prev", "h_prev")
+
+
 def simulate(task: Segment, previous: dict | None) -> dict:
     """Simulate one segment (or reuse it); returns {"key", "state", "status", ...}.
 
@@ -255,7 +259,7 @@ def simulate(task: Segment, previous: dict | None) -> dict:
     store = SampleStore(Path(task.root))
     s = store.load(task.key)
     if s is not None:
-        return {"key": task.key, "status": "reused", "state": {"x": s["state_x"], "v": s["state_v"]}}
+        return {"key": task.key, "status": "reused", "state": {k: s["state_" + k] for k in STATE if "state_" + k in s}}
     if previous is not None and previous.get("state") is None:
         return {"key": task.key, "status": "skipped", "state": None}
     if store.has(task.key) == "failed":
@@ -279,7 +283,7 @@ def simulate(task: Segment, previous: dict | None) -> dict:
               "iterations": np.asarray(stats.get("iterations", np.zeros(len(X))), np.int64),
               "residual": np.asarray(stats.get("residual", np.zeros(len(X))), np.float64),
               "frame_seconds": np.asarray(stats.get("seconds", np.zeros(len(X))), np.float64),
-              "converged": conv, "state_x": new_state["x"], "state_v": new_state["v"]}
+              "converged": conv, **{"state_" + k: new_state[k] for k in STATE if k in new_state}}
     if not ok:
         why = "; ".join(str(m) for m in stats.get("message", [])) or "a frame did not converge"
         # the frames before the first unconverged one are ground truth: kept, so the motion can

@@ -207,7 +207,9 @@ class DynamicsSpec:
     """Backward-Euler sequences: frame rate, sub-steps, the motion to fit the
     springs on and the unseen one to evaluate on, and how many seconds of each.
     ``max_frame_step`` (metres) bounds how far a kinematic node may move in one frame:
-    a motion that jumps further is refused before any solve (resample it at a higher fps)."""
+    a motion that jumps further is refused before any solve (resample it at a higher fps).
+    ``integrator``: 'backward_euler' or 'bdf2' (second order at the same cost a step;
+    ``fem.dynamics.DynamicsSettings``)."""
     fps: float = 30.0
     substeps: int = 1
     train_motion: str = ""
@@ -215,6 +217,7 @@ class DynamicsSpec:
     seconds: float = 2.0
     gravity: float = 0.0
     max_frame_step: float = 0.1
+    integrator: str = "backward_euler"
 
     def _validate(self):
         yield math.isfinite(self.fps) and self.fps > 0, "fps must be a finite number > 0"
@@ -223,6 +226,8 @@ class DynamicsSpec:
         yield self.substeps >= 1, "substeps must be >= 1"
         yield self.seconds > 0, "seconds must be > 0"
         yield math.isfinite(self.gravity), "gravity must be finite"
+        yield self.integrator in ("backward_euler", "bdf2"), \
+            f"integrator must be 'backward_euler' or 'bdf2', got {self.integrator!r}"
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""Backward-Euler dynamics as an incremental potential, plus symplectic Euler for comparison.
+"""Backward-Euler (or BDF2) dynamics as an incremental potential, plus symplectic Euler for comparison.
 
 ``inertia`` (Inertia, lumped_mass), ``step`` (one step, contact rounds), ``simulate`` (frames,
 sub-step policy, Trajectory), ``compare`` (symplectic_euler, backward_euler, highest_frequency).
@@ -7,7 +7,9 @@ One step of size h minimises (the same Newton as the quasistatic solve)::
 
     E(x) = 1/(2 h^2) |x - x~|_M^2 + Psi(x) + contact(x),   x~ = x_n + h v_n + h^2 g
 
-then ``v_{n+1} = (x_{n+1} - x_n) / h``. Kinematic nodes (bone-pinned and cap)
+then ``v_{n+1} = (x_{n+1} - x_n) / h``; ``DynamicsSettings.integrator = "bdf2"`` minimises the
+same form with h' = 2h/3 and the two-step predictor (``step.backward_euler_step``), second order
+at the cost of a step. Kinematic nodes (bone-pinned and cap)
 are fixed dofs placed on the animation, interpolated linearly inside a frame.
 A frame is split into sub-steps when its kinematic motion exceeds
 ``motion_fraction`` of the mean edge length, and split further (doubling)

@@ -1,4 +1,4 @@
-"""Backward Euler over kinematic frames: the sub-step policy, per-frame stats, the trajectory."""
+"""Backward Euler (or BDF2) over kinematic frames: the sub-step policy, per-frame stats, the trajectory."""
 from __future__ import annotations
 
 import math
@@ -22,6 +22,9 @@ class MotionError(RuntimeError):
         self.frame = frame
 
 
+INTEGRATORS = ("backward_euler", "bdf2")
+
+
 @dataclass(frozen=True)
 class DynamicsSettings:
     """Backward-Euler controls.
@@ -42,6 +45,9 @@ class DynamicsSettings:
         where CCD says they would come within d_hat; otherwise a start is reached only through
         the kinematic move with the flesh left behind, which drives the bones' surface into the
         flesh in a fast motion and forces sub-steps or the penalty phase.
+    integrator : 'backward_euler' (first order) or 'bdf2' (second order, the same cost a step:
+        ``backward_euler_step``'s ``prev``); BDF2 takes a backward-Euler step where the step
+        before it had another length (the first step, a frame split into more sub-steps).
     """
     dt: float
     gravity: tuple = (0.0, 0.0, 0.0)
@@ -50,6 +56,7 @@ class DynamicsSettings:
     newton: NewtonSettings = field(default_factory=lambda: NewtonSettings(tol=1e-5, max_iters=40))
     predictor: str = "inertial"
     guess_paths: bool = False
+    integrator: str = "backward_euler"
 
     @classmethod
     def preset(cls, name: str, dt: float, **overrides) -> "DynamicsSettings":
@@ -71,6 +78,9 @@ class DynamicsSettings:
             raise ValueError(f"max_substeps must be >= 1, got {self.max_substeps}")
         if self.predictor not in ("inertial", "guided"):
             raise ValueError(f"predictor must be 'inertial' or 'guided', got {self.predictor!r}")
+        if self.integrator not in INTEGRATORS:
+            raise ValueError(f"integrator must be one of {', '.join(INTEGRATORS)}, got {self.integrator!r}")
+
 
 
 # name -> (NewtonSettings, predictor, guess_paths); see DynamicsSettings.preset
@@ -99,10 +109,13 @@ class FrameStats:
 @dataclass(frozen=True, eq=False)
 class Trajectory:
     """positions, velocities : (F, n, 3) float64 per frame; stats : one FrameStats per frame
-    (frame 0 is the start state, its stats describe it)."""
+    (frame 0 is the start state, its stats describe it); previous : (x (n, 3), v (n, 3), h)
+    before the last step and its length (BDF2 continues from it: ``simulate``'s ``previous``),
+    None when no step was taken."""
     positions: np.ndarray
     velocities: np.ndarray
     stats: tuple
+    previous: tuple | None = None
 
     def stat(self, name: str) -> np.ndarray:
         """(F,) array of one FrameStats field."""
@@ -113,8 +126,9 @@ def simulate(internal, mass: np.ndarray, x0: np.ndarray, kinematic_nodes: np.nda
              kinematic_frames: np.ndarray, settings: DynamicsSettings,
              contact: SelfContact | None = None, v0: np.ndarray | None = None,
              mean_edge: float | None = None, on_frame=None,
-             guess_frames: np.ndarray | None = None, guess_v0: np.ndarray | None = None) -> Trajectory:
-    """Backward-Euler sequence driven by kinematic frames.
+             guess_frames: np.ndarray | None = None, guess_v0: np.ndarray | None = None,
+             previous: tuple | None = None) -> Trajectory:
+    """Backward-Euler (or BDF2, ``settings.integrator``) sequence driven by kinematic frames.
 
     Parameters
     ----------
@@ -134,6 +148,9 @@ def simulate(internal, mass: np.ndarray, x0: np.ndarray, kinematic_nodes: np.nda
         per-step displacement is tried as a warm start besides the predictor.
     guess_v0 : (n, 3) float64, optional: the guide's velocity before frame 0 (the 'guided'
         predictor's first step; without it that step uses the guide's displacement alone).
+    previous : optional (x (n, 3), v (n, 3), h): the state one step before (x0, v0) and that
+        step's length (``Trajectory.previous`` of the run before): BDF2 goes on from it, so a
+        motion simulated in pieces equals one run.
 
     Returns
     -------
@@ -172,6 +189,13 @@ def simulate(internal, mass: np.ndarray, x0: np.ndarray, kinematic_nodes: np.nda
     v = np.zeros(3 * n) if v0 is None else np.asarray(v0, dtype=np.float64).ravel().copy()
     X_out, V_out = [x.reshape(n, 3).copy()], [v.reshape(n, 3).copy()]
     stats = [frame_stats(0, 0, 0, contact, x, 0.0, 0.0)]
+    bdf2 = settings.integrator == "bdf2"
+    prev = None
+    if previous is not None:
+        xp, vp, hp = previous
+        prev = (np.asarray(xp, np.float64).ravel(), np.asarray(vp, np.float64).ravel(), float(hp))
+        if prev[0].shape != (3 * n,) or prev[1].shape != (3 * n,):
+            raise ValueError(f"previous must hold (n, 3) = ({n}, 3) positions and velocities")
     for f in range(1, len(frames)):
         t0 = time.perf_counter()
         motion = np.linalg.norm(frames[f] - frames[f - 1], axis=1).max(initial=0.0)
@@ -180,13 +204,16 @@ def simulate(internal, mass: np.ndarray, x0: np.ndarray, kinematic_nodes: np.nda
             sub = int(np.clip(math.ceil(motion / (settings.motion_fraction * mean_edge)), 1, settings.max_substeps))
         while True:
             try:
-                xs, vs, iters, csec = x, v, 0, 0.0
+                xs, vs, ps, iters, csec = x, v, prev, 0, 0.0
                 h = settings.dt / sub
                 for k in range(1, sub + 1):
                     target = (frames[f - 1] + (k / sub) * (frames[f] - frames[f - 1])).ravel()
                     shift = _guess_shift(settings, guess_frames, guess_v0, f, k, sub, vs)
-                    xs, vs, it, cs = backward_euler_step(internal, mass, xs, vs, kin_dofs, target, h, g,
-                                                         contact, settings.newton, shift, settings.guess_paths)
+                    before = ps[:2] if bdf2 and ps is not None and math.isclose(ps[2], h, rel_tol=1e-12) else None
+                    xn, vn, it, cs = backward_euler_step(internal, mass, xs, vs, kin_dofs, target, h, g,
+                                                         contact, settings.newton, shift, settings.guess_paths,
+                                                         before)
+                    ps, xs, vs = (xs, vs, h), xn, vn
                     iters, csec = iters + it, csec + cs
                 break
             except RoundoffStall as e:
@@ -198,13 +225,14 @@ def simulate(internal, mass: np.ndarray, x0: np.ndarray, kinematic_nodes: np.nda
                                       f"the kinematic frames jump too far ({motion:.3g} m in one frame): "
                                       "resample the motion at a higher rate or raise max_substeps", f) from e
                 sub = min(2 * sub, settings.max_substeps)
-        x, v = xs, vs
+        x, v, prev = xs, vs, ps
         X_out.append(x.reshape(n, 3).copy())
         V_out.append(v.reshape(n, 3).copy())
         stats.append(frame_stats(f, iters, sub, contact, x, time.perf_counter() - t0, csec))
         if on_frame is not None:
             on_frame(stats[-1])
-    return Trajectory(np.array(X_out), np.array(V_out), tuple(stats))
+    last = None if prev is None else (prev[0].reshape(n, 3).copy(), prev[1].reshape(n, 3).copy(), prev[2])
+    return Trajectory(np.array(X_out), np.array(V_out), tuple(stats), last)
 
 
 def _guess_shift(settings, guide, guide_v0, f, k, sub, v):

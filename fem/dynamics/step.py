@@ -1,5 +1,5 @@
-"""One backward-Euler step: minimise inertia + internal (+ barrier) from the best warm start,
-after a penalty phase when the step starts interpenetrating."""
+"""One implicit step, backward Euler or BDF2: minimise inertia + internal (+ barrier) from the
+best warm start, after a penalty phase when the step starts interpenetrating."""
 from __future__ import annotations
 
 import time
@@ -63,21 +63,38 @@ def _clamped_path(contact, x3, dx, kinematic):
 
 
 def backward_euler_step(internal, mass, x, v, kin_dofs, target, h, g, contact, nsettings, shift=None,
-                        guess_paths=False):
-    """One backward-Euler step from (x, v) (3n,) with kinematic dofs at ``target``.
+                        guess_paths=False, prev=None):
+    """One backward-Euler step from (x, v) (3n,) with kinematic dofs at ``target``, or with
+    ``prev`` = (x, v) of the step before (of the same h) one BDF2 step.
 
     ``shift`` (3n,), optional: a guessed displacement of the whole mesh for this step (e.g.
-    the skinning motion), tried as a warm start besides the predictor x_n + h v_n + h^2 g.
+    the skinning motion), tried as a warm start besides the predictor x~.
     ``guess_paths``: with whole-surface contact, the guesses are first tried straight from x
     (the whole mesh moving at once); the kinematic move is the fallback.
+    Backward Euler: x~ = x_n + h v_n + h^2 g, v_{n+1} = (x_{n+1} - x_n) / h. BDF2 is the same
+    minimisation with h' = 2h/3 and x~ = (4 x_n - x_{n-1}) / 3 + h' (4 v_n - v_{n-1}) / 3 + h'^2 g,
+    v_{n+1} = (3 x_{n+1} - 4 x_n + x_{n-1}) / (2h): second order, and like backward Euler
+    stable for every h and damping the highest frequencies.
     Returns x_new, v_new, Newton iterations, seconds spent in contact.
     """
-    x_tilde = x + h * v + h * h * np.tile(g, len(x) // 3)
+    gg = np.tile(g, len(x) // 3)
+    if prev is None:
+        hm, x_tilde = h, x + h * v + h * h * gg
+
+        def velocity(x_new):
+            return (x_new - x) / h
+    else:
+        xp, vp = prev
+        hm = 2.0 * h / 3.0                  # the minimisation's step
+        x_tilde = (4.0 * x - xp) / 3.0 + hm * (4.0 * v - vp) / 3.0 + hm * hm * gg
+
+        def velocity(x_new):
+            return (3.0 * x_new - 4.0 * x + xp) / (2.0 * h)
     start = x.copy()
     start[kin_dofs] = target
     fixed = np.zeros(len(x), bool)
     fixed[kin_dofs] = True
-    inertial = Sum([Inertia(mass, x_tilde, h), internal])
+    inertial = Sum([Inertia(mass, x_tilde, hm), internal])
     # the mass term makes every step's Hessian positive definite: no rigid-mode check needed
     # (it also misfires when fewer than six dofs are free, e.g. a single free node)
     nsettings = replace(nsettings, check_rigid_modes=False)
@@ -87,7 +104,7 @@ def backward_euler_step(internal, mass, x, v, kin_dofs, target, h, g, contact, n
     if contact is None:
         x0 = min(guesses, key=inertial.energy)
         r = newton(inertial, x0, fixed, nsettings)
-        return r.x, (r.x - x) / h, r.stats.iterations, 0.0
+        return r.x, velocity(r.x), r.stats.iterations, 0.0
     t = time.perf_counter()
     timers = []
 
@@ -138,4 +155,4 @@ def backward_euler_step(internal, mass, x, v, kin_dofs, target, h, g, contact, n
         r, _ = solve_with_contact(inertial, x0, contact, fixed, nsettings, wrap=timed)
     else:
         raise NewtonError("the kinematic motion of this step collides; sub-step")
-    return r.x, (r.x - x) / h, r.stats.iterations, csec + sum(tm.seconds for tm in timers)
+    return r.x, velocity(r.x), r.stats.iterations, csec + sum(tm.seconds for tm in timers)

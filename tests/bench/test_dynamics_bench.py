@@ -23,6 +23,10 @@ def test_quick_bar_run_prints_one_json_object_last_with_the_keys(tmp_path):
     # sub-steps move the trajectory more than the tolerance does
     errs = {r["setting"]: r["ref_err_mm"] for r in out["settings"]}
     assert errs["4 steps, tol 1e-3"] < errs["2 steps"] < errs["tol 1e-05"] and out["ref_err_mm"] > 0
+    # second order on the smooth swing: BDF2 is nearer than backward Euler at the same steps,
+    # and the 4-step references of the two are apart by less than backward Euler at 1 step
+    assert errs["BDF2"] < errs["tol 1e-05"] and 0 < out["reference_gap_mm"] < errs["tol 1e-05"]
+    assert abs(out["ref_err_mm_bdf2"] - errs["BDF2"]) < 1e-9 and out["max_penetration_bdf2"] == 0.0
     # the bar's halves never come within 10 % of an edge: a wider barrier changes nothing there
     assert abs(errs["d_hat 10 % edge"] - errs["tol 1e-05"]) < 1e-9 and "d_hat 3 % edge" in errs
     assert (tmp_path / "fem" / "dynamics_settings.png").stat().st_size > 0

@@ -1,4 +1,4 @@
-"""Backward Euler: convergence order, exact oscillator damping, stability, contact at rest, bad input."""
+"""Backward Euler and BDF2: convergence order, exact oscillator damping, stability, contact at rest, bad input."""
 
 import numpy as np
 import pytest
@@ -47,6 +47,74 @@ def test_single_tet_converges_first_order_in_h():
     slope = np.polyfit(np.log(hs), np.log(errs), 1)[0]
     print("backward Euler vs DOP853: h", hs, "error", errs, "slope", slope)
     assert abs(slope - 1.0) < 0.15, (slope, errs)
+
+
+def _tet_case():
+    """A single neo-Hookean tet, three nodes held, the fourth swung at ~20 % strain under gravity,
+    and its DOP853 trajectory end point."""
+    X, T, _ = _block(np.zeros(3), 0.1)
+    X, T = X[[0, 1, 2, 4]], np.array([[0, 1, 2, 3]])
+    psi = Elastic(X, T, NeoHookean.from_youngs(200.0, 0.3))
+    m = lumped_mass(X, T, 1000.0)
+    v0 = np.zeros((4, 3))
+    v0[3] = [0.15, -0.1, 0.2]
+
+    def rhs(t, y):
+        x = X.copy()
+        x[3] = y[:3]
+        return np.r_[y[3:], -psi.gradient(x.ravel())[9:] / m[3] + G]
+    t_end = 0.1
+    ref = solve_ivp(rhs, (0, t_end), np.r_[X[3], v0[3]], method="DOP853", rtol=1e-12, atol=1e-14).y[:3, -1]
+    return X, psi, m, v0, t_end, ref
+
+
+def _tet_run(X, psi, m, v0, h, frames, integrator, previous=None):
+    st = DynamicsSettings(dt=h, gravity=G, integrator=integrator, newton=NewtonSettings(tol=1e-10, max_iters=30))
+    return simulate(psi, m, X, np.arange(3), np.repeat(X[None, :3], frames, axis=0), st, v0=v0, previous=previous)
+
+
+def test_bdf2_converges_second_order_where_backward_euler_is_first():
+    X, psi, m, v0, t_end, ref = _tet_case()
+    errs = {"bdf2": [], "backward_euler": []}
+    for N in (16, 32, 64):
+        for name in errs:
+            errs[name].append(np.linalg.norm(_tet_run(X, psi, m, v0, t_end / N, N + 1, name).positions[-1, 3] - ref))
+    hs = t_end / np.array([16, 32, 64])
+    slope = {k: np.polyfit(np.log(hs), np.log(e), 1)[0] for k, e in errs.items()}
+    print("vs DOP853:", errs, "slopes", slope)
+    assert abs(slope["bdf2"] - 2.0) < 0.25 and abs(slope["backward_euler"] - 1.0) < 0.15, slope
+    assert errs["bdf2"][-1] < 0.1 * errs["backward_euler"][-1]
+
+
+def test_bdf2_in_pieces_equals_one_run_and_restarts_after_a_step_of_another_length():
+    X, psi, m, v0, t_end, _ = _tet_case()
+    h = t_end / 20
+    whole = _tet_run(X, psi, m, v0, h, 21, "bdf2")
+    first = _tet_run(X, psi, m, v0, h, 8, "bdf2")
+    rest = _tet_run(first.positions[-1], psi, m, first.velocities[-1], h, 14, "bdf2", first.previous)
+    np.testing.assert_array_equal(rest.positions, whole.positions[7:])
+    # without the step before, the piece starts with backward Euler: another trajectory
+    cold = _tet_run(first.positions[-1], psi, m, first.velocities[-1], h, 14, "bdf2")
+    assert np.abs(cold.positions - whole.positions[7:]).max() > 1e-6
+    # a step before of another length is not continued either (the two-step formula assumes one h)
+    other = _tet_run(first.positions[-1], psi, m, first.velocities[-1], h, 14, "bdf2",
+                     first.previous[:2] + (2 * h,))
+    np.testing.assert_array_equal(other.positions, cold.positions)
+
+
+def test_bdf2_stays_bounded_and_damps_far_past_the_explicit_step_limit():
+    m, k = 2.0, 50.0
+    h = 20.0 / np.sqrt(k / m)                                  # w h = 20
+    st = DynamicsSettings(dt=h, integrator="bdf2", newton=NewtonSettings(tol=1e-12, max_iters=20))
+    tr = simulate(PinSprings([0], np.zeros((1, 3)), k), np.array([m]), np.array([[0.1, 0.2, -0.3]]),
+                  np.zeros(0, int), np.zeros((40, 0, 3)), st, v0=np.array([[0.5, 0.0, 0.1]]))
+    E = 0.5 * m * (tr.velocities ** 2).sum((1, 2)) + 0.5 * k * (tr.positions ** 2).sum((1, 2))
+    assert np.all(E[1:] <= E[0]) and E[-1] < 1e-6 * E[0]
+
+
+def test_an_unknown_integrator_is_an_error():
+    with pytest.raises(ValueError, match="integrator must be one of backward_euler, bdf2"):
+        DynamicsSettings(dt=0.01, integrator="rk4")
 
 
 @pytest.mark.parametrize("wh", [0.1, 1.0, 2.5, 10.0])

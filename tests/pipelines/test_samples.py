@@ -151,3 +151,27 @@ def test_no_sensitivity_where_the_equilibrium_hessian_cannot_be_trusted(bar, mon
             raise L.PrecisionError("test: refinement stalled")
     monkeypatch.setattr(L, "factorisation", lambda *a, **k: Stalls())
     assert samples.displacement_sensitivity(bar, rest, x) is None
+
+
+def test_a_bdf2_motion_in_segments_equals_one_run_through_the_state_they_hand_on(bar):
+    """The dynamics stage cuts a motion into segments; with ``[dynamics] integrator = "bdf2"``
+    the state a segment hands the next carries the step before, so the cut changes nothing,
+    and the two integrators give different trajectories of the same motion."""
+    import dataclasses
+    sc = bar.scene
+    bdf = dataclasses.replace(bar, scene=dataclasses.replace(sc, dynamics=dataclasses.replace(sc.dynamics, integrator="bdf2")))
+    th = np.zeros((7, 2, 3))
+    th[:, 1, 2] = np.radians(np.linspace(0.0, 30.0, 7))
+    whole, st, _ = samples.simulate_segment(bdf, th, fps=30.0)
+    a, _, state = samples.simulate_segment(bdf, th[:4], fps=30.0)
+    assert {"x_prev", "v_prev", "h_prev"} <= set(state) and float(state["h_prev"]) == 1.0 / 30.0
+    b, _, _ = samples.simulate_segment(bdf, th[4:], fps=30.0, state=dict(state, lead_theta=th[2:4]))
+    assert all(st["converged"])
+    # (the skinning of a 4- and a 7-frame batch differ in round-off, as for backward Euler)
+    np.testing.assert_allclose(np.concatenate([a, b]), whole, rtol=0, atol=1e-12)
+    # without the step before, the second segment restarts with a backward-Euler step
+    cold = {k: state[k] for k in ("x", "v")}
+    c, _, _ = samples.simulate_segment(bdf, th[4:], fps=30.0, state=dict(cold, lead_theta=th[2:4]))
+    assert np.abs(c - whole[4:]).max() > 1e-7
+    be, _, be_state = samples.simulate_segment(bar, th, fps=30.0)
+    assert "x_prev" not in be_state and np.abs(be - whole).max() > 1e-6
