@@ -300,7 +300,7 @@ def settings_chart(rows, path: Path, case):
     import matplotlib.pyplot as plt
     floor = 1e-4          # errors below this (the reference's own discretisation) are drawn on it
     fig, ax = plt.subplots(figsize=(7.5, 4.5))
-    n_tol = n_dh = 0
+    n_tol, dh_costs, top = 0, [], max(r["frame_s"] for r in rows)
     for r in rows:
         tol, dh, bdf = (r["setting"].startswith(p) for p in ("tol", "d_hat", "BDF2"))
         e = max(r["ref_err_mm"], floor)
@@ -314,9 +314,10 @@ def settings_chart(rows, path: Path, case):
                         textcoords="axes fraction", ha="right",
                         arrowprops=dict(arrowstyle="-", lw=0.5, color="0.5"))
             n_tol += 1
-        elif dh:              # may also share a point: stacked below it
-            ax.annotate(label, (e, r["frame_s"]), fontsize=8, xytext=(4, -12 - 10 * n_dh), textcoords="offset points")
-            n_dh += 1
+        elif dh:              # may share a point with another: stacked above it then
+            near = sum(abs(q - r["frame_s"]) < 0.04 * top for q in dh_costs)
+            ax.annotate(label, (e, r["frame_s"]), fontsize=8, xytext=(4, 4 + 10 * near), textcoords="offset points")
+            dh_costs.append(r["frame_s"])
         else:
             ax.annotate(label, (e, r["frame_s"]), fontsize=8, xytext=(4, 3), textcoords="offset points")
     ax.set_xscale("log")          # errors span decades; the costs do not
