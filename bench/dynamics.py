@@ -192,8 +192,7 @@ class BarCase:
         tr = simulate(self.psi, self.mass, x, self.kin, frames, settings, contact, v0=v,
                       mean_edge=self.mean_edge, guess_frames=guide, guess_v0=v0, previous=state.get("previous"))
         st = tr.stats[1:]
-        return ({"x": tr.positions[-1], "v": tr.velocities[-1],
-                 "previous": tr.previous if settings.integrator == "bdf2" else None},
+        return ({"x": tr.positions[-1], "v": tr.velocities[-1], "previous": tr.previous},
                 dict(seconds=time.perf_counter() - t0, iterations=sum(s.newton_iterations for s in st),
                      substeps=sum(s.substeps for s in st), penetration=st[-1].max_penetration,
                      ee_pairs=st[-1].contact_ee_pairs, x=tr.positions[-1]))

@@ -289,7 +289,7 @@ def simulate_segment(model, thetas: np.ndarray, fps: float, state: dict | None =
             st.setdefault("message", []).append(f"frame {f}: {e}")
             break
         x, v = traj.positions[-1], traj.velocities[-1]
-        prev = traj.previous if settings.integrator == "bdf2" else None
+        prev = traj.previous
         X[f] = x
         fs = traj.stats[1:]
         record(int(sum(s.newton_iterations for s in fs)), time.perf_counter() - t0, True,

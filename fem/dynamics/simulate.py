@@ -82,7 +82,6 @@ class DynamicsSettings:
             raise ValueError(f"integrator must be one of {', '.join(INTEGRATORS)}, got {self.integrator!r}")
 
 
-
 # name -> (NewtonSettings, predictor, guess_paths); see DynamicsSettings.preset
 PRESETS = {
     "main": (NewtonSettings(tol=1e-5, max_iters=40), "inertial", False),
@@ -109,9 +108,9 @@ class FrameStats:
 @dataclass(frozen=True, eq=False)
 class Trajectory:
     """positions, velocities : (F, n, 3) float64 per frame; stats : one FrameStats per frame
-    (frame 0 is the start state, its stats describe it); previous : (x (n, 3), v (n, 3), h)
-    before the last step and its length (BDF2 continues from it: ``simulate``'s ``previous``),
-    None when no step was taken."""
+    (frame 0 is the start state, its stats describe it); previous : with BDF2, (x (n, 3),
+    v (n, 3), h) before the last step and its length (the next run continues from it:
+    ``simulate``'s ``previous``); None for backward Euler or when no step was taken."""
     positions: np.ndarray
     velocities: np.ndarray
     stats: tuple
@@ -231,7 +230,7 @@ def simulate(internal, mass: np.ndarray, x0: np.ndarray, kinematic_nodes: np.nda
         stats.append(frame_stats(f, iters, sub, contact, x, time.perf_counter() - t0, csec))
         if on_frame is not None:
             on_frame(stats[-1])
-    last = None if prev is None else (prev[0].reshape(n, 3).copy(), prev[1].reshape(n, 3).copy(), prev[2])
+    last = None if prev is None or not bdf2 else (prev[0].reshape(n, 3).copy(), prev[1].reshape(n, 3).copy(), prev[2])
     return Trajectory(np.array(X_out), np.array(V_out), tuple(stats), last)
 
 

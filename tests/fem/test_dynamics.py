@@ -21,11 +21,12 @@ def _block(origin, size, nx=1):
     return m.X, m.T, m.F
 
 
-def test_single_tet_converges_first_order_in_h():
+def _tet_case():
+    """A single neo-Hookean tet, three nodes held, the fourth swung at ~20 % strain under gravity,
+    and its DOP853 trajectory end point."""
     X, T, _ = _block(np.zeros(3), 0.1)
     X, T = X[[0, 1, 2, 4]], np.array([[0, 1, 2, 3]])
-    mat = NeoHookean.from_youngs(200.0, 0.3)
-    psi = Elastic(X, T, mat)
+    psi = Elastic(X, T, NeoHookean.from_youngs(200.0, 0.3))
     m = lumped_mass(X, T, 1000.0)
     v0 = np.zeros((4, 3))
     v0[3] = [0.15, -0.1, 0.2]                           # ~20 % strain swing: nonlinear regime
@@ -34,9 +35,13 @@ def test_single_tet_converges_first_order_in_h():
         x = X.copy()
         x[3] = y[:3]
         return np.r_[y[3:], -psi.gradient(x.ravel())[9:] / m[3] + G]
-
     t_end = 0.1
     ref = solve_ivp(rhs, (0, t_end), np.r_[X[3], v0[3]], method="DOP853", rtol=1e-12, atol=1e-14).y[:3, -1]
+    return X, psi, m, v0, t_end, ref
+
+
+def test_single_tet_converges_first_order_in_h():
+    X, psi, m, v0, t_end, ref = _tet_case()
     hs, errs = [], []
     for N in (16, 32, 64):
         Xs, _ = backward_euler(psi, m, X, v0, t_end / N, N, gravity=G, fixed_nodes=[0, 1, 2],
@@ -47,25 +52,6 @@ def test_single_tet_converges_first_order_in_h():
     slope = np.polyfit(np.log(hs), np.log(errs), 1)[0]
     print("backward Euler vs DOP853: h", hs, "error", errs, "slope", slope)
     assert abs(slope - 1.0) < 0.15, (slope, errs)
-
-
-def _tet_case():
-    """A single neo-Hookean tet, three nodes held, the fourth swung at ~20 % strain under gravity,
-    and its DOP853 trajectory end point."""
-    X, T, _ = _block(np.zeros(3), 0.1)
-    X, T = X[[0, 1, 2, 4]], np.array([[0, 1, 2, 3]])
-    psi = Elastic(X, T, NeoHookean.from_youngs(200.0, 0.3))
-    m = lumped_mass(X, T, 1000.0)
-    v0 = np.zeros((4, 3))
-    v0[3] = [0.15, -0.1, 0.2]
-
-    def rhs(t, y):
-        x = X.copy()
-        x[3] = y[:3]
-        return np.r_[y[3:], -psi.gradient(x.ravel())[9:] / m[3] + G]
-    t_end = 0.1
-    ref = solve_ivp(rhs, (0, t_end), np.r_[X[3], v0[3]], method="DOP853", rtol=1e-12, atol=1e-14).y[:3, -1]
-    return X, psi, m, v0, t_end, ref
 
 
 def _tet_run(X, psi, m, v0, h, frames, integrator, previous=None):

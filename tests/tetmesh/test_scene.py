@@ -38,6 +38,7 @@ def test_unknown_table_is_named():
     ("character", "rig", "mixamo2", "rig must be"),
     ("poses", "random", 2.5, "must be an integer"),
     ("poses", "max_skin_penetration", -0.01, "max_skin_penetration"),
+    ("dynamics", "integrator", "rk4", "integrator must be 'backward_euler' or 'bdf2'"),
 ])
 def test_bad_values_name_the_key(table, key, value, needle):
     with pytest.raises(SceneError, match=needle):
@@ -103,3 +104,10 @@ def test_a_loaded_scene_knows_its_file_but_its_settings_do_not():
     assert s.digest() == dataclasses.replace(s, path="/elsewhere/bar.toml").digest()
     with pytest.raises(SceneError, match="unknown top-level key 'path'"):
         scene.parse({"name": "x", "path": "/tmp/x.toml"})
+
+
+def test_the_scene_accepts_the_integrators_the_dynamics_run():
+    # tetmesh does not import fem: the scene keeps its own list, which must be fem's
+    from fem.dynamics.simulate import INTEGRATORS
+    for name in INTEGRATORS:
+        assert scene.parse({"name": "x", "dynamics": {"integrator": name}}).dynamics.integrator == name
